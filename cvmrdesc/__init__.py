@@ -1,0 +1,6 @@
+"""cvmrdesc: a learned multi-resolution local descriptor for OpenCV keypoints."""
+
+from cvmrdesc.extractor import MRDescExtractor
+
+__version__ = "0.1.0"
+__all__ = ["MRDescExtractor", "__version__"]

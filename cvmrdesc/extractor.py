@@ -1,0 +1,161 @@
+"""MRDescExtractor: the learned multi-resolution descriptor behind OpenCV's Feature2D interface."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
+from cvmrdesc.runtime import DescriptorSession
+
+
+class MRDescExtractor:
+    """Describe OpenCV keypoints with the multi-resolution descriptor network (Mitra et al.).
+
+    A drop-in for ``cv2.SIFT_create().compute``: ``compute(image, keypoints)`` returns the keypoints
+    it was given, unchanged and in order, and an (N, 128) float32 matrix whose row i describes
+    keypoint i, to be matched with ``cv2.NORM_L2`` (``cv2.BFMatcher``, FLANN).
+
+    Each keypoint's support region is a square of side ``support * kp.size`` pixels centred on
+    ``kp.pt`` and turned by ``kp.angle`` (see :mod:`cvmrdesc.patches`); parts outside the image are
+    mirrored (``BORDER_REFLECT_101``).
+
+    Args:
+        model_path: ONNX model; the one shipped with the package when None.
+        support: support-region side in units of ``kp.size``; the value the model was trained with
+            (stored in its metadata) when None.
+        oriented: rectify patches by ``kp.angle``; False describes upright patches.
+        fixed_size: when set, every support region is ``fixed_size`` pixels wide whatever
+            ``kp.size`` is (with ``oriented=False``: the paper's "unnormalized patches").
+        batch_size: patches per inference call; bounds memory for any number of keypoints.
+        num_threads: onnxruntime intra-op threads; 0 = one per core.
+        providers: onnxruntime execution providers; CUDA when available, else CPU, when None.
+        detector: Feature2D used by :meth:`detect` and :meth:`detectAndCompute`; ``cv2.SIFT_create()``
+            when None.
+    """
+
+    def __init__(
+        self,
+        model_path: str | Path | None = None,
+        support: float | None = None,
+        oriented: bool = True,
+        fixed_size: float | None = None,
+        batch_size: int = 256,
+        num_threads: int = 0,
+        providers: list[str] | None = None,
+        detector: cv2.Feature2D | None = None,
+    ):
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if fixed_size is not None and not fixed_size > 0:
+            raise ValueError(f"fixed_size must be > 0 pixels, got {fixed_size}")
+        self._session = DescriptorSession(model_path, providers, num_threads)
+        info = self._session.info
+        self.support = float(support) if support is not None else info.support
+        if not self.support > 0:
+            raise ValueError(f"support must be > 0, got {self.support}")
+        self.oriented = oriented
+        self.fixed_size = fixed_size
+        self.batch_size = batch_size
+        self.patch_size = info.patch_size
+        self.detector = detector if detector is not None else cv2.SIFT_create()
+
+    @classmethod
+    def create(cls, **kwargs) -> MRDescExtractor:
+        """OpenCV-style factory; takes the constructor's keyword arguments."""
+        return cls(**kwargs)
+
+    @property
+    def model_info(self):
+        """:class:`cvmrdesc.runtime.ModelInfo` of the loaded model (version, support, metadata)."""
+        return self._session.info
+
+    @property
+    def providers(self) -> list[str]:
+        """The onnxruntime execution providers in use."""
+        return self._session.providers
+
+    def descriptorSize(self) -> int:
+        return self._session.info.descriptor_size
+
+    def descriptorType(self) -> int:
+        return cv2.CV_32F
+
+    def defaultNorm(self) -> int:
+        return cv2.NORM_L2
+
+    def getDefaultName(self) -> str:
+        return "Feature2D.MRDesc"
+
+    def empty(self) -> bool:
+        return False
+
+    def detect(self, image: np.ndarray, mask: np.ndarray | None = None) -> tuple[cv2.KeyPoint, ...]:
+        """Keypoints of the configured detector (SIFT by default) on ``image``."""
+        return tuple(self.detector.detect(self._detector_image(image), mask))
+
+    def compute(
+        self, image: np.ndarray, keypoints: Sequence[cv2.KeyPoint], descriptors: np.ndarray | None = None
+    ) -> tuple[tuple[cv2.KeyPoint, ...], np.ndarray]:
+        """Describe ``keypoints`` on ``image``.
+
+        Args:
+            image: (H, W), (H, W, 1), (H, W, 3) BGR or (H, W, 4) BGRA; uint8, uint16 or float32 in [0, 1].
+            keypoints: sequence of ``cv2.KeyPoint`` (pt and size in pixels, angle in degrees, -1 = none).
+            descriptors: optional output buffer, used when it is a C-contiguous float32 (N, 128) array.
+
+        Returns:
+            ``(keypoints, descriptors)``: the same keypoints as a tuple, and (N, 128) float32 C-contiguous
+            descriptors, row i for keypoint i ((0, 128) for no keypoints, as SIFT returns).
+
+        Raises:
+            TypeError: ``image`` is not a numpy array of a supported dtype, or an item is not a cv2.KeyPoint.
+            ValueError: empty image, wrong shape or channel count, non-finite values, size <= 0.
+        """
+        gray = to_gray_float(image)
+        if keypoints is None:
+            raise TypeError("keypoints must be a sequence of cv2.KeyPoint, got None")
+        keypoints = tuple(keypoints)
+        geometry = keypoint_geometry(keypoints)
+        if self.fixed_size is not None:
+            geometry[:, 2] = self.fixed_size / self.support
+        n, dim = len(keypoints), self.descriptorSize()
+        out = descriptors
+        if not (
+            isinstance(out, np.ndarray) and out.shape == (n, dim) and out.dtype == np.float32 and out.flags.c_contiguous
+        ):
+            out = np.empty((n, dim), np.float32)
+        sampler = PatchSampler(gray, self.support, self.oriented, self.patch_size)
+        for start in range(0, n, self.batch_size):
+            stop = min(start + self.batch_size, n)
+            out[start:stop] = self._session.run(sampler(geometry[start:stop]))
+        return keypoints, out
+
+    def detectAndCompute(
+        self,
+        image: np.ndarray,
+        mask: np.ndarray | None = None,
+        descriptors: np.ndarray | None = None,
+        useProvidedKeypoints: bool = False,
+        keypoints: Sequence[cv2.KeyPoint] | None = None,
+    ) -> tuple[tuple[cv2.KeyPoint, ...], np.ndarray]:
+        """Detect keypoints (or take ``keypoints`` when ``useProvidedKeypoints``) and describe them."""
+        if not useProvidedKeypoints:
+            keypoints = self.detect(image, mask)
+        return self.compute(image, keypoints, descriptors)
+
+    @staticmethod
+    def _detector_image(image: np.ndarray) -> np.ndarray:
+        """OpenCV detectors want 8-bit images: convert other depths through the grey float path."""
+        if isinstance(image, np.ndarray) and image.dtype == np.uint8 and image.size:
+            return image
+        return (to_gray_float(image) * 255.0 + 0.5).clip(0, 255).astype(np.uint8)
+
+    def __repr__(self) -> str:
+        return (
+            f"MRDescExtractor(model={self._session.path.name!r}, version={self.model_info.version!r}, "
+            f"support={self.support}, oriented={self.oriented}, providers={self.providers})"
+        )

@@ -1,0 +1,94 @@
+"""Match two views of a photograph with MRDesc descriptors on SIFT keypoints.
+
+    python samples/match_demo.py [IMAGE] [--keypoints 2000] [--out matches.jpg]
+
+Without IMAGE it uses scikit-image's bundled astronaut photo. The second view is a synthetic
+viewpoint change (known homography), so the demo can report how well the homography is recovered.
+SIFT's own descriptors run alongside for comparison.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import cv2
+import numpy as np
+
+from cvmrdesc import MRDescExtractor
+
+
+def load_image(path: str | None) -> np.ndarray:
+    if path:
+        image = cv2.imread(path, cv2.IMREAD_GRAYSCALE)
+        if image is None:
+            raise SystemExit(f"cannot read {path}")
+        return image
+    from skimage import data
+
+    return cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2GRAY)
+
+
+def synthetic_view(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The image seen from another viewpoint: 25 degrees of rotation, 0.8x scale, a perspective tilt."""
+    h, w = image.shape
+    centre = np.array([[1, 0, -w / 2], [0, 1, -h / 2], [0, 0, 1.0]])
+    angle, scale = np.deg2rad(25), 0.8
+    turn = np.array(
+        [
+            [scale * np.cos(angle), -scale * np.sin(angle), 0],
+            [scale * np.sin(angle), scale * np.cos(angle), 0],
+            [0.3 / w, 0.1 / h, 1],
+        ]
+    )
+    H = np.linalg.inv(centre) @ turn @ centre
+    return cv2.warpPerspective(image, H, (w, h)), H
+
+
+def corner_error(H_est: np.ndarray, H_true: np.ndarray, shape: tuple[int, int]) -> float:
+    h, w = shape
+    corners = np.float64([[[0, 0], [w, 0], [w, h], [0, h]]])
+    return float(
+        np.linalg.norm(
+            cv2.perspectiveTransform(corners, H_est) - cv2.perspectiveTransform(corners, H_true), axis=2
+        ).mean()
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("image", nargs="?", help="a photograph (default: scikit-image's astronaut)")
+    parser.add_argument("--keypoints", type=int, default=2000, help="SIFT keypoints per image")
+    parser.add_argument("--out", help="write a picture of the inlier matches here")
+    args = parser.parse_args()
+
+    image1 = load_image(args.image)
+    image2, H_true = synthetic_view(image1)
+    sift = cv2.SIFT_create(args.keypoints)
+    keypoints1, keypoints2 = sift.detect(image1, None), sift.detect(image2, None)
+    mrdesc = MRDescExtractor.create()
+    print(mrdesc)
+    for name, describer in (("mrdesc", mrdesc), ("sift", sift)):
+        start = time.perf_counter()
+        kp1, desc1 = describer.compute(image1, keypoints1)
+        kp2, desc2 = describer.compute(image2, keypoints2)
+        seconds = time.perf_counter() - start
+        matches = cv2.BFMatcher(cv2.NORM_L2, crossCheck=True).match(desc1, desc2)
+        src = np.float32([kp1[m.queryIdx].pt for m in matches])
+        dst = np.float32([kp2[m.trainIdx].pt for m in matches])
+        H, inliers = cv2.findHomography(src, dst, cv2.RANSAC, 3.0)
+        error = corner_error(H, H_true, image1.shape) if H is not None else float("inf")
+        print(
+            f"{name:7s} {len(kp1) + len(kp2)} keypoints described in {seconds * 1000:.0f} ms "
+            f"({(len(kp1) + len(kp2)) / seconds:.0f}/s); {len(matches)} mutual matches, "
+            f"{int(inliers.sum()) if inliers is not None else 0} RANSAC inliers, corner error {error:.2f} px"
+        )
+        if args.out and describer is mrdesc and inliers is not None:
+            keep = [m for m, ok in zip(matches, inliers.ravel()) if ok]
+            cv2.imwrite(
+                args.out, cv2.drawMatches(image1, kp1, image2, kp2, keep, None, matchColor=(0, 255, 0), flags=2)
+            )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,168 @@
+import cv2
+import numpy as np
+import pytest
+
+from cvmrdesc import MRDescExtractor
+from tests.conftest import warp_about_centre
+
+
+def sift_keypoints(image: np.ndarray, n: int = 1000) -> tuple[cv2.KeyPoint, ...]:
+    return cv2.SIFT_create(n).detect(image, None)
+
+
+def corner_error(H_est: np.ndarray, H_true: np.ndarray, shape: tuple[int, int]) -> float:
+    h, w = shape
+    corners = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float64)
+    a = cv2.perspectiveTransform(corners[None], H_est)[0]
+    b = cv2.perspectiveTransform(corners[None], H_true)[0]
+    return float(np.linalg.norm(a - b, axis=1).mean())
+
+
+def match_homography(extractor, img1, img2, n=1000):
+    k1, d1 = extractor.compute(img1, sift_keypoints(img1, n))
+    k2, d2 = extractor.compute(img2, sift_keypoints(img2, n))
+    matches = cv2.BFMatcher(extractor.defaultNorm(), crossCheck=True).match(d1, d2)
+    src = np.float32([k1[m.queryIdx].pt for m in matches])
+    dst = np.float32([k2[m.trainIdx].pt for m in matches])
+    H, inliers = cv2.findHomography(src, dst, cv2.RANSAC, 3.0)
+    return H, int(inliers.sum()), len(matches)
+
+
+def test_feature2d_contract(extractor, photo):
+    assert extractor.descriptorSize() == 128
+    assert extractor.descriptorType() == cv2.CV_32F
+    assert extractor.defaultNorm() == cv2.NORM_L2
+    assert extractor.getDefaultName() == "Feature2D.MRDesc"
+    assert not extractor.empty()
+    assert "MRDescExtractor" in repr(extractor)
+    keypoints = sift_keypoints(photo, 300)
+    out_kp, desc = extractor.compute(photo, keypoints)
+    assert isinstance(out_kp, tuple) and len(out_kp) == len(keypoints)
+    assert all(a is b for a, b in zip(out_kp, keypoints))  # same objects, same order
+    assert desc.shape == (len(keypoints), 128) and desc.dtype == np.float32 and desc.flags.c_contiguous
+    assert np.isfinite(desc).all()
+
+
+def test_compute_keeps_every_keypoint_in_order_like_sift(extractor, photo):
+    keypoints = list(sift_keypoints(photo, 200)) + [cv2.KeyPoint(-30, 700, 12, 10), cv2.KeyPoint(0, 0, 1e-3)]
+    _, desc = extractor.compute(photo, keypoints)
+    sift_kp, sift_desc = cv2.SIFT_create().compute(photo, keypoints)
+    assert len(desc) == len(keypoints) == len(sift_kp)
+    _, reversed_desc = extractor.compute(photo, keypoints[::-1])
+    np.testing.assert_allclose(reversed_desc[::-1], desc, rtol=1e-4, atol=1e-5)
+
+
+def test_empty_keypoints_match_sift(extractor, photo):
+    kp, desc = extractor.compute(photo, [])
+    sift_kp, sift_desc = cv2.SIFT_create().compute(photo, [])
+    assert kp == sift_kp == ()
+    assert desc.shape == sift_desc.shape == (0, 128) and desc.dtype == sift_desc.dtype
+
+
+def test_batch_size_and_descriptor_buffer(photo):
+    keypoints = sift_keypoints(photo, 300)
+    small = MRDescExtractor.create(batch_size=7, num_threads=1)
+    big = MRDescExtractor.create(batch_size=1024, num_threads=1)
+    _, a = small.compute(photo, keypoints)
+    buffer = np.zeros((len(keypoints), 128), np.float32)
+    _, b = big.compute(photo, keypoints, buffer)
+    assert b is buffer
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_image_types_give_the_same_descriptors(extractor, photo):
+    keypoints = sift_keypoints(photo, 100)
+    _, ref = extractor.compute(photo, keypoints)
+    bgr = cv2.cvtColor(photo, cv2.COLOR_GRAY2BGR)
+    for image in (
+        bgr,
+        cv2.cvtColor(bgr, cv2.COLOR_BGR2BGRA),
+        photo.astype(np.uint16) * 257,
+        photo.astype(np.float32) / 255,
+        np.asfortranarray(photo),
+    ):
+        _, desc = extractor.compute(image, keypoints)
+        np.testing.assert_allclose(desc, ref, rtol=1e-3, atol=1e-3)
+
+
+@pytest.mark.parametrize(
+    "image, keypoints, error, message",
+    [
+        (None, [cv2.KeyPoint(5, 5, 3)], TypeError, "numpy array"),
+        (np.zeros((0, 0), np.uint8), [cv2.KeyPoint(5, 5, 3)], ValueError, "empty"),
+        (np.zeros((8, 8, 2), np.uint8), [cv2.KeyPoint(5, 5, 3)], ValueError, "channels"),
+        (np.zeros((2, 8, 8, 1), np.uint8), [cv2.KeyPoint(5, 5, 3)], ValueError, "shape"),
+        (np.zeros((8, 8), np.float64), [cv2.KeyPoint(5, 5, 3)], TypeError, "dtype"),
+        (np.zeros((8, 8), np.uint8), None, TypeError, "KeyPoint"),
+        (np.zeros((8, 8), np.uint8), [(5, 5)], TypeError, "KeyPoint"),
+        (np.zeros((8, 8), np.uint8), [cv2.KeyPoint(float("nan"), 5, 3)], ValueError, "NaN"),
+        (np.zeros((8, 8), np.uint8), [cv2.KeyPoint(5, float("inf"), 3)], ValueError, "infinite"),
+        (np.zeros((8, 8), np.uint8), [cv2.KeyPoint(5, 5, 0)], ValueError, "size"),
+    ],
+)
+def test_bad_inputs(extractor, image, keypoints, error, message):
+    with pytest.raises(error, match=message):
+        extractor.compute(image, keypoints)
+
+
+@pytest.mark.parametrize("kwargs", [{"batch_size": 0}, {"support": -1.0}, {"fixed_size": 0}])
+def test_bad_options(kwargs):
+    with pytest.raises(ValueError):
+        MRDescExtractor.create(**kwargs)
+
+
+def test_missing_model_file(tmp_path):
+    with pytest.raises(FileNotFoundError):
+        MRDescExtractor.create(model_path=tmp_path / "none.onnx")
+
+
+def test_detect_and_compute(extractor, photo):
+    mask = np.zeros_like(photo)
+    mask[:256] = 255
+    kp, desc = extractor.detectAndCompute(photo, mask)
+    assert len(kp) > 50 and desc.shape == (len(kp), 128)
+    assert max(k.pt[1] for k in kp) < 260
+    assert len(extractor.detect(photo.astype(np.float32) / 255)) > 50  # non-8-bit input goes to the detector
+    given = kp[:10]
+    kp2, desc2 = extractor.detectAndCompute(photo, None, useProvidedKeypoints=True, keypoints=given)
+    assert kp2 == tuple(given)
+    np.testing.assert_allclose(desc2, desc[:10], rtol=1e-4, atol=1e-5)
+
+
+def test_bfmatcher_knn_and_flann_interoperate(extractor, photo):
+    H = warp_about_centre(photo.shape, 10, 0.9)
+    warped = cv2.warpPerspective(photo, H, photo.shape[::-1])
+    _, d1 = extractor.compute(photo, sift_keypoints(photo, 500))
+    _, d2 = extractor.compute(warped, sift_keypoints(warped, 500))
+    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d1, d2, k=2)
+    good = [m for m, n in knn if m.distance < 0.8 * n.distance]
+    flann = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 64}).knnMatch(d1, d2, k=2)
+    flann_good = [m for m, n in flann if m.distance < 0.8 * n.distance]
+    assert len(good) > 100 and len(flann_good) > 0.8 * len(good)
+
+
+@pytest.mark.parametrize("angle, scale, tilt", [(15, 0.8, 0.3), (-20, 1.2, -0.2)])
+def test_homography_from_matches(extractor, photo, angle, scale, tilt):
+    H_true = warp_about_centre(photo.shape, angle, scale, tilt)
+    warped = cv2.warpPerspective(photo, H_true, photo.shape[::-1])
+    H, inliers, _ = match_homography(extractor, photo, warped)
+    assert inliers > 50
+    assert corner_error(H, H_true, photo.shape) < 3.0
+
+
+def test_rotation_robustness_with_oriented_keypoints(photo):
+    oriented = MRDescExtractor.create(num_threads=2)
+    upright = MRDescExtractor.create(num_threads=2, oriented=False)
+    H_true = warp_about_centre(photo.shape, 90)
+    rotated = cv2.warpPerspective(photo, H_true, photo.shape[::-1])
+    H, inliers, _ = match_homography(oriented, photo, rotated)
+    assert inliers > 100 and corner_error(H, H_true, photo.shape) < 3.0
+    _, upright_inliers, _ = match_homography(upright, photo, rotated)
+    assert upright_inliers < inliers / 2  # upright patches do not survive a quarter turn
+
+
+def test_fixed_size_ignores_keypoint_size(photo):
+    fixed = MRDescExtractor.create(fixed_size=48.0, oriented=False)
+    a = [cv2.KeyPoint(200, 200, 3, 10)]
+    b = [cv2.KeyPoint(200, 200, 30, 70)]
+    np.testing.assert_allclose(fixed.compute(photo, a)[1], fixed.compute(photo, b)[1], rtol=1e-5, atol=1e-6)

@@ -1,0 +1,29 @@
+import torch
+
+from train.losses import contrastive_loss, hardest_negatives, pairwise_distance
+
+
+def test_contrastive_loss_known_values():
+    positive = torch.tensor([0.0, 1.0])
+    negative = torch.tensor([0.5, 2.0, 3.0])  # margin 2: (1.5)^2, 0, 0
+    assert torch.isclose(contrastive_loss(positive, negative), torch.tensor((0 + 1 + 2.25) / 5))
+
+
+def test_hardest_negatives_respects_mask():
+    a = torch.tensor([[0.0, 0.0], [1.0, 0.0], [10.0, 0.0]])
+    b = torch.tensor([[0.0, 0.1], [1.0, 0.1], [10.0, 0.1]])
+    allowed = ~torch.eye(3, dtype=torch.bool)
+    allowed[0, 1] = allowed[1, 0] = False  # e.g. the same 3D point
+    d = hardest_negatives(a, b, allowed)
+    assert d.shape == (9,)
+    expected_ab = pairwise_distance(a, b)[[0, 1, 2], [2, 2, 1]]
+    torch.testing.assert_close(d[:3], expected_ab)
+    assert torch.all(d > 8)  # nothing closer is allowed
+
+
+def test_negatives_carry_gradient():
+    a = torch.randn(4, 8, requires_grad=True)
+    b = torch.randn(4, 8)
+    loss = contrastive_loss((a - b).norm(dim=1), hardest_negatives(a, b, ~torch.eye(4, dtype=torch.bool)))
+    loss.backward()
+    assert torch.isfinite(a.grad).all() and a.grad.abs().sum() > 0

@@ -1,0 +1,52 @@
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from train.model import DESCRIPTOR_SIZE, VIEW_SIZE, MRDescNet, resample_matrix
+
+
+def test_resample_matrix_matches_torch_antialiased_bilinear():
+    x = torch.rand(3, 1, 96, 96)
+    down = torch.from_numpy(resample_matrix(96, 64))
+    want = F.interpolate(x, size=64, mode="bilinear", antialias=True, align_corners=False)
+    torch.testing.assert_close(down @ x @ down.T, want, atol=1e-5, rtol=0)
+    up = torch.from_numpy(resample_matrix(32, 64))
+    crop = x[..., 32:64, 32:64]
+    want = F.interpolate(crop, size=64, mode="bilinear", align_corners=False)
+    torch.testing.assert_close(up @ crop @ up.T, want, atol=1e-5, rtol=0)
+    np.testing.assert_allclose(resample_matrix(96, 64).sum(1), 1.0, rtol=1e-6)
+
+
+def test_views_cover_whole_centre_and_fine_regions():
+    net = MRDescNet()
+    ramp = torch.arange(96.0)[None, None, None, :].expand(2, 1, 96, 96)  # value = column index
+    whole, centre, fine = net.views(ramp).split(2)
+    assert whole.shape == centre.shape == fine.shape == (2, 1, VIEW_SIZE, VIEW_SIZE)
+    assert whole[0, 0, 0, 0] < 2 and whole[0, 0, 0, -1] > 93  # spans all 96 columns
+    assert centre[0, 0, 0, 0] == 16 and centre[0, 0, 0, -1] == 79
+    assert 31.9 < fine[0, 0, 0, 0] < 32.5 and 62.5 < fine[0, 0, 0, -1] < 63.1
+
+
+def test_forward_shape_dtype_and_intensity_invariance():
+    net = MRDescNet().eval()
+    x = torch.rand(5, 1, 96, 96)
+    with torch.no_grad():
+        y = net(x)
+        assert y.shape == (5, DESCRIPTOR_SIZE) and y.dtype == torch.float32
+        torch.testing.assert_close(net(3 * x + 0.5), y, atol=1e-4, rtol=1e-4)
+        assert torch.isfinite(net(torch.zeros(1, 1, 96, 96))).all()  # flat patch: no division by zero
+
+
+def test_banks_share_weights_and_head_sees_4096_features():
+    net = MRDescNet()
+    assert net.fc.in_features == 64 * 8 * 8
+    convs = [m for m in net.bank if isinstance(m, torch.nn.Conv2d)]
+    assert len(convs) == 3 and convs[0].in_channels == 1
+    assert [m.out_channels for m in net.head if isinstance(m, torch.nn.Conv2d)] == [128, 64]
+
+
+@pytest.mark.parametrize("shape", [(2, 96, 96), (2, 3, 96, 96), (2, 1, 64, 64)])
+def test_forward_rejects_bad_shapes(shape):
+    with pytest.raises(ValueError, match="patches must be"):
+        MRDescNet()(torch.zeros(shape))

@@ -1,0 +1,114 @@
+import cv2
+import numpy as np
+import pytest
+
+from cvmrdesc.patches import PATCH_SIZE, PatchSampler, keypoint_geometry, to_gray_float
+
+
+def test_to_gray_float_depths_and_channels(photo):
+    ref = to_gray_float(photo)
+    assert ref.dtype == np.float32 and ref.shape == photo.shape and ref.flags.c_contiguous
+    assert 0.0 <= ref.min() and ref.max() <= 1.0
+    bgr = cv2.cvtColor(photo, cv2.COLOR_GRAY2BGR)
+    np.testing.assert_allclose(to_gray_float(bgr), ref, atol=1 / 255)
+    np.testing.assert_allclose(to_gray_float(cv2.cvtColor(bgr, cv2.COLOR_BGR2BGRA)), ref, atol=1 / 255)
+    np.testing.assert_allclose(to_gray_float(photo.astype(np.uint16) * 257), ref, atol=1e-6)
+    np.testing.assert_allclose(to_gray_float(photo.astype(np.float32) / 255), ref, atol=1e-6)
+    np.testing.assert_allclose(to_gray_float(photo[:, :, None]), ref)
+    strided = np.ascontiguousarray(bgr[:, ::-1])[:, ::-1]  # negative strides
+    np.testing.assert_allclose(to_gray_float(strided), to_gray_float(bgr))
+    np.testing.assert_allclose(to_gray_float(np.repeat(photo, 2, axis=1)[:, ::2]), ref)
+
+
+@pytest.mark.parametrize(
+    "image, error",
+    [
+        (None, TypeError),
+        ([[1, 2], [3, 4]], TypeError),
+        (np.zeros((0, 5), np.uint8), ValueError),
+        (np.zeros((4,), np.uint8), ValueError),
+        (np.zeros((4, 4, 2), np.uint8), ValueError),
+        (np.zeros((4, 4, 3, 1), np.uint8), ValueError),
+        (np.zeros((4, 4), np.float64), TypeError),
+        (np.zeros((4, 4), np.int32), TypeError),
+        (np.full((4, 4), np.nan, np.float32), ValueError),
+    ],
+)
+def test_to_gray_float_rejects(image, error):
+    with pytest.raises(error):
+        to_gray_float(image)
+
+
+@pytest.mark.parametrize(
+    "kp, message",
+    [
+        ((1.0, 2.0), "cv2.KeyPoint"),
+        (cv2.KeyPoint(float("nan"), 2, 3), "NaN"),
+        (cv2.KeyPoint(1, float("inf"), 3), "NaN or infinite"),
+        (cv2.KeyPoint(1, 2, 0), "size"),
+        (cv2.KeyPoint(1, 2, -4), "size"),
+    ],
+)
+def test_keypoint_geometry_rejects(kp, message):
+    with pytest.raises((TypeError, ValueError), match=message):
+        keypoint_geometry([cv2.KeyPoint(5, 5, 3), kp])
+
+
+def test_rotation_is_rectified_by_angle(photo):
+    """Rotating the image clockwise by 30 degrees and adding 30 to kp.angle gives the same patch."""
+    gray = to_gray_float(photo)
+    h, w = gray.shape
+    A = cv2.getRotationMatrix2D((w / 2, h / 2), -30, 1.0)  # OpenCV's positive angle is counter-clockwise
+    rotated = cv2.warpAffine(gray, A, (w, h), flags=cv2.INTER_CUBIC)
+    rng = np.random.default_rng(0)
+    geo = np.c_[rng.uniform(200, 312, (20, 2)), rng.uniform(3, 6, 20), rng.uniform(0, 360, 20)]
+    moved = geo.copy()
+    moved[:, :2] = np.c_[geo[:, :2], np.ones(20)] @ A.T
+    moved[:, 3] = (geo[:, 3] + 30) % 360
+    a, b = PatchSampler(gray, 12)(geo), PatchSampler(rotated, 12)(moved)
+    wrong = PatchSampler(rotated, 12)(np.c_[moved[:, :3], (geo[:, 3] - 30) % 360])
+    assert np.abs(a - b).mean() < 0.02
+    assert np.abs(a - wrong).mean() > 5 * np.abs(a - b).mean()
+
+
+def test_upright_ignores_angle_and_minus_one_is_upright(photo):
+    gray = to_gray_float(photo)
+    geo = np.array([[256, 256, 5, 73.0], [256, 256, 5, -1], [256, 256, 5, 0]])
+    oriented = PatchSampler(gray, 12)(geo)
+    upright = PatchSampler(gray, 12, oriented=False)(geo)
+    np.testing.assert_array_equal(oriented[1], oriented[2])
+    np.testing.assert_array_equal(upright[0], upright[2])
+    assert np.abs(oriented[0] - oriented[2]).mean() > 0.01
+
+
+def test_translation_and_unit_scale_copy_pixels(photo):
+    """At one image pixel per patch pixel, an integer-centred keypoint copies the image block."""
+    gray = to_gray_float(photo)
+    size = PATCH_SIZE / 10  # support 10 * size = 96 image pixels
+    patch = PatchSampler(gray, 10)(np.array([[200.5, 150.5, size, -1]]))[0]  # centre between pixels
+    np.testing.assert_allclose(patch, gray[103:199, 153:249], atol=1e-5)
+
+
+def test_large_support_uses_pyramid_against_aliasing():
+    """A fine checkerboard averages to grey at large support instead of aliasing into a pattern."""
+    board = (np.indices((800, 800)).sum(0) % 2).astype(np.float32)
+    patch = PatchSampler(board, 16)(np.array([[400.3, 400.7, 40.0, -1]]))[0]  # 6.7 image px per patch px
+    assert abs(patch.mean() - 0.5) < 0.02 and patch.std() < 0.1
+
+
+def test_border_is_mirrored_and_finite(photo):
+    gray = to_gray_float(photo)
+    corner = PatchSampler(gray, 12)(np.array([[0.0, 0.0, 8.0, 45.0], [-50.0, 600.0, 8.0, -1]]))
+    assert np.isfinite(corner).all() and corner.std() > 0.01
+
+
+def test_chunking_and_order_do_not_change_patches(photo):
+    gray = to_gray_float(photo)
+    rng = np.random.default_rng(1)
+    geo = np.c_[rng.uniform(0, 512, (800, 2)), rng.uniform(1, 40, 800), rng.uniform(0, 360, 800)]
+    sampler = PatchSampler(gray, 12)
+    all_at_once = sampler(geo)
+    assert all_at_once.shape == (800, PATCH_SIZE, PATCH_SIZE) and all_at_once.dtype == np.float32
+    np.testing.assert_array_equal(all_at_once[::-1], sampler(geo[::-1]))
+    np.testing.assert_array_equal(all_at_once[17:18], sampler(geo[17:18]))
+    assert sampler(geo[:0]).shape == (0, PATCH_SIZE, PATCH_SIZE)

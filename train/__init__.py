@@ -1,0 +1,1 @@
+"""Model development for cvmrdesc: the network, training data, training, export and evaluation."""

@@ -1,0 +1,42 @@
+"""Describe OpenCV keypoints with a torch MRDescNet: the training-side twin of the ONNX runtime path,
+cutting patches with the same sampler (:mod:`cvmrdesc.patches`)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import cv2
+import numpy as np
+import torch
+
+from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
+from train.model import MRDescNet
+
+
+class TorchDescriber:
+    """``describer(image, keypoints) -> (N, 128) float32`` with a torch model in eval mode.
+
+    Args:
+        model: the network (put into eval mode for each call, restored afterwards).
+        support: support-region side in units of ``kp.size``.
+        batch_size: patches per forward pass.
+    """
+
+    def __init__(self, model: MRDescNet, support: float, batch_size: int = 256, oriented: bool = True):
+        self.model, self.support, self.batch_size, self.oriented = model, support, batch_size, oriented
+
+    @torch.no_grad()
+    def __call__(self, image: np.ndarray, keypoints: Sequence[cv2.KeyPoint]) -> np.ndarray:
+        return self.describe_geometry(image, keypoint_geometry(keypoints))
+
+    @torch.no_grad()
+    def describe_geometry(self, image: np.ndarray, geometry: np.ndarray) -> np.ndarray:
+        sampler = PatchSampler(to_gray_float(image), self.support, self.oriented)
+        was_training = self.model.training
+        self.model.eval()
+        out = np.zeros((len(geometry), self.model.fc.out_features), np.float32)
+        for start in range(0, len(geometry), self.batch_size):
+            patches = torch.from_numpy(sampler(geometry[start : start + self.batch_size]))[:, None]
+            out[start : start + len(patches)] = self.model(patches).numpy()
+        self.model.train(was_training)
+        return out

@@ -1,0 +1,1 @@
+"""Evaluation of descriptors: keypoint matching on homography sequences."""

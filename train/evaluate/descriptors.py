@@ -1,0 +1,69 @@
+"""Descriptor registry for evaluation: name -> factory of ``describe(image, keypoints) -> (N, D)``.
+
+Adding a descriptor is one function decorated with :func:`register`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import cv2
+import numpy as np
+
+from train.evaluate.homography import Describe
+
+REGISTRY: dict[str, Callable[..., Describe]] = {}
+
+
+def register(name: str):
+    def wrap(factory: Callable[..., Describe]) -> Callable[..., Describe]:
+        REGISTRY[name] = factory
+        return factory
+
+    return wrap
+
+
+def make(name: str, **options) -> Describe:
+    """The describe function registered as ``name``; options go to its factory."""
+    if name not in REGISTRY:
+        raise KeyError(f"unknown descriptor {name!r}; known: {sorted(REGISTRY)}")
+    return REGISTRY[name](**options)
+
+
+def _compute(feature: cv2.Feature2D) -> Describe:
+    def describe(image: np.ndarray, keypoints) -> np.ndarray:
+        kept, desc = feature.compute(image, keypoints)
+        if len(kept) != len(keypoints):
+            raise RuntimeError(f"{feature.getDefaultName()} dropped keypoints ({len(kept)} of {len(keypoints)})")
+        return desc
+
+    return describe
+
+
+@register("mrdesc")
+def mrdesc(model_path: str | None = None, support: float | None = None, **_) -> Describe:
+    from cvmrdesc import MRDescExtractor
+
+    return _compute(MRDescExtractor.create(model_path=model_path, support=support))
+
+
+@register("sift")
+def sift(**_) -> Describe:
+    return _compute(cv2.SIFT_create())
+
+
+@register("rootsift")
+def rootsift(**_) -> Describe:
+    """Arandjelovic and Zisserman's RootSIFT: L1-normalise SIFT, then take the square root."""
+    compute = _compute(cv2.SIFT_create())
+
+    def describe(image: np.ndarray, keypoints) -> np.ndarray:
+        desc = compute(image, keypoints)
+        return np.sqrt(desc / np.maximum(desc.sum(axis=1, keepdims=True), 1e-12)).astype(np.float32)
+
+    return describe
+
+
+@register("vgg")
+def vgg(**_) -> Describe:
+    return _compute(cv2.xfeatures2d.VGG_create())

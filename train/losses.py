@@ -1,0 +1,46 @@
+"""Contrastive loss (Hadsell et al.; margin 2 as in Mitra et al.) with non-matching pairs mined in the batch."""
+
+from __future__ import annotations
+
+import torch
+
+MARGIN = 2.0
+
+
+def contrastive_loss(positive: torch.Tensor, negative: torch.Tensor, margin: float = MARGIN) -> torch.Tensor:
+    """Mean over all pairs of ``d^2`` (matching) and ``max(0, margin - d)^2`` (non-matching).
+
+    Args:
+        positive: (P,) Euclidean distances of matching pairs.
+        negative: (Q,) distances of non-matching pairs.
+    """
+    terms = torch.cat([positive.pow(2), (margin - negative).clamp(min=0).pow(2)])
+    return terms.mean()
+
+
+def pairwise_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """(N, M) Euclidean distances between rows of (N, D) ``x`` and (M, D) ``y``; finite gradient at 0."""
+    return (x[:, None, :] - y[None, :, :]).pow(2).sum(-1).add(1e-12).sqrt()
+
+
+def hardest_negatives(anchor: torch.Tensor, positive: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
+    """Three non-matching distances per matching pair, the hardest of each kind in the batch.
+
+    For pair i (anchor a_i, positive b_i): the closest b_j to a_i, the closest a_j to b_i, and the
+    closest a_j to a_i, over the j that ``allowed[i, j]`` permits (another keypoint of the same image,
+    not at the same place). With 16 matching pairs this gives the paper's 48 non-matching ones.
+
+    Args:
+        anchor, positive: (P, D) descriptors of the two sides of P matching pairs.
+        allowed: (P, P) bool; the diagonal must be False.
+
+    Returns:
+        (3P,) distances; a pair with no allowed j contributes +inf (zero loss).
+    """
+    big = torch.finfo(anchor.dtype).max
+    out = []
+    for x, y in ((anchor, positive), (positive, anchor), (anchor, anchor)):
+        d = pairwise_distance(x, y)
+        masked = torch.where(allowed, d, torch.full_like(d, big))
+        out.append(masked.min(dim=1).values)
+    return torch.cat(out)

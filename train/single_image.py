@@ -1,0 +1,194 @@
+"""Single-image scenes: a photograph and random homographic warps of it, with keypoints detected
+independently in each view and matched through the known warp.
+
+Detecting in both views (instead of mapping the keypoint exactly) gives training pairs the position,
+scale and orientation noise of a real detector, which is what test-time matching faces.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from train.evaluate.homography import project
+
+LOG = logging.getLogger(__name__)
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".ppm", ".pgm", ".tif", ".tiff")
+
+
+@dataclass
+class WarpedView:
+    """A warp of a scene's source image and its keypoint correspondences.
+
+    Attributes:
+        image: (H, W) uint8 warped image (photometrically perturbed).
+        homography: 3x3 float64, source pixel -> warped pixel.
+        source_geometry: (M, 4) float32 x, y, size, angle of matched keypoints in the source image.
+        warped_geometry: (M, 4) float32 the matching keypoints detected in ``image``.
+    """
+
+    image: np.ndarray
+    homography: np.ndarray
+    source_geometry: np.ndarray
+    warped_geometry: np.ndarray
+
+
+@dataclass
+class Scene:
+    """One photograph (uint8 grey) with its warped views."""
+
+    name: str
+    image: np.ndarray
+    views: list[WarpedView]
+
+
+def list_images(folder: str | Path) -> list[Path]:
+    """Image files under ``folder`` (recursive), sorted for determinism."""
+    return sorted(p for p in Path(folder).rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES)
+
+
+def load_gray(path: str | Path, max_side: int) -> np.ndarray | None:
+    """Read an image as uint8 grey, shrunk so its longer side is at most ``max_side``; None if unreadable."""
+    image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if image is None:
+        LOG.warning("skipping unreadable image %s", path)
+        return None
+    scale = max_side / max(image.shape)
+    if scale < 1:
+        image = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    return image
+
+
+def random_homography(
+    rng: np.random.Generator,
+    width: int,
+    height: int,
+    max_angle: float = np.pi / 8,
+    log_scale: float = 0.5,
+    anisotropy: float = 0.2,
+    perspective: float = 0.15,
+    shift: float = 0.1,
+) -> np.ndarray:
+    """A random viewpoint change about the image centre (source pixel -> warped pixel, same image size).
+
+    Rotation in [-max_angle, max_angle], scale exp(U(-log_scale, log_scale)), aspect change
+    exp(U(-anisotropy, anisotropy)), a perspective term that changes the projective depth at the
+    image border by up to ``perspective``, and a shift of up to ``shift`` times the image size.
+    """
+    cx, cy = width / 2.0, height / 2.0
+    angle = rng.uniform(-max_angle, max_angle)
+    scale = np.exp(rng.uniform(-log_scale, log_scale))
+    aspect = np.exp(rng.uniform(-anisotropy, anisotropy))
+    c, s = np.cos(angle), np.sin(angle)
+    linear = np.array([[c, -s], [s, c]]) @ np.diag([scale * aspect, scale / aspect])
+    A = np.eye(3)
+    A[:2, :2] = linear
+    P = np.eye(3)
+    P[2, :2] = rng.uniform(-perspective, perspective, 2) / np.array([cx, cy])
+    T = np.array([[1, 0, -cx], [0, 1, -cy], [0, 0, 1.0]])
+    back = np.array(
+        [[1, 0, cx + rng.uniform(-shift, shift) * width], [0, 1, cy + rng.uniform(-shift, shift) * height], [0, 0, 1.0]]
+    )
+    return back @ A @ P @ T
+
+
+def photometric_noise(rng: np.random.Generator, image: np.ndarray) -> np.ndarray:
+    """Random gamma, gain, bias, blur and sensor noise on a uint8 image."""
+    x = (image.astype(np.float32) / 255.0) ** np.exp(rng.uniform(-0.3, 0.3))
+    x = x * rng.uniform(0.7, 1.3) + rng.uniform(-0.1, 0.1)
+    if rng.random() < 0.3:
+        x = cv2.GaussianBlur(x, (0, 0), rng.uniform(0.5, 1.2))
+    x = x + rng.normal(0, rng.uniform(0, 0.02), x.shape).astype(np.float32)
+    return (np.clip(x, 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
+def detect(detector: cv2.Feature2D, image: np.ndarray) -> np.ndarray:
+    """(N, 4) float32 x, y, size, angle of the detector's keypoints."""
+    keypoints = detector.detect(image, None)
+    return np.array([(k.pt[0], k.pt[1], k.size, k.angle) for k in keypoints], np.float32).reshape(-1, 4)
+
+
+def local_similarity(H: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Scale factor and rotation (degrees, clockwise on screen) of H's local Jacobian at (N, 2) points."""
+    eps = 0.5
+    p = project(H, points)
+    jx = (project(H, points + [eps, 0]) - p) / eps
+    jy = (project(H, points + [0, eps]) - p) / eps
+    det = jx[:, 0] * jy[:, 1] - jx[:, 1] * jy[:, 0]
+    rotation = np.degrees(np.arctan2(jx[:, 1] - jy[:, 0], jx[:, 0] + jy[:, 1]))
+    return np.sqrt(np.abs(det)), rotation
+
+
+def correspondences(
+    source: np.ndarray,
+    warped: np.ndarray,
+    H: np.ndarray,
+    max_distance: float = 3.0,
+    max_scale_ratio: float = 1.5,
+    max_angle: float = 30.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """One-to-one keypoint correspondences under H: position within ``max_distance`` pixels, size
+    within ``max_scale_ratio`` and orientation within ``max_angle`` degrees of what H predicts;
+    closest first. Returns index arrays (i into source, j into warped)."""
+    if len(source) == 0 or len(warped) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    mapped = project(H, source[:, :2].astype(np.float64))
+    scale, rotation = local_similarity(H, source[:, :2].astype(np.float64))
+    d = np.linalg.norm(mapped[:, None] - warped[None, :, :2], axis=2)
+    i, j = np.nonzero(d < max_distance)
+    ratio = warped[j, 2] / (source[i, 2] * scale[i])
+    turn = (warped[j, 3] - source[i, 3] - rotation[i] + 180.0) % 360.0 - 180.0
+    keep = (np.abs(np.log(ratio)) < np.log(max_scale_ratio)) & (np.abs(turn) < max_angle)
+    i, j = i[keep], j[keep]
+    order = np.argsort(d[i, j], kind="stable")
+    used_i, used_j, pairs = set(), set(), []
+    for a, b in zip(i[order], j[order]):
+        if a not in used_i and b not in used_j:
+            used_i.add(a)
+            used_j.add(b)
+            pairs.append((a, b))
+    pairs = np.array(pairs, np.int64).reshape(-1, 2)
+    return pairs[:, 0], pairs[:, 1]
+
+
+def make_scene(
+    name: str,
+    image: np.ndarray,
+    rng: np.random.Generator,
+    num_views: int = 2,
+    num_keypoints: int = 1000,
+    min_pairs: int = 16,
+    perspective: float = 0.15,
+) -> Scene | None:
+    """Warp ``image`` ``num_views`` times and match independently detected SIFT keypoints.
+
+    Views with fewer than ``min_pairs`` correspondences are dropped; None when none is left.
+    ``perspective`` is passed to :func:`random_homography`.
+    """
+    detector = cv2.SIFT_create(num_keypoints)
+    source = detect(detector, image)
+    h, w = image.shape
+    views = []
+    for _ in range(num_views):
+        H = random_homography(rng, w, h, perspective=perspective)
+        warped_image = photometric_noise(
+            rng, cv2.warpPerspective(image, H, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
+        )
+        # Keypoints in the reflected border area have no true counterpart: keep the warp's valid region.
+        valid = cv2.warpPerspective(np.ones_like(image), H, (w, h), flags=cv2.INTER_NEAREST)
+        warped = detect(detector, warped_image)
+        inside = (
+            valid[
+                np.clip(warped[:, 1].round().astype(int), 0, h - 1), np.clip(warped[:, 0].round().astype(int), 0, w - 1)
+            ]
+            > 0
+        )
+        warped = warped[inside]
+        i, j = correspondences(source, warped, H)
+        if len(i) >= min_pairs:
+            views.append(WarpedView(warped_image, H, source[i], warped[j]))
+    return Scene(name, image, views) if views else None
