@@ -1,0 +1,186 @@
+"""Planar object tracking by matching MRDesc descriptors against a reference, frame by frame.
+
+    python samples/track.py [VIDEO] [--reference IMAGE | --roi X Y W H] [--descriptor mrdesc|sift]
+                            [--out tracked.avi] [--snapshot tracked.jpg]
+
+Each frame is matched against the reference from scratch (no motion prior), so a target that was
+lost (occluded, out of view) is re-acquired as soon as it is matched again. Without VIDEO it tracks a
+photo moving over a synthetic background, hidden for a few frames, and reports the corner error
+against the known path.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import cv2
+import numpy as np
+
+from cvmrdesc import MRDescExtractor
+
+
+class PlanarTracker:
+    """Finds a planar reference in frames: SIFT keypoints, descriptors, ratio-test matches, MAGSAC homography.
+
+    Args:
+        reference: BGR or grey image of the target.
+        descriptor: "mrdesc" or "sift".
+        num_keypoints: SIFT keypoints per frame (the reference gets twice as many).
+        min_inliers: fewer homography inliers than this count as "lost".
+    """
+
+    def __init__(
+        self,
+        reference: np.ndarray,
+        descriptor: str = "mrdesc",
+        num_keypoints: int = 1000,
+        min_inliers: int = 15,
+        ratio: float = 0.85,
+    ):
+        self.detector = cv2.SIFT_create(num_keypoints)
+        self.describer = MRDescExtractor.create() if descriptor == "mrdesc" else self.detector
+        self.matcher = cv2.BFMatcher(cv2.NORM_L2)
+        self.min_inliers, self.ratio = min_inliers, ratio
+        h, w = reference.shape[:2]
+        self.corners = np.float32([[[0, 0], [w, 0], [w, h], [0, h]]])
+        self.ref_keypoints, self.ref_descriptors = self.describer.compute(
+            reference, cv2.SIFT_create(2 * num_keypoints).detect(reference, None)
+        )
+
+    def __call__(self, frame: np.ndarray) -> tuple[np.ndarray | None, int]:
+        """Homography reference -> frame (None when lost) and its number of inliers."""
+        keypoints, descriptors = self.describer.compute(frame, self.detector.detect(frame, None))
+        if len(keypoints) < 4:
+            return None, 0
+        pairs = self.matcher.knnMatch(self.ref_descriptors, descriptors, k=2)
+        good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < self.ratio * p[1].distance]
+        if len(good) < self.min_inliers:
+            return None, 0
+        src = np.float32([self.ref_keypoints[m.queryIdx].pt for m in good])
+        dst = np.float32([keypoints[m.trainIdx].pt for m in good])
+        H, mask = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, 3.0)
+        inliers = int(mask.sum()) if mask is not None else 0
+        if (
+            H is None
+            or inliers < self.min_inliers
+            or not cv2.isContourConvex(cv2.perspectiveTransform(self.corners, H))
+        ):
+            return None, inliers
+        return H, inliers
+
+    def quad(self, H: np.ndarray) -> np.ndarray:
+        """(4, 2) corners of the reference in the frame."""
+        return cv2.perspectiveTransform(self.corners, H)[0]
+
+
+def read_frames(path: str, max_frames: int) -> tuple[list[np.ndarray], float]:
+    capture = cv2.VideoCapture(path)
+    if not capture.isOpened():
+        raise SystemExit(f"cannot open video {path}")
+    fps = capture.get(cv2.CAP_PROP_FPS) or 25.0
+    frames = []
+    while len(frames) < max_frames:
+        ok, frame = capture.read()
+        if not ok:
+            break
+        frames.append(frame)
+    return frames, fps
+
+
+def track(frames: list[np.ndarray], reference: np.ndarray, descriptor: str = "mrdesc", num_keypoints: int = 1000):
+    """Per frame: the reference's corners in the frame ((4, 2), or None when lost) and the inlier count."""
+    tracker = PlanarTracker(reference, descriptor, num_keypoints)
+    return [(tracker.quad(H) if H is not None else None, n) for H, n in map(tracker, frames)]
+
+
+def annotate(frame: np.ndarray, quad: np.ndarray | None, inliers: int, index: int) -> np.ndarray:
+    out = frame.copy()
+    if quad is not None:
+        cv2.polylines(out, [np.int32(quad.round())], True, (0, 255, 0), 2, cv2.LINE_AA)
+    label = f"frame {index}: " + (f"{inliers} inliers" if quad is not None else "lost")
+    cv2.putText(out, label, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 255, 255), 2, cv2.LINE_AA)
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("video", nargs="?", help="a video file (default: a synthetic sequence)")
+    parser.add_argument("--reference", help="an image of the target (default: --roi of the first frame)")
+    parser.add_argument(
+        "--roi",
+        type=int,
+        nargs=4,
+        metavar=("X", "Y", "W", "H"),
+        help="target region in the first frame (default: the whole first frame)",
+    )
+    parser.add_argument("--descriptor", choices=["mrdesc", "sift"], default="mrdesc")
+    parser.add_argument("--keypoints", type=int, default=1000, help="SIFT keypoints per frame")
+    parser.add_argument("--max-frames", type=int, default=300)
+    parser.add_argument("--out", default="tracked.avi", help="annotated video (MJPG)")
+    parser.add_argument("--snapshot", help="also write a strip of four annotated frames here")
+    args = parser.parse_args()
+
+    truth = None
+    if args.video:
+        frames, fps = read_frames(args.video, args.max_frames)
+        if not frames:
+            raise SystemExit(f"no frames in {args.video}")
+        if args.reference:
+            reference = cv2.imread(args.reference)
+        else:
+            x, y, w, h = args.roi or (0, 0, frames[0].shape[1], frames[0].shape[0])
+            reference = frames[0][y : y + h, x : x + w]
+    else:
+        from synthetic import bundled_photo, planar_target_video
+
+        reference = bundled_photo("coffee")
+        frames, truth = planar_target_video(reference, frames=min(args.max_frames, 48), hidden=(24, 30))
+        fps = 25.0
+    if reference is None or reference.size == 0:
+        raise SystemExit("empty reference")
+
+    start = time.perf_counter()
+    results = track(frames, reference, args.descriptor, args.keypoints)
+    seconds = time.perf_counter() - start
+
+    lost = [quad is None for quad, _ in results]
+    reacquired = sum(1 for a, b in zip(lost, lost[1:]) if a and not b)
+    tracked = [n for quad, n in results if quad is not None]
+    print(
+        f"{len(frames)} frames at {len(frames) / seconds:.1f} frames/s; tracked {len(tracked)}, lost {sum(lost)}, "
+        f"re-acquired {reacquired} times; inliers per tracked frame: mean {np.mean(tracked or [0]):.0f}, "
+        f"min {min(tracked or [0])}"
+    )
+    if truth is not None:
+        h, w = reference.shape[:2]
+        corners = np.float32([[[0, 0], [w, 0], [w, h], [0, h]]])
+        errors = [
+            np.linalg.norm(quad - cv2.perspectiveTransform(corners, H)[0], axis=1).mean()
+            for (quad, _), H in zip(results, truth)
+            if quad is not None and H is not None
+        ]
+        wrong = sum(1 for (quad, _), H in zip(results, truth) if (quad is None) != (H is None))
+        print(
+            f"corner error against the true path: mean {np.mean(errors):.2f} px, max {np.max(errors):.2f} px; "
+            f"{wrong} frames where tracked/lost disagrees with the truth"
+        )
+
+    annotated = [annotate(f, quad, n, i) for i, (f, (quad, n)) in enumerate(zip(frames, results))]
+    height, width = frames[0].shape[:2]
+    writer = cv2.VideoWriter(args.out, cv2.VideoWriter_fourcc(*"MJPG"), fps, (width, height))
+    for frame in annotated:
+        writer.write(frame)
+    writer.release()
+    print(f"wrote {args.out}")
+    if args.snapshot:
+        # First frame, first lost frame, first re-acquired frame, last frame (evenly spaced if never lost).
+        first_lost = next((i for i, gone in enumerate(lost) if gone), None)
+        back = next((i for i in range(first_lost or 0, len(lost)) if not lost[i]), None) if first_lost else None
+        picks = [0, first_lost, back, len(annotated) - 1] if back else np.linspace(0, len(annotated) - 1, 4).astype(int)
+        cv2.imwrite(args.snapshot, np.concatenate([annotated[i] for i in picks], axis=1))
+        print(f"wrote {args.snapshot}")
+
+
+if __name__ == "__main__":
+    main()

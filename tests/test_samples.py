@@ -1,0 +1,55 @@
+"""The samples on small synthetic inputs with known geometry."""
+
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "samples"))
+from stitch_panorama import camera_homography, pixel_homography, stitch  # noqa: E402
+from synthetic import bundled_photo, planar_target_video, rotating_camera_views  # noqa: E402
+from track import track  # noqa: E402
+
+
+def corner_error(H_est: np.ndarray, H_true: np.ndarray, w: int, h: int) -> float:
+    corners = np.float64([[[0, 0], [w, 0], [w, h], [0, h]]])
+    return float(
+        np.linalg.norm(
+            cv2.perspectiveTransform(corners, H_est) - cv2.perspectiveTransform(corners, H_true), axis=2
+        ).mean()
+    )
+
+
+@pytest.mark.parametrize("blend", ["multiband", "feather"])
+def test_panorama_recovers_the_synthetic_homographies(blend):
+    views, truth = rotating_camera_views(bundled_photo(), pans=[-12.0, 0.0, 12.0])
+    panorama, pairwise, cameras, timings = stitch(views, "mrdesc", 1500, blend=blend)
+    h, w = views[0].shape[:2]
+    assert set(timings) == {"features", "matching", "cameras", "compositing"}
+    assert panorama.ndim == 3 and panorama.shape[1] > 1.4 * w and panorama.std() > 20
+    checked = 0
+    for info in pairwise:
+        i, j = info.src_img_idx, info.dst_img_idx
+        if i < j and info.confidence > 1:
+            H_true = truth[j] @ np.linalg.inv(truth[i])
+            assert info.num_inliers > 50
+            assert corner_error(pixel_homography(info, views), H_true, w, h) < 3.0
+            assert corner_error(camera_homography(cameras, i, j), H_true, w, h) < 3.0
+            checked += 1
+    assert checked >= 2  # the neighbouring pairs at least
+
+
+def test_tracking_follows_the_synthetic_path_and_reacquires():
+    reference = bundled_photo("coffee")
+    frames, truth = planar_target_video(reference, frames=14, hidden=(6, 9))
+    results = track(frames, reference, "mrdesc", 800)
+    h, w = reference.shape[:2]
+    corners = np.float32([[[0, 0], [w, 0], [w, h], [0, h]]])
+    for (quad, inliers), H in zip(results, truth):
+        if H is None:
+            assert quad is None  # hidden target: reported lost
+        else:
+            assert quad is not None and inliers >= 15  # visible target, re-acquired after the gap
+            assert np.linalg.norm(quad - cv2.perspectiveTransform(corners, H)[0], axis=1).mean() < 3.0
