@@ -21,6 +21,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--keypoints", type=int, default=2000)
     p.add_argument("--model", help="ONNX model for mrdesc (default: the shipped one)")
     p.add_argument("--support", type=float, help="support factor for mrdesc (default: the model's)")
+    p.add_argument("--weights-dir", help="folder with tfeat-liberty.params and hardtfeat.pth")
     p.add_argument("--json", help="write every number here")
     args = p.parse_args(argv)
     images, homographies = load_oxford_sequence(args.sequence)
@@ -28,7 +29,11 @@ def main(argv: list[str] | None = None) -> None:
     print(f"| descriptor | {' | '.join(f'1-{k + 2}' for k in range(len(homographies)))} | mean |")
     print(f"|---|{'---|' * (len(homographies) + 1)}")
     for name in args.descriptors:
-        describe = make(name, model_path=args.model, support=args.support)
+        try:
+            describe = make(name, model_path=args.model, support=args.support, weights_dir=args.weights_dir)
+        except FileNotFoundError as error:
+            print(f"| {name} | skipped: {error} |")
+            continue
         scores = [r.matching_score for r in sequence_scores(images, homographies, describe, args.keypoints)]
         results[name] = {"matching_score": scores, "mean": float(np.mean(scores))}
         print(f"| {name} | {' | '.join(f'{s:.3f}' for s in scores)} | {np.mean(scores):.3f} |")

@@ -6,6 +6,7 @@ Adding a descriptor is one function decorated with :func:`register`.
 from __future__ import annotations
 
 from collections.abc import Callable
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -62,6 +63,45 @@ def rootsift(**_) -> Describe:
         return np.sqrt(desc / np.maximum(desc.sum(axis=1, keepdims=True), 1e-12)).astype(np.float32)
 
     return describe
+
+
+def _torch_patches(model, support: float, patch_size: int) -> Describe:
+    import torch
+
+    from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
+
+    @torch.no_grad()
+    def describe(image: np.ndarray, keypoints) -> np.ndarray:
+        sampler = PatchSampler(to_gray_float(image), support, patch_size=patch_size)
+        geometry = keypoint_geometry(keypoints)
+        out = [
+            model(torch.from_numpy(sampler(geometry[i : i + 512]))[:, None]).numpy()
+            for i in range(0, len(geometry), 512)
+        ]
+        return np.concatenate(out) if out else np.zeros((0, 128), np.float32)
+
+    return describe
+
+
+def _weights(weights_dir: str | None, name: str) -> str:
+    if not weights_dir or not (Path(weights_dir) / name).is_file():
+        raise FileNotFoundError(f"{name} not found in --weights-dir {weights_dir!r}")
+    return str(Path(weights_dir) / name)
+
+
+@register("tfeat")
+def tfeat(weights_dir: str | None = None, **_) -> Describe:
+    """TFeat trained on Liberty, 32x32 patches of side 12 x kp.size (the best factor measured for it)."""
+    from train.evaluate.tfeat import PATCH_SIZE, TFeat
+
+    return _torch_patches(TFeat.load(_weights(weights_dir, "tfeat-liberty.params")), 12.0, PATCH_SIZE)
+
+
+@register("hardtfeat")
+def hardtfeat(weights_dir: str | None = None, **_) -> Describe:
+    from train.evaluate.tfeat import PATCH_SIZE, TFeat
+
+    return _torch_patches(TFeat.load(_weights(weights_dir, "hardtfeat.pth")), 12.0, PATCH_SIZE)
 
 
 @register("vgg")
