@@ -18,3 +18,22 @@ def test_matching_score_with_planted_matches():
     assert result.matches == 10 and result.correspondences == 8
     assert result.correct == 6  # 2..7 right; 0, 1 swapped; 8, 9 out of reach
     assert result.matching_score == 6 / 8
+
+
+def test_homography_cli_on_a_generated_sequence(tmp_path, photo):
+    import json
+
+    from tests.conftest import warp_about_centre
+    from train.evaluate.homography import main
+
+    cv2.imwrite(str(tmp_path / "img1.png"), photo)
+    for k, angle in ((2, 10), (3, 25)):
+        H = warp_about_centre(photo.shape, angle, 0.9)
+        cv2.imwrite(str(tmp_path / f"img{k}.png"), cv2.warpPerspective(photo, H, photo.shape[::-1]))
+        np.savetxt(tmp_path / f"H1to{k}p", H)
+    out = tmp_path / "r.json"
+    main([str(tmp_path), "--descriptors", "sift", "mrdesc", "--keypoints", "500", "--json", str(out)])
+    results = json.loads(out.read_text())["results"]
+    for name in ("sift", "mrdesc"):
+        assert len(results[name]["matching_score"]) == 2
+        assert 0.3 < results[name]["mean"] <= 1.0

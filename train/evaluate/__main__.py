@@ -1,45 +1,23 @@
-"""Matching score on Oxford-layout homography sequences:
+"""Evaluate descriptors: ``python -m train.evaluate TASK ...`` with TASK one of
 
-python -m train.evaluate SEQUENCE_DIR [--descriptors mrdesc sift rootsift] [--keypoints 2000] [--json out.json]
+- ``homography``: matching score on Oxford-layout sequences (train/evaluate/homography.py),
+- ``pairs``: FPR95 and ROC on PhotoTour patch pairs (train/evaluate/pairs.py).
+
+``python -m train.evaluate TASK --help`` gives each task's options.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
+import importlib
+import sys
 
-import numpy as np
-
-from train.evaluate.descriptors import REGISTRY, make
-from train.evaluate.homography import load_oxford_sequence, sequence_scores
+TASKS = ("homography", "pairs")
 
 
-def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("sequence", help="folder with img1..imgK and H1to2p..H1toKp")
-    p.add_argument("--descriptors", nargs="+", default=["mrdesc", "sift", "rootsift"], choices=sorted(REGISTRY))
-    p.add_argument("--keypoints", type=int, default=2000)
-    p.add_argument("--model", help="ONNX model for mrdesc (default: the shipped one)")
-    p.add_argument("--support", type=float, help="support factor for mrdesc (default: the model's)")
-    p.add_argument("--weights-dir", help="folder with tfeat-liberty.params and hardtfeat.pth")
-    p.add_argument("--json", help="write every number here")
-    args = p.parse_args(argv)
-    images, homographies = load_oxford_sequence(args.sequence)
-    results = {}
-    print(f"| descriptor | {' | '.join(f'1-{k + 2}' for k in range(len(homographies)))} | mean |")
-    print(f"|---|{'---|' * (len(homographies) + 1)}")
-    for name in args.descriptors:
-        try:
-            describe = make(name, model_path=args.model, support=args.support, weights_dir=args.weights_dir)
-        except FileNotFoundError as error:
-            print(f"| {name} | skipped: {error} |")
-            continue
-        scores = [r.matching_score for r in sequence_scores(images, homographies, describe, args.keypoints)]
-        results[name] = {"matching_score": scores, "mean": float(np.mean(scores))}
-        print(f"| {name} | {' | '.join(f'{s:.3f}' for s in scores)} | {np.mean(scores):.3f} |")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"sequence": args.sequence, "keypoints": args.keypoints, "results": results}, f, indent=1)
+def main() -> None:
+    if len(sys.argv) < 2 or sys.argv[1] not in TASKS:
+        raise SystemExit(__doc__)
+    importlib.import_module(f"train.evaluate.{sys.argv[1]}").main(sys.argv[2:])
 
 
 if __name__ == "__main__":

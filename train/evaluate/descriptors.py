@@ -83,7 +83,7 @@ def _torch_patches(model, support: float, patch_size: int) -> Describe:
     return describe
 
 
-def _weights(weights_dir: str | None, name: str) -> str:
+def weights_path(weights_dir: str | None, name: str) -> str:
     if not weights_dir or not (Path(weights_dir) / name).is_file():
         raise FileNotFoundError(f"{name} not found in --weights-dir {weights_dir!r}")
     return str(Path(weights_dir) / name)
@@ -94,14 +94,14 @@ def tfeat(weights_dir: str | None = None, **_) -> Describe:
     """TFeat trained on Liberty, 32x32 patches of side 12 x kp.size (the best factor measured for it)."""
     from train.evaluate.tfeat import PATCH_SIZE, TFeat
 
-    return _torch_patches(TFeat.load(_weights(weights_dir, "tfeat-liberty.params")), 12.0, PATCH_SIZE)
+    return _torch_patches(TFeat.load(weights_path(weights_dir, "tfeat-liberty.params")), 12.0, PATCH_SIZE)
 
 
 @register("hardtfeat")
 def hardtfeat(weights_dir: str | None = None, **_) -> Describe:
     from train.evaluate.tfeat import PATCH_SIZE, TFeat
 
-    return _torch_patches(TFeat.load(_weights(weights_dir, "hardtfeat.pth")), 12.0, PATCH_SIZE)
+    return _torch_patches(TFeat.load(weights_path(weights_dir, "hardtfeat.pth")), 12.0, PATCH_SIZE)
 
 
 @register("vgg")

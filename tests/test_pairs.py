@@ -1,0 +1,80 @@
+import cv2
+import numpy as np
+import pytest
+
+from train.evaluate.pairs import fpr_at_recall, pair_distances, read_brown, roc_curve
+
+
+def test_fpr95_of_a_hand_made_score_list():
+    # 20 matching pairs at distances 0..19, 10 non-matching at 0.5, 2.5, ..., 18.5.
+    distances = np.r_[np.arange(20.0), np.arange(10) * 2 + 0.5]
+    matching = np.r_[np.ones(20, bool), np.zeros(10, bool)]
+    # 95% recall = 19 matching pairs accepted: threshold 18, which lets 9 of the 10 non-matching through.
+    assert fpr_at_recall(distances, matching) == pytest.approx(0.9)
+    assert fpr_at_recall(distances, matching, recall=0.5) == pytest.approx(0.5)  # threshold 9: 0.5..8.5
+
+
+def test_fpr95_perfect_separation_and_roc_ends():
+    distances = np.r_[np.zeros(5), np.ones(5)]
+    matching = np.r_[np.ones(5, bool), np.zeros(5, bool)]
+    assert fpr_at_recall(distances, matching) == 0.0
+    fpr, tpr = roc_curve(distances, matching)
+    assert fpr[-1] == tpr[-1] == 1.0 and np.all(np.diff(tpr) >= 0)
+    with pytest.raises(ValueError):
+        roc_curve(distances, np.ones(10, bool))
+
+
+def test_read_brown_layout(tmp_path):
+    rng = np.random.default_rng(0)
+    n = 300  # two sheets, the second partly filled
+    patches = rng.integers(0, 255, (n, 64, 64), dtype=np.uint8)
+    for s in range(2):
+        sheet = np.zeros((16 * 64, 16 * 64), np.uint8)
+        for k in range(256):
+            if s * 256 + k < n:
+                r, c = divmod(k, 16)
+                sheet[r * 64 : (r + 1) * 64, c * 64 : (c + 1) * 64] = patches[s * 256 + k]
+        cv2.imwrite(str(tmp_path / f"patches{s:04d}.bmp"), sheet)
+    point_ids = np.arange(n) // 3
+    np.savetxt(tmp_path / "info.txt", np.c_[point_ids, np.zeros(n, int)], fmt="%d")
+    rows = [(0, 0, 0, 1, 0, 0, 0), (5, 1, 0, 299, 99, 0, 0), (297, 99, 0, 299, 99, 0, 0)]
+    np.savetxt(tmp_path / "m50_3_3_0.txt", rows, fmt="%d")
+    data = read_brown(tmp_path, "m50_3_3_0.txt")
+    np.testing.assert_array_equal(data.patches, patches)
+    np.testing.assert_array_equal(data.point_ids, point_ids)
+    np.testing.assert_array_equal(data.pairs, [[0, 1], [5, 299], [297, 299]])
+    np.testing.assert_array_equal(data.matching, [True, False, True])
+    np.testing.assert_allclose(pair_distances(np.eye(300)[:, :4], np.array([[0, 1], [5, 6]])), [np.sqrt(2), 0])
+
+
+def test_pairs_cli_on_generated_phototour(tmp_path, capsys):
+    from skimage import data as skdata
+
+    from train.evaluate.pairs import main
+
+    gray = cv2.cvtColor(skdata.astronaut(), cv2.COLOR_RGB2GRAY)
+    rng = np.random.default_rng(1)
+    centres = rng.uniform(80, 430, (40, 2))
+    patches = []
+    for x, y in centres:  # two views per point: the crop and a slightly rotated, brighter crop
+        for angle, gain in ((0, 1.0), (6, 1.2)):
+            A = cv2.getRotationMatrix2D((float(x), float(y)), angle, 1.0)
+            A[:, 2] += (32 - x, 32 - y)
+            patches.append(np.clip(cv2.warpAffine(gray, A, (64, 64)) * gain, 0, 255).astype(np.uint8))
+    sheet = np.zeros((1024, 1024), np.uint8)
+    for k, patch in enumerate(patches):
+        r, c = divmod(k, 16)
+        sheet[r * 64 : (r + 1) * 64, c * 64 : (c + 1) * 64] = patch
+    cv2.imwrite(str(tmp_path / "patches0000.bmp"), sheet)
+    np.savetxt(tmp_path / "info.txt", np.c_[np.arange(80) // 2, np.zeros(80, int)], fmt="%d")
+    rows = [(2 * i, i, 0, 2 * i + 1, i, 0, 0) for i in range(40)] + [
+        (2 * i, i, 0, 2 * ((i + 7) % 40) + 1, (i + 7) % 40, 0, 0) for i in range(40)
+    ]
+    np.savetxt(tmp_path / "m50_80_80_0.txt", rows, fmt="%d")
+    main([str(tmp_path), "--pairs", "m50_80_80_0.txt", "--descriptors", "mrdesc", "sift", "--out", str(tmp_path / "o")])
+    import json
+
+    fpr95 = json.loads((tmp_path / "o" / "results.json").read_text())["fpr95"]
+    assert fpr95["mrdesc"] < 0.5 and fpr95["sift"] < 0.5  # both separate easy pairs far better than chance
+    assert (tmp_path / "o" / "roc.png").stat().st_size > 1000
+    assert "| mrdesc |" in capsys.readouterr().out
