@@ -1,6 +1,8 @@
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from train.evaluate.pairs import fpr_at_recall, pair_distances, read_brown, roc_curve
 
@@ -78,3 +80,16 @@ def test_pairs_cli_on_generated_phototour(tmp_path, capsys):
     assert fpr95["mrdesc"] < 0.5 and fpr95["sift"] < 0.5  # both separate easy pairs far better than chance
     assert (tmp_path / "o" / "roc.png").stat().st_size > 1000
     assert "| mrdesc |" in capsys.readouterr().out
+
+
+@given(
+    st.lists(st.tuples(st.floats(0, 100, allow_nan=False), st.booleans()), min_size=2, max_size=200).filter(
+        lambda rows: 0 < sum(m for _, m in rows) < len(rows)
+    )
+)
+def test_fpr95_is_a_rate_and_ignores_monotonic_rescaling(rows):
+    distances = np.array([d for d, _ in rows])
+    matching = np.array([m for _, m in rows])
+    fpr = fpr_at_recall(distances, matching)
+    assert 0.0 <= fpr <= 1.0
+    assert fpr_at_recall(3 * distances + 7, matching) == fpr
