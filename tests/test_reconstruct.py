@@ -1,0 +1,252 @@
+"""The reconstruction benchmark: its metrics on constructed cases, the pipeline on a rendered scene and on Strecha."""
+
+import json
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+import pytest
+from skimage import data
+
+from train.evaluate.descriptors import make
+from train.evaluate.reconstruct import (
+    StrechaCamera,
+    main,
+    pose_errors,
+    read_strecha_camera,
+    reconstruct,
+    reconstruction_statistics,
+    rotation_error_deg,
+    similarity_alignment,
+)
+
+STRECHA = (
+    Path(os.environ.get("CVMRDESC_DATA", Path(__file__).resolve().parents[2] / "shared" / "data")) / "eval" / "strecha"
+)
+
+
+def rotation(axis: str, degrees: float) -> np.ndarray:
+    """(3, 3) rotation by ``degrees`` about the x, y or z axis."""
+    vector = np.zeros(3)
+    vector["xyz".index(axis)] = np.radians(degrees)
+    return cv2.Rodrigues(vector)[0]
+
+
+def look_at(centre: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """(3, 3) world-to-camera rotation of a camera at ``centre`` looking at ``target``, world z up on screen."""
+    z = (target - centre) / np.linalg.norm(target - centre)
+    x = np.cross(z, [0, 0, 1.0])
+    x /= np.linalg.norm(x)
+    return np.stack([x, np.cross(z, x), z])
+
+
+def strecha_text(K: np.ndarray, R: np.ndarray, C: np.ndarray, width: int, height: int) -> str:
+    rows = [*K.tolist(), [0, 0, 0], *R.tolist(), C.tolist()]
+    return "".join(" ".join(f"{v:.12g}" for v in row) + "\n" for row in rows) + f"{width} {height}\n"
+
+
+def test_similarity_alignment_recovers_known_transform():
+    src = np.random.default_rng(0).normal(size=(10, 3))
+    R = rotation("z", 40) @ rotation("x", -25)
+    t = np.array([1.0, -2.0, 3.0])
+    scale, R_found, t_found = similarity_alignment(src, 2.5 * src @ R.T + t)
+    assert scale == pytest.approx(2.5, abs=1e-12)
+    np.testing.assert_allclose(R_found, R, atol=1e-12)
+    np.testing.assert_allclose(t_found, t, atol=1e-12)
+
+
+def test_similarity_alignment_returns_a_rotation_for_mirrored_points():
+    src = np.random.default_rng(1).normal(size=(8, 3))
+    _, R, _ = similarity_alignment(src, src * [1, 1, -1])  # best orthogonal fit is a reflection
+    assert np.linalg.det(R) == pytest.approx(1.0)
+
+
+def test_rotation_error_of_known_rotations():
+    assert rotation_error_deg(rotation("z", 10), np.eye(3)) == pytest.approx(10)
+    assert rotation_error_deg(np.eye(3), np.eye(3)) == 0
+    A = rotation("y", 70)
+    batch = rotation_error_deg(np.stack([A @ rotation("x", 30), A @ rotation("z", -5)]), np.stack([A, A]))
+    np.testing.assert_allclose(batch, [30, 5])
+
+
+def test_read_strecha_camera(tmp_path):
+    K = np.array([[1379.74, 0, 760.345], [0, 1382.08, 503.405], [0, 0, 1]])
+    R = rotation("z", 30) @ rotation("x", 100)
+    C = np.array([-7.28137, -7.57667, 0.204446])
+    path = tmp_path / "0000.jpg.camera"
+    path.write_text(strecha_text(K, R, C, 1536, 1024))
+    camera = read_strecha_camera(path)
+    np.testing.assert_allclose(camera.K, K)
+    np.testing.assert_allclose(camera.distortion, [0, 0, 0])
+    np.testing.assert_allclose(camera.R, R, atol=1e-12)
+    np.testing.assert_allclose(camera.C, C)
+    assert (camera.width, camera.height) == (1536, 1024)
+    np.testing.assert_allclose(camera.cam_from_world, R.T, atol=1e-12)
+    path.write_text("1 0 0\n0 1 0\n")
+    with pytest.raises(ValueError, match="expected 9 lines"):
+        read_strecha_camera(path)
+
+
+POINTS = np.array([[0, 0, 0], [1, 0, 0.5], [0, 1, -0.5], [-1, -1, 0.2]])
+# corners of a rectangle in the plane y = -6, all four looking at the origin
+CENTRES = np.array([[-3, -6, -1], [3, -6, -1], [3, -6, 1], [-3, -6, 1]])
+
+
+def synthetic_reconstruction(offset: tuple[float, float] = (0, 0)) -> pycolmap.Reconstruction:
+    """Four PINHOLE cameras round four points; point 0 is seen by two images, the others by all four.
+
+    Observations are the exact projections, but for the first observation of point 1, moved by ``offset`` pixels.
+    """
+    camera = pycolmap.Camera(camera_id=1, model="PINHOLE", width=640, height=480, params=[500, 500, 320, 240])
+    reconstruction = pycolmap.Reconstruction()
+    reconstruction.add_camera_with_trivial_rig(camera)
+    for image_id, centre in enumerate(CENTRES, start=1):
+        R = look_at(centre, np.zeros(3))
+        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(R), -R @ centre)
+        keypoints = camera.img_from_cam((POINTS - centre) @ R.T)
+        if image_id == 1:
+            keypoints[1] += offset
+        image = pycolmap.Image(name=f"{image_id}.png", keypoints=keypoints, camera_id=1, image_id=image_id)
+        reconstruction.add_image_with_trivial_frame(image, pose)
+    for index, point in enumerate(POINTS):
+        seen_by = (1, 2) if index == 0 else (1, 2, 3, 4)
+        reconstruction.add_point3D(point, pycolmap.Track([pycolmap.TrackElement(i, index) for i in seen_by]))
+    return reconstruction
+
+
+def test_reconstruction_statistics_exact_observations():
+    statistics = reconstruction_statistics(synthetic_reconstruction())
+    assert statistics["num_points"] == 4
+    assert statistics["num_observations"] == 14
+    assert statistics["mean_track_length"] == pytest.approx(14 / 4)
+    assert statistics["mean_reprojection_error_px"] == pytest.approx(0, abs=1e-9)
+
+
+def test_reconstruction_statistics_one_displaced_observation():
+    statistics = reconstruction_statistics(synthetic_reconstruction(offset=(3, 4)))
+    assert statistics["mean_reprojection_error_px"] == pytest.approx(5 / 14)  # one 5 px error in 14 observations
+
+
+def test_reconstruction_statistics_empty():
+    statistics = reconstruction_statistics(pycolmap.Reconstruction())
+    assert statistics == {
+        "num_points": 0,
+        "mean_reprojection_error_px": None,
+        "num_observations": 0,
+        "mean_track_length": None,
+    }
+
+
+def ground_truth_of(reconstruction: pycolmap.Reconstruction, scale: float, R: np.ndarray, t: np.ndarray):
+    """Strecha cameras of every image, in a world where x_gt = scale * R @ x + t."""
+    return {
+        image.name: StrechaCamera(
+            K=image.camera.calibration_matrix(),
+            distortion=np.zeros(3),
+            R=(image.cam_from_world().rotation.matrix() @ R.T).T,
+            C=scale * R @ image.projection_center() + t,
+            width=640,
+            height=480,
+        )
+        for image in reconstruction.images.values()
+    }
+
+
+def test_pose_errors_vanish_up_to_a_similarity():
+    reconstruction = synthetic_reconstruction()
+    truth = ground_truth_of(reconstruction, 3.0, rotation("x", 20) @ rotation("z", 50), np.array([5.0, 0, -1]))
+    errors = pose_errors(reconstruction, truth)
+    assert all(value == pytest.approx(0, abs=1e-9) for value in errors.values())
+
+
+def test_pose_errors_of_one_turned_camera():
+    reconstruction = synthetic_reconstruction()
+    truth = ground_truth_of(reconstruction, 1.0, np.eye(3), np.zeros(3))
+    truth["1.png"].R = truth["1.png"].R @ rotation("z", 10).T  # the alignment uses centres only: others stay exact
+    errors = pose_errors(reconstruction, truth)
+    assert errors["rotation_error_mean_deg"] == pytest.approx(10 / 4)
+    assert errors["rotation_error_median_deg"] == pytest.approx(0, abs=1e-9)
+    assert errors["position_error_mean"] == pytest.approx(0, abs=1e-9)
+
+
+def test_pose_errors_of_moved_centres():
+    """Centres moved off the rectangle's plane in a saddle (+d, -d, +d, -d): no similarity absorbs any of it."""
+    reconstruction = synthetic_reconstruction()
+    truth = ground_truth_of(reconstruction, 1.0, np.eye(3), np.zeros(3))
+    for name, sign in zip(("1.png", "2.png", "3.png", "4.png"), (1, -1, 1, -1)):
+        truth[name].C = truth[name].C + [0, 0.2 * sign, 0]
+    errors = pose_errors(reconstruction, truth)
+    assert errors["position_error_mean"] == pytest.approx(0.2)
+    assert errors["position_error_median"] == pytest.approx(0.2)
+    assert errors["rotation_error_mean_deg"] == pytest.approx(0, abs=1e-9)
+
+
+def test_pose_errors_need_three_cameras():
+    reconstruction = synthetic_reconstruction()
+    truth = ground_truth_of(reconstruction, 1.0, np.eye(3), np.zeros(3))
+    del truth["3.png"], truth["4.png"]
+    assert set(pose_errors(reconstruction, truth).values()) == {None}
+
+
+def render_corner_scene(folder: Path, num_views: int = 6) -> None:
+    """Photographs pasted on the inside of a room corner (walls x=0, y=0, floor z=0, side 4) seen from outside it.
+
+    Every camera sits in the positive octant, so each ray meets at most one face: the faces can be warped into
+    the image one by one without occlusion handling. Writes images/NNNN.png and cameras/NNNN.png.camera.
+    """
+    (folder / "images").mkdir(parents=True)
+    (folder / "cameras").mkdir()
+    textures = [cv2.resize(cv2.cvtColor(f(), cv2.COLOR_RGB2GRAY), (512, 512)) for f in (data.astronaut, data.coffee)]
+    textures.append(cv2.resize(data.camera(), (512, 512)))
+    step = 4.0 / 512
+    # texture pixel (u, v, 1) -> world point: columns are the u axis, the v axis and the origin
+    faces = [
+        np.array([[0, 0, 0], [step, 0, 0], [0, -step, 4]]),
+        np.array([[-step, 0, 4], [0, 0, 0], [0, -step, 4]]),
+        np.array([[0, step, 0], [step, 0, 0], [0, 0, 0]]),
+    ]
+    K = np.array([[500, 0, 320], [0, 500, 240], [0, 0, 1.0]])
+    for k, angle in enumerate(np.radians(np.linspace(25, 65, num_views))):
+        centre = np.array([7 * np.cos(angle), 7 * np.sin(angle), 3.0 + 1.5 * (k % 2)])
+        R = look_at(centre, np.array([1.5, 1.5, 1.2]))
+        P = K @ np.c_[R, -R @ centre]
+        image = np.zeros((480, 640), np.uint8)
+        for texture, face in zip(textures, faces):
+            H = P @ np.r_[face, [[0, 0, 1]]]
+            warped = cv2.warpPerspective(texture, H, (640, 480))
+            inside = cv2.warpPerspective(np.full_like(texture, 255), H, (640, 480), flags=cv2.INTER_NEAREST) > 0
+            image[inside] = warped[inside]
+        cv2.imwrite(str(folder / "images" / f"{k:04d}.png"), image)
+        (folder / "cameras" / f"{k:04d}.png.camera").write_text(strecha_text(K, R.T, centre, 640, 480))
+
+
+def test_cli_on_rendered_scene(tmp_path, capsys):
+    scene = tmp_path / "corner"
+    render_corner_scene(scene)
+    main([str(scene), "--descriptors", "sift", "--keypoints", "1500", "--out", str(tmp_path / "out")])
+    table = capsys.readouterr().out
+    assert "### corner" in table and "| images registered | 6/6 |" in table
+    (result,) = json.loads((tmp_path / "out" / "reconstruct.json").read_text())["results"]
+    assert result["num_registered"] == 6 and result["num_verified_pairs"] == 15
+    assert result["num_points"] > 300 and result["mean_track_length"] > 2
+    assert 0 < result["num_inlier_matches"] <= result["num_putative_matches"]
+    assert result["mean_reprojection_error_px"] < 1.0
+    assert result["rotation_error_median_deg"] < 0.5
+    assert result["position_error_median"] < 0.05  # the cameras stand about 7 units from the corner
+    assert (tmp_path / "out" / "work" / "corner" / "sift" / "database.db").is_file()
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(
+    not (STRECHA / "fountain-P11" / "cameras").is_dir(),
+    reason=f"Strecha fountain-P11 not found at {STRECHA} (set CVMRDESC_DATA to the data folder)",
+)
+def test_fountain_sift(tmp_path):
+    report = reconstruct(STRECHA / "fountain-P11", "sift", make("sift"), 4000, tmp_path)
+    assert report.num_registered == report.num_images == 11
+    assert report.num_points > 2000 and report.mean_reprojection_error_px < 1.0
+    # the principal point stays at the image centre, 8 px from the true one: about 0.3 degrees of rotation
+    assert report.rotation_error_median_deg < 1.0
+    assert report.position_error_median < 0.05  # metres, cameras about 10 m from the fountain

@@ -1,0 +1,359 @@
+"""3D reconstruction with a descriptor on the Strecha scenes, as in Mitra et al.'s evaluation:
+
+python -m train.evaluate.reconstruct SCENE_DIR [SCENE_DIR...] --descriptors sift rootsift mrdesc
+    [--keypoints 4000] [--weights-dir DIR] [--out OUTDIR]
+
+Per image: OpenCV SIFT keypoints, the descriptor under test; per image pair (exhaustive): mutual nearest
+neighbours under L2; then COLMAP (pycolmap) geometric verification and incremental mapping with one shared
+PINHOLE camera, initialised without any ground truth and refined by bundle adjustment. PINHOLE because the
+Strecha images are already undistorted (their ground-truth distortion is zero), so a radial term would only
+soak up noise. The report has the paper's table (3D points, mean reprojection error, observations, mean track
+length, inlier matches) plus images registered and the camera errors against the ground truth after a
+similarity alignment of the camera centres. The principal point stays at the image centre (COLMAP's default:
+refining it is ill-posed); on fountain-P11 the true one is 8 px away, which alone costs about 0.3 degrees of
+rotation, so rotation errors of that size are the camera model's, not the descriptor's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import json
+import tempfile
+import time
+from dataclasses import dataclass
+from itertools import combinations
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+
+from train.evaluate.descriptors import REGISTRY, make
+from train.evaluate.homography import Describe, mutual_nearest
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".ppm", ".pgm")
+
+
+@dataclass
+class StrechaCamera:
+    """Ground truth of one image in Strecha's format.
+
+    K: (3, 3) float64 intrinsics in pixels. distortion: (3,) float64 radial/tangential terms (zero for the
+    undistorted images). R: (3, 3) float64 camera-to-world rotation (its columns are the camera axes in world
+    coordinates). C: (3,) float64 camera centre in world units. A world point X projects to K R^T (X - C).
+    """
+
+    K: np.ndarray
+    distortion: np.ndarray
+    R: np.ndarray
+    C: np.ndarray
+    width: int
+    height: int
+
+    @property
+    def cam_from_world(self) -> np.ndarray:
+        """(3, 3) world-to-camera rotation, COLMAP's convention."""
+        return self.R.T
+
+
+def read_strecha_camera(path: str | Path) -> StrechaCamera:
+    """Parse a ``*.camera`` file: K (3 lines), distortion (1 line), R (3 lines), C (1 line), width height."""
+    rows = [line.split() for line in Path(path).read_text().splitlines() if line.strip()]
+    if len(rows) < 9:
+        raise ValueError(f"{path}: expected 9 lines (K, distortion, R, C, size), found {len(rows)}")
+    values = [[float(v) for v in row] for row in rows]
+    return StrechaCamera(
+        K=np.array(values[0:3]),
+        distortion=np.array(values[3]),
+        R=np.array(values[4:7]),
+        C=np.array(values[7]),
+        width=int(values[8][0]),
+        height=int(values[8][1]),
+    )
+
+
+def similarity_alignment(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Least-squares similarity (Umeyama 1991) with ``dst ~ scale * R @ src + t``.
+
+    src, dst: (N, 3) float point sets, N >= 3 and not collinear. Returns the scale (float), R (3, 3) a proper
+    rotation and t (3,) in the units of ``dst``.
+    """
+    src, dst = np.asarray(src, np.float64), np.asarray(dst, np.float64)
+    if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 3 or len(src) < 3:
+        raise ValueError(f"need two (N, 3) arrays with N >= 3, got {src.shape} and {dst.shape}")
+    mu_src, mu_dst = src.mean(axis=0), dst.mean(axis=0)
+    a, b = src - mu_src, dst - mu_dst
+    U, S, Vt = np.linalg.svd(b.T @ a / len(src))
+    D = np.eye(3)
+    D[2, 2] = np.sign(np.linalg.det(U) * np.linalg.det(Vt))  # a reflection would fit better but is no camera move
+    R = U @ D @ Vt
+    scale = float(np.trace(np.diag(S) @ D) / (a**2).sum(axis=1).mean())
+    return scale, R, mu_dst - scale * R @ mu_src
+
+
+def rotation_error_deg(R1: np.ndarray, R2: np.ndarray) -> np.ndarray:
+    """Angle in degrees of the rotation R1 R2^T; R1, R2: (..., 3, 3) float. Returns shape (...) float64."""
+    M = np.asarray(R1, np.float64) @ np.swapaxes(np.asarray(R2, np.float64), -1, -2)
+    # atan2 of sine and cosine stays accurate near 0 and 180 degrees, where arccos of the trace loses digits
+    sine = np.linalg.norm(
+        np.stack([M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0], M[..., 1, 0] - M[..., 0, 1]]), axis=0
+    )
+    return np.degrees(np.arctan2(sine / 2, (np.trace(M, axis1=-2, axis2=-1) - 1) / 2))
+
+
+def reconstruction_statistics(reconstruction: pycolmap.Reconstruction) -> dict[str, float | int | None]:
+    """The paper's table from a reconstruction: 3D points, mean reprojection error, observations, track length.
+
+    The reprojection error (pixels) is recomputed from the geometry and averaged over all observations, so it
+    does not depend on the per-point errors COLMAP caches during bundle adjustment (COLMAP's own figure
+    averages per-point means instead). The two means are None for a reconstruction without points.
+    """
+    errors = []
+    for image in reconstruction.images.values():
+        observed = image.get_observation_points2D() if image.has_pose else []
+        if len(observed) == 0:
+            continue
+        xy = np.array([p.xy for p in observed])
+        world = np.array([reconstruction.points3D[p.point3D_id].xyz for p in observed])
+        pose = image.cam_from_world().matrix()
+        projected = image.camera.img_from_cam(world @ pose[:, :3].T + pose[:, 3], check_cheirality=False)
+        errors.append(np.linalg.norm(projected - xy, axis=1))
+    track_lengths = np.array([point.track.length() for point in reconstruction.points3D.values()], np.int64)
+    return {
+        "num_points": len(track_lengths),
+        "mean_reprojection_error_px": float(np.concatenate(errors).mean()) if errors else None,
+        "num_observations": int(track_lengths.sum()),
+        "mean_track_length": float(track_lengths.mean()) if len(track_lengths) else None,
+    }
+
+
+def pose_errors(
+    reconstruction: pycolmap.Reconstruction, ground_truth: dict[str, StrechaCamera]
+) -> dict[str, float | None]:
+    """Camera errors of the registered images that have ground truth (matched by image name).
+
+    The estimated centres are mapped onto the true ones by :func:`similarity_alignment`; the rotation error
+    (degrees) compares the aligned world-to-camera rotations and the position error is the distance of the
+    aligned centre to the true one, in ground-truth units. All four values are None with fewer than 3 such
+    images, where the alignment is undetermined.
+    """
+    registered = sorted(
+        (image.name, image) for image in reconstruction.images.values() if image.has_pose and image.name in ground_truth
+    )
+    keys = ("rotation_error_mean_deg", "rotation_error_median_deg", "position_error_mean", "position_error_median")
+    if len(registered) < 3:
+        return dict.fromkeys(keys)
+    estimated_centres = np.array([image.projection_center() for _, image in registered])
+    true_centres = np.array([ground_truth[name].C for name, _ in registered])
+    scale, R, t = similarity_alignment(estimated_centres, true_centres)
+    position = np.linalg.norm(scale * estimated_centres @ R.T + t - true_centres, axis=1)
+    # x_cam = R_est x_est = R_est R^T (x_gt - t) / scale: the estimated rotation in ground-truth coordinates
+    aligned = np.array([image.cam_from_world().rotation.matrix() @ R.T for _, image in registered])
+    rotation = rotation_error_deg(aligned, np.array([ground_truth[name].cam_from_world for name, _ in registered]))
+    values = (rotation.mean(), np.median(rotation), position.mean(), np.median(position))
+    return {key: float(value) for key, value in zip(keys, values)}
+
+
+def verified_inliers(database: pycolmap.Database) -> tuple[int, int]:
+    """(number of verified image pairs, sum of their inlier matches) from the database's two-view geometries."""
+    unverified = (pycolmap.TwoViewGeometryConfiguration.UNDEFINED, pycolmap.TwoViewGeometryConfiguration.DEGENERATE)
+    _, geometries = database.read_two_view_geometries()
+    verified = [g for g in geometries if g.config not in unverified]
+    return len(verified), sum(len(g.inlier_matches) for g in verified)
+
+
+@dataclass
+class ReconstructionReport:
+    """Every number of one (scene, descriptor) run; None where no reconstruction (or ground truth) allowed it."""
+
+    scene: str
+    descriptor: str
+    num_images: int
+    num_registered: int
+    num_points: int
+    mean_reprojection_error_px: float | None
+    num_observations: int
+    mean_track_length: float | None
+    num_putative_matches: int
+    num_verified_pairs: int
+    num_inlier_matches: int
+    rotation_error_mean_deg: float | None
+    rotation_error_median_deg: float | None
+    position_error_mean: float | None
+    position_error_median: float | None
+    time_detection_s: float
+    time_description_s: float
+    time_matching_s: float
+    time_verification_s: float
+    time_mapping_s: float
+
+
+def scene_images(scene_dir: str | Path) -> tuple[Path, list[str]]:
+    """The image folder of a scene (``images/`` if present, else the scene folder) and its sorted file names."""
+    scene_dir = Path(scene_dir)
+    folder = scene_dir / "images" if (scene_dir / "images").is_dir() else scene_dir
+    names = sorted(p.name for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    if len(names) < 2:
+        raise FileNotFoundError(f"need at least two images in {folder}")
+    return folder, names
+
+
+def reconstruct(
+    scene_dir: str | Path,
+    descriptor: str,
+    describe: Describe,
+    num_keypoints: int = 4000,
+    work_dir: str | Path | None = None,
+    seed: int = 0,
+) -> ReconstructionReport:
+    """Reconstruct one scene with ``describe`` on OpenCV SIFT keypoints and measure it.
+
+    ``describe(image, keypoints)`` gets a grey uint8 image (H, W) and returns an (N, D) float32 array, row i
+    for keypoint i. Ground-truth cameras are read from ``scene_dir/cameras/NAME.camera`` where present.
+    COLMAP's database and sparse model go into ``work_dir/descriptor`` (a temporary folder if None; an existing
+    database there is replaced). ``seed`` fixes COLMAP's RANSAC and mapper sampling.
+    """
+    image_dir, names = scene_images(scene_dir)
+    ground_truth = {
+        name: read_strecha_camera(path)
+        for name in names
+        if (path := Path(scene_dir) / "cameras" / f"{name}.camera").is_file()
+    }
+    with tempfile.TemporaryDirectory() if work_dir is None else contextlib.nullcontext(work_dir) as root:
+        work = Path(root) / descriptor
+        work.mkdir(parents=True, exist_ok=True)
+        database_path = work / "database.db"
+        database_path.unlink(missing_ok=True)
+
+        detector = cv2.SIFT_create(num_keypoints)
+        keypoints, descriptors, detect_s, describe_s = {}, {}, 0.0, 0.0
+        for name in names:
+            image = cv2.imread(str(image_dir / name), cv2.IMREAD_GRAYSCALE)
+            start = time.perf_counter()
+            keypoints[name] = detector.detect(image, None)
+            middle = time.perf_counter()
+            descriptors[name] = describe(image, keypoints[name])
+            detect_s, describe_s = detect_s + middle - start, describe_s + time.perf_counter() - middle
+
+        start = time.perf_counter()
+        pairs = list(combinations(names, 2))
+        matches = {(a, b): mutual_nearest(descriptors[a], descriptors[b]) for a, b in pairs}
+        matching_s = time.perf_counter() - start
+
+        options = pycolmap.ImageReaderOptions()
+        options.camera_model = "PINHOLE"
+        pycolmap.Database.open(database_path).close()  # import_images needs the file to exist
+        pycolmap.import_images(database_path, image_dir, pycolmap.CameraMode.SINGLE, names, options)
+        with pycolmap.Database.open(database_path) as database:
+            image_ids = {image.name: image.image_id for image in database.read_all_images()}
+            for name in names:
+                # COLMAP puts the centre of the top-left pixel at (0.5, 0.5), OpenCV at (0, 0)
+                xy = np.array([k.pt for k in keypoints[name]], np.float32).reshape(-1, 2) + 0.5
+                database.write_keypoints(image_ids[name], xy)
+            for (a, b), pair_matches in matches.items():
+                database.write_matches(image_ids[a], image_ids[b], pair_matches.astype(np.uint32))
+        pairs_path = work / "pairs.txt"
+        pairs_path.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+
+        start = time.perf_counter()
+        verification = pycolmap.TwoViewGeometryOptions()
+        verification.ransac.random_seed = seed
+        pycolmap.verify_matches(database_path, pairs_path, verification)
+        verification_s = time.perf_counter() - start
+        with pycolmap.Database.open(database_path) as database:
+            num_verified_pairs, num_inliers = verified_inliers(database)
+
+        start = time.perf_counter()
+        mapping = pycolmap.IncrementalPipelineOptions()
+        mapping.random_seed = seed
+        (work / "sparse").mkdir(exist_ok=True)
+        models = pycolmap.incremental_mapping(database_path, image_dir, work / "sparse", mapping)
+        mapping_s = time.perf_counter() - start
+
+    # several models when the images split into disconnected groups; an empty one when nothing registered
+    largest = max(
+        models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()), default=pycolmap.Reconstruction()
+    )
+    return ReconstructionReport(
+        scene=Path(scene_dir).name,
+        descriptor=descriptor,
+        num_images=len(names),
+        num_registered=largest.num_reg_images(),
+        **reconstruction_statistics(largest),
+        **pose_errors(largest, ground_truth),
+        num_putative_matches=sum(len(m) for m in matches.values()),
+        num_verified_pairs=num_verified_pairs,
+        num_inlier_matches=num_inliers,
+        time_detection_s=detect_s,
+        time_description_s=describe_s,
+        time_matching_s=matching_s,
+        time_verification_s=verification_s,
+        time_mapping_s=mapping_s,
+    )
+
+
+ROWS = (
+    ("images registered", lambda r: f"{r.num_registered}/{r.num_images}"),
+    ("3D points", lambda r: f"{r.num_points}"),
+    ("mean reprojection error (px)", lambda r: _number(r.mean_reprojection_error_px, 3)),
+    ("observations", lambda r: f"{r.num_observations}"),
+    ("mean track length", lambda r: _number(r.mean_track_length, 2)),
+    ("putative matches", lambda r: f"{r.num_putative_matches}"),
+    ("inlier matches", lambda r: f"{r.num_inlier_matches} ({r.num_verified_pairs} pairs)"),
+    ("rotation error mean / median (deg)", lambda r: _pair(r.rotation_error_mean_deg, r.rotation_error_median_deg)),
+    ("position error mean / median", lambda r: _pair(r.position_error_mean, r.position_error_median)),
+    ("time detect / describe (s)", lambda r: f"{r.time_detection_s:.1f} / {r.time_description_s:.1f}"),
+    ("time match (s)", lambda r: f"{r.time_matching_s:.1f}"),
+    ("time verify / map (s)", lambda r: f"{r.time_verification_s:.1f} / {r.time_mapping_s:.1f}"),
+)
+
+
+def _number(value: float | None, digits: int) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def _pair(mean: float | None, median: float | None) -> str:
+    return f"{_number(mean, 3)} / {_number(median, 3)}"
+
+
+def markdown_table(reports: list[ReconstructionReport]) -> str:
+    """One markdown table for one scene: a row per metric, a column per descriptor."""
+    lines = [f"| metric | {' | '.join(r.descriptor for r in reports)} |", f"|---|{'---|' * len(reports)}"]
+    lines += [f"| {label} | {' | '.join(cell(r) for r in reports)} |" for label, cell in ROWS]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("scenes", nargs="+", help="Strecha-layout scene folders (images/*.jpg, cameras/*.camera)")
+    p.add_argument("--descriptors", nargs="+", default=["sift", "rootsift", "mrdesc"], choices=sorted(REGISTRY))
+    p.add_argument("--keypoints", type=int, default=4000)
+    p.add_argument("--model", help="ONNX model for mrdesc (default: the shipped one)")
+    p.add_argument("--support", type=float, help="support factor for mrdesc (default: the model's)")
+    p.add_argument("--weights-dir", help="folder with tfeat-liberty.params and hardtfeat.pth")
+    p.add_argument("--out", default="runs/reconstruct", help="folder for reconstruct.json and work/ (COLMAP files)")
+    args = p.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    describers = {}
+    for name in args.descriptors:
+        try:
+            describers[name] = make(name, model_path=args.model, support=args.support, weights_dir=args.weights_dir)
+        except FileNotFoundError as error:
+            print(f"skipping {name}: {error}")
+    results = []
+    for scene in args.scenes:
+        reports = [
+            reconstruct(scene, name, describe, args.keypoints, out / "work" / Path(scene).name)
+            for name, describe in describers.items()
+        ]
+        print(f"\n### {Path(scene).name} ({args.keypoints} SIFT keypoints)\n\n{markdown_table(reports)}")
+        results += [dataclasses.asdict(r) for r in reports]
+    with open(out / "reconstruct.json", "w") as f:
+        json.dump({"scenes": args.scenes, "keypoints": args.keypoints, "results": results}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
