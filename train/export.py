@@ -76,12 +76,15 @@ def export(model: MRDescNet, out: str | Path, metadata: dict) -> None:
     onnx.save(proto, str(out))
 
 
-def model_metadata(ckpt: dict) -> dict:
+def model_metadata(ckpt: dict, support: float | None = None) -> dict:
+    """What the runtime and the model card need; ``support`` overrides the training value (chosen by
+    measurement on validation data)."""
     config = ckpt["config"]
     return {
         "version": MODEL_VERSION,
         "patch_size": PATCH_SIZE,
-        "support": config["support"],
+        "support": support or config["support"],
+        "training_support": config["support"],
         "descriptor_size": 128,
         "bank_channels": list(config["bank_channels"]),
         "training_command": " ".join(config.get("command", [])),
@@ -105,10 +108,11 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--out", default="cvmrdesc/models/mrdesc.onnx")
+    p.add_argument("--support", type=float, help="support factor for the runtime (default: the training one)")
     p.add_argument("--tolerance", type=float, default=1e-4, help="largest allowed relative parity error")
     args = p.parse_args(argv)
     model, ckpt = load_checkpoint(args.checkpoint)
-    metadata = model_metadata(ckpt)
+    metadata = model_metadata(ckpt, args.support)
     export(model, args.out, metadata)
     error = parity(model, args.out, real_patches(metadata["support"]))
     print(json.dumps({"out": args.out, "parity_relative_error": error, **metadata}, indent=1))
