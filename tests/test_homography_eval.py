@@ -1,7 +1,8 @@
 import cv2
 import numpy as np
+import pytest
 
-from train.evaluate.homography import match_pair
+from train.evaluate.homography import PairResult, average_precision, corner_error, load_sequence, match_pair, summary
 
 
 def test_matching_score_with_planted_matches():
@@ -18,6 +19,34 @@ def test_matching_score_with_planted_matches():
     assert result.matches == 10 and result.correspondences == 8
     assert result.correct == 6  # 2..7 right; 0, 1 swapped; 8, 9 out of reach
     assert result.matching_score == 6 / 8
+    assert result.corner_error == float("inf")  # no image shape given: no homography estimate
+
+
+def test_average_precision_known_ranking():
+    # Ranked: hit, miss, hit, miss; 4 relevant items in all -> (1/1 + 2/3) / 4.
+    assert average_precision(np.array([0.1, 0.2, 0.3, 0.4]), np.array([1, 0, 1, 0]), 4) == pytest.approx(
+        (1 + 2 / 3) / 4
+    )
+    assert average_precision(np.array([0.5]), np.array([True]), 0) == 0.0
+
+
+def test_corner_error_and_summary():
+    H = np.eye(3)
+    shifted = np.array([[1.0, 0, 3], [0, 1, 4], [0, 0, 1]])
+    assert corner_error(shifted, H, (10, 20)) == pytest.approx(5.0)
+    results = [PairResult(1, 1, 2, 0.5, 0.5), PairResult(1, 0, 1, 0.0, 4.0), PairResult(0, 0, 0, 0.0, np.inf)]
+    s = summary(results)
+    assert s["mean_matching_score"] == pytest.approx(0.5 / 3) and s["mAP"] == pytest.approx(0.5 / 3)
+    assert (s["H_accuracy@1px"], s["H_accuracy@3px"], s["H_accuracy@5px"]) == pytest.approx((1 / 3, 1 / 3, 2 / 3))
+
+
+def test_hpatches_layout(tmp_path, photo):
+    bgr = cv2.cvtColor(photo, cv2.COLOR_GRAY2BGR)  # HPatches ships colour PPMs
+    cv2.imwrite(str(tmp_path / "1.ppm"), bgr)
+    cv2.imwrite(str(tmp_path / "2.ppm"), np.ascontiguousarray(bgr[::-1]))
+    np.savetxt(tmp_path / "H_1_2", np.eye(3))
+    images, homographies = load_sequence(tmp_path)
+    assert len(images) == 2 and images[1].shape == photo.shape and np.allclose(homographies[0], np.eye(3))
 
 
 def test_homography_cli_on_a_generated_sequence(tmp_path, photo):
@@ -31,9 +60,28 @@ def test_homography_cli_on_a_generated_sequence(tmp_path, photo):
         H = warp_about_centre(photo.shape, angle, 0.9)
         cv2.imwrite(str(tmp_path / f"img{k}.png"), cv2.warpPerspective(photo, H, photo.shape[::-1]))
         np.savetxt(tmp_path / f"H1to{k}p", H)
-    out = tmp_path / "r.json"
-    main([str(tmp_path), "--descriptors", "sift", "mrdesc", "--keypoints", "500", "--json", str(out)])
-    results = json.loads(out.read_text())["results"]
-    for name in ("sift", "mrdesc"):
-        assert len(results[name]["matching_score"]) == 2
-        assert 0.3 < results[name]["mean"] <= 1.0
+    out = tmp_path / "out"
+    main(
+        [
+            str(tmp_path),
+            "--descriptors",
+            "sift",
+            "mrdesc",
+            "teblid",
+            "--keypoints",
+            "500",
+            "--patches",
+            "normalized",
+            "unnormalized",
+            "--out",
+            str(out),
+        ]
+    )
+    results = json.loads((out / "results.json").read_text())["results"]
+    for name in ("sift", "mrdesc", "teblid"):
+        entry = results[f"{name} (normalized)"]
+        assert len(entry["matching_score"]) == 2 and 0.3 < entry["mean_matching_score"] <= 1.0
+        assert 0 < entry["mAP"] <= 1 and entry["H_accuracy@5px"] == 1.0  # mild warps: both homographies found
+    # Upright patches lose to oriented ones under a 25-degree rotation.
+    assert results["mrdesc (unnormalized)"]["matching_score"][1] < results["mrdesc (normalized)"]["matching_score"][1]
+    assert (out / "matching_score.png").exists() and "| mrdesc (normalized) |" in (out / "table.md").read_text()

@@ -14,6 +14,12 @@ import numpy as np
 from train.evaluate.homography import Describe
 
 REGISTRY: dict[str, Callable[..., Describe]] = {}
+NORMS: dict[str, int] = {}  # descriptors matched with another norm than L2
+
+
+def norm_of(name: str) -> int:
+    """The OpenCV norm to match descriptor ``name`` with."""
+    return NORMS.get(name, cv2.NORM_L2)
 
 
 def register(name: str):
@@ -107,3 +113,12 @@ def hardtfeat(weights_dir: str | None = None, **_) -> Describe:
 @register("vgg")
 def vgg(**_) -> Describe:
     return _compute(cv2.xfeatures2d.VGG_create())
+
+
+@register("teblid")
+def teblid(**_) -> Describe:
+    """TEBLID (Suarez et al. 2021), 256-bit binary, matched with the Hamming norm; window for SIFT keypoints."""
+    return _compute(cv2.xfeatures2d.TEBLID_create(6.75))
+
+
+NORMS["teblid"] = cv2.NORM_HAMMING

@@ -18,6 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+IMAGE_SUFFIXES = (".png", ".ppm", ".jpg", ".pgm")
 Describe = Callable[[np.ndarray, Sequence[cv2.KeyPoint]], np.ndarray]
 
 
@@ -27,23 +28,55 @@ def project(H: np.ndarray, points: np.ndarray) -> np.ndarray:
     return q[:, :2] / q[:, 2:]
 
 
-def mutual_nearest(desc1: np.ndarray, desc2: np.ndarray) -> np.ndarray:
-    """(M, 2) index pairs (i, j) of mutual nearest neighbours under the L2 norm."""
-    matches = cv2.BFMatcher(cv2.NORM_L2, crossCheck=True).match(
-        np.ascontiguousarray(desc1, np.float32), np.ascontiguousarray(desc2, np.float32)
-    )
+def mutual_nearest(desc1: np.ndarray, desc2: np.ndarray, norm: int = cv2.NORM_L2) -> np.ndarray:
+    """(M, 2) index pairs (i, j) of mutual nearest neighbours under ``norm`` (L2, or Hamming for binary)."""
+    if norm == cv2.NORM_L2:
+        desc1, desc2 = np.ascontiguousarray(desc1, np.float32), np.ascontiguousarray(desc2, np.float32)
+    matches = cv2.BFMatcher(norm, crossCheck=True).match(desc1, desc2)
     return np.array([(m.queryIdx, m.trainIdx) for m in matches], np.int64).reshape(-1, 2)
 
 
 @dataclass
 class PairResult:
+    """Matching figures of one image pair.
+
+    Attributes:
+        matches: mutual nearest neighbours.
+        correct: of those, within the threshold under the true homography.
+        correspondences: keypoints of image 1 with a keypoint of image 2 within the threshold.
+        average_precision: AP of the nearest-neighbour matches ranked by descriptor distance, recall taken
+            over ``correspondences``.
+        corner_error: mean distance (px) between the image-1 corners mapped by the RANSAC homography of
+            the mutual matches and by the true one; inf when no homography was found.
+    """
+
     matches: int
     correct: int
     correspondences: int
+    average_precision: float
+    corner_error: float
 
     @property
     def matching_score(self) -> float:
         return self.correct / max(self.correspondences, 1)
+
+
+def average_precision(distances: np.ndarray, correct: np.ndarray, positives: int) -> float:
+    """AP of matches ranked by ascending distance, with ``positives`` relevant items in all."""
+    if positives == 0:
+        return 0.0
+    hits = np.asarray(correct, bool)[np.argsort(distances, kind="stable")]
+    precision = np.cumsum(hits) / np.arange(1, len(hits) + 1)
+    return float(precision[hits].sum() / positives)
+
+
+def corner_error(H_est: np.ndarray | None, H_true: np.ndarray, shape: tuple[int, int]) -> float:
+    """Mean distance (px) between the corners of an (h, w) image mapped by two homographies."""
+    if H_est is None:
+        return float("inf")
+    h, w = shape[:2]
+    corners = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float64)
+    return float(np.linalg.norm(project(H_est, corners) - project(H_true, corners), axis=1).mean())
 
 
 def match_pair(
@@ -53,38 +86,67 @@ def match_pair(
     desc2: np.ndarray,
     H: np.ndarray,
     threshold: float = 3.0,
+    norm: int = cv2.NORM_L2,
+    shape: tuple[int, int] | None = None,
 ) -> PairResult:
-    """Score the mutual-nearest-neighbour matches of one pair against the homography ``H`` (1 -> 2)."""
+    """Score one pair against the homography ``H`` (image 1 -> image 2); ``shape`` (h, w) of image 1
+    enables the homography estimate."""
     p1 = np.array([k.pt for k in kp1], np.float64).reshape(-1, 2)
     p2 = np.array([k.pt for k in kp2], np.float64).reshape(-1, 2)
     if len(p1) == 0 or len(p2) == 0:
-        return PairResult(0, 0, 0)
+        return PairResult(0, 0, 0, 0.0, float("inf"))
     mapped = project(H, p1)
     nearest = np.full(len(p1), np.inf)
     for start in range(0, len(p1), 1024):  # bounded memory for large keypoint sets
         d = np.linalg.norm(mapped[start : start + 1024, None] - p2[None], axis=2)
         nearest[start : start + 1024] = d.min(axis=1)
-    pairs = mutual_nearest(desc1, desc2)
+    correspondences = int((nearest < threshold).sum())
+    pairs = mutual_nearest(desc1, desc2, norm)
     err = np.linalg.norm(mapped[pairs[:, 0]] - p2[pairs[:, 1]], axis=1)
-    return PairResult(len(pairs), int((err < threshold).sum()), int((nearest < threshold).sum()))
+    nn = cv2.BFMatcher(norm).match(*(np.ascontiguousarray(d) for d in (desc1, desc2)))
+    nn_err = np.linalg.norm(mapped[[m.queryIdx for m in nn]] - p2[[m.trainIdx for m in nn]], axis=1)
+    ap = average_precision(np.array([m.distance for m in nn]), nn_err < threshold, correspondences)
+    H_est = None
+    if shape is not None and len(pairs) >= 4:
+        H_est, _ = cv2.findHomography(p1[pairs[:, 0]], p2[pairs[:, 1]], cv2.RANSAC, threshold)
+    return PairResult(
+        len(pairs), int((err < threshold).sum()), correspondences, ap, corner_error(H_est, H, shape or (0, 0))
+    )
 
 
-def load_oxford_sequence(folder: str | Path) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """Grey images img1..imgK and homographies H1to2p..H1toKp of an Oxford-layout sequence."""
+def load_sequence(folder: str | Path) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Grey images and homographies (image 1 -> image k) of a sequence in the Oxford layout
+    (img1..imgK, H1to2p..H1toKp) or the HPatches layout (1..K.ppm, H_1_2..H_1_K)."""
     folder = Path(folder)
+    oxford = (folder / "H1to2p").exists()
     images, homographies = [], []
     for k in range(1, 100):
-        path = next(
-            (p for p in sorted(folder.glob(f"img{k}.*")) if p.suffix.lower() in (".png", ".ppm", ".jpg", ".pgm")), None
-        )
+        stem = f"img{k}" if oxford else str(k)
+        path = next((p for p in sorted(folder.glob(f"{stem}.*")) if p.suffix.lower() in IMAGE_SUFFIXES), None)
         if path is None:
             break
         images.append(cv2.imread(str(path), cv2.IMREAD_GRAYSCALE))
         if k > 1:
-            homographies.append(np.loadtxt(folder / f"H1to{k}p"))
+            homographies.append(np.loadtxt(folder / (f"H1to{k}p" if oxford else f"H_1_{k}")))
     if len(images) < 2:
-        raise FileNotFoundError(f"no Oxford-layout sequence (img1.*, img2.*, H1to2p) in {folder}")
+        raise FileNotFoundError(f"no Oxford (img1.*, H1to2p) or HPatches (1.ppm, H_1_2) sequence in {folder}")
     return images, homographies
+
+
+def make_detector(name: str, num_keypoints: int) -> cv2.Feature2D:
+    """Keypoint detector by name: sift (DoG, the default), orb, akaze."""
+    if name == "sift":
+        return cv2.SIFT_create(num_keypoints)
+    if name == "orb":
+        return cv2.ORB_create(num_keypoints)
+    if name == "akaze":
+        return cv2.xfeatures2d.AKAZE_create()
+    raise KeyError(f"unknown detector {name!r}: sift, orb or akaze")
+
+
+def unnormalized(keypoints: Sequence[cv2.KeyPoint], size: float) -> list[cv2.KeyPoint]:
+    """The keypoints at one fixed size and upright: the paper's "unnormalized patches"."""
+    return [cv2.KeyPoint(k.pt[0], k.pt[1], size, 0.0, k.response, k.octave, k.class_id) for k in keypoints]
 
 
 def sequence_scores(
@@ -93,46 +155,120 @@ def sequence_scores(
     describe: Describe,
     num_keypoints: int = 2000,
     threshold: float = 3.0,
+    norm: int = cv2.NORM_L2,
+    detector: str = "sift",
+    fixed_size: float | None = None,
 ) -> list[PairResult]:
-    """Match image 1 against each other image with SIFT keypoints detected independently in each."""
-    detector = cv2.SIFT_create(num_keypoints)
+    """Match image 1 against each other image, keypoints detected independently in each; with
+    ``fixed_size`` the descriptors see unnormalized (fixed-size, upright) patches."""
+    finder = make_detector(detector, num_keypoints)
     described = []
     for image in images:
-        keypoints = detector.detect(image, None)
-        described.append((keypoints, describe(image, keypoints)))
+        keypoints = finder.detect(image, None)[:num_keypoints]
+        shown = unnormalized(keypoints, fixed_size) if fixed_size else keypoints
+        described.append((keypoints, describe(image, shown)))
     (kp1, d1), rest = described[0], described[1:]
-    return [match_pair(kp1, d1, kp, d, H, threshold) for (kp, d), H in zip(rest, homographies)]
+    return [match_pair(kp1, d1, kp, d, H, threshold, norm, images[0].shape) for (kp, d), H in zip(rest, homographies)]
+
+
+def summary(results: Sequence[PairResult]) -> dict:
+    """Mean matching score, mAP and the share of pairs whose homography is within 1, 3 and 5 px."""
+    errors = np.array([r.corner_error for r in results])
+    return {
+        "mean_matching_score": float(np.mean([r.matching_score for r in results])),
+        "mAP": float(np.mean([r.average_precision for r in results])),
+        **{f"H_accuracy@{t}px": float(np.mean(errors < t)) for t in (1, 3, 5)},
+    }
+
+
+def plot_scores(results: dict, path: Path) -> None:
+    """Matching score per image pair, one line per descriptor and patch mode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for label, entry in results.items():
+        ax.plot(range(2, 2 + len(entry["matching_score"])), entry["matching_score"], marker="o", label=label)
+    ax.set(xlabel="image pair 1-k", ylabel="matching score", ylim=(0, 1))
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.savefig(path, dpi=120, bbox_inches="tight")
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``python -m train.evaluate homography SEQUENCE [--descriptors ...] [--keypoints 2000] [--json out.json]``"""
-    from train.evaluate.descriptors import REGISTRY, make
+    """``python -m train.evaluate homography SEQUENCE... [--descriptors ...] [--out DIR]``"""
+    from tqdm import tqdm
 
-    p = argparse.ArgumentParser(
-        description="Matching score on an Oxford-layout homography sequence",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    p.add_argument("sequence", help="folder with img1..imgK and H1to2p..H1toKp")
+    from train.evaluate.descriptors import REGISTRY, make, norm_of
+
+    p = argparse.ArgumentParser(description="Keypoint matching on homography sequences (Oxford or HPatches layout)")
+    p.add_argument("sequences", nargs="+", help="folders with img1..imgK + H1to2p.. or 1..K.ppm + H_1_2..")
     p.add_argument("--descriptors", nargs="+", default=["mrdesc", "sift", "rootsift"], choices=sorted(REGISTRY))
     p.add_argument("--keypoints", type=int, default=2000)
+    p.add_argument("--detector", default="sift", choices=["sift", "orb", "akaze"])
+    p.add_argument(
+        "--patches",
+        nargs="+",
+        default=["normalized"],
+        choices=["normalized", "unnormalized"],
+        help="normalized: keypoint scale and orientation; unnormalized: --fixed-size, upright",
+    )
+    p.add_argument("--fixed-size", type=float, default=8.0, help="keypoint size (px) for unnormalized patches")
+    p.add_argument("--threshold", type=float, default=3.0, help="pixel distance of a correct match")
     p.add_argument("--model", help="ONNX model for mrdesc (default: the shipped one)")
     p.add_argument("--support", type=float, help="support factor for mrdesc (default: the model's)")
     p.add_argument("--weights-dir", help="folder with tfeat-liberty.params and hardtfeat.pth")
-    p.add_argument("--json", help="write every number here")
+    p.add_argument("--out", help="folder for results.json, table.md and matching_score.png")
     args = p.parse_args(argv)
-    images, homographies = load_oxford_sequence(args.sequence)
-    results = {}
-    print(f"| descriptor | {' | '.join(f'1-{k + 2}' for k in range(len(homographies)))} | mean |")
-    print(f"|---|{'---|' * (len(homographies) + 1)}")
-    for name in args.descriptors:
+    sequences = {Path(folder).name: load_sequence(folder) for folder in args.sequences}
+    results: dict[str, dict] = {}
+    for name in tqdm(args.descriptors, desc="descriptors", disable=len(args.descriptors) < 2):
         try:
             describe = make(name, model_path=args.model, support=args.support, weights_dir=args.weights_dir)
         except FileNotFoundError as error:
-            print(f"| {name} | skipped: {error} |")
+            print(f"{name}: skipped ({error})")
             continue
-        scores = [r.matching_score for r in sequence_scores(images, homographies, describe, args.keypoints)]
-        results[name] = {"matching_score": scores, "mean": float(np.mean(scores))}
-        print(f"| {name} | {' | '.join(f'{s:.3f}' for s in scores)} | {np.mean(scores):.3f} |")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"sequence": args.sequence, "keypoints": args.keypoints, "results": results}, f, indent=1)
+        for mode in args.patches:
+            pairs = []
+            for images, homographies in sequences.values():
+                pairs += sequence_scores(
+                    images,
+                    homographies,
+                    describe,
+                    args.keypoints,
+                    args.threshold,
+                    norm_of(name),
+                    args.detector,
+                    args.fixed_size if mode == "unnormalized" else None,
+                )
+            label = name if args.patches == ["normalized"] else f"{name} ({mode})"
+            results[label] = {
+                "matching_score": [r.matching_score for r in pairs],
+                "average_precision": [r.average_precision for r in pairs],
+                "corner_error": [r.corner_error for r in pairs],
+                **summary(pairs),
+            }
+    pair_names = [f"{seq} 1-{k + 2}" for seq, (_, hs) in sequences.items() for k in range(len(hs))]
+    lines = [
+        f"| descriptor | {' | '.join(pair_names)} | mean MS | mAP | H@1/3/5 px |",
+        f"|---|{'---|' * (len(pair_names) + 3)}",
+    ]
+    for label, entry in results.items():
+        accuracy = "/".join(f"{entry[f'H_accuracy@{t}px']:.2f}" for t in (1, 3, 5))
+        scores = " | ".join(f"{v:.3f}" for v in entry["matching_score"])
+        lines.append(f"| {label} | {scores} | {entry['mean_matching_score']:.3f} | {entry['mAP']:.3f} | {accuracy} |")
+    table = "\n".join(lines)
+    print(table)
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        settings = {k: getattr(args, k) for k in ("keypoints", "detector", "fixed_size", "threshold", "support")}
+        (out / "results.json").write_text(
+            json.dumps(
+                {"sequences": args.sequences, "pairs": pair_names, "settings": settings, "results": results}, indent=1
+            )
+        )
+        (out / "table.md").write_text(table + "\n")
+        plot_scores(results, out / "matching_score.png")
