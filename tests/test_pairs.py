@@ -83,12 +83,12 @@ def test_pairs_cli_on_generated_phototour(tmp_path, capsys):
 
 
 @given(
-    st.lists(st.tuples(st.floats(0, 100, allow_nan=False), st.booleans()), min_size=2, max_size=200).filter(
+    st.lists(st.tuples(st.integers(0, 1000), st.booleans()), min_size=2, max_size=200).filter(
         lambda rows: 0 < sum(m for _, m in rows) < len(rows)
     )
 )
 def test_fpr95_is_a_rate_and_ignores_monotonic_rescaling(rows):
-    distances = np.array([d for d, _ in rows])
+    distances = np.array([d for d, _ in rows], np.float64)  # integers: the rescaling below is exact
     matching = np.array([m for _, m in rows])
     fpr = fpr_at_recall(distances, matching)
     assert 0.0 <= fpr <= 1.0
