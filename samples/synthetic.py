@@ -14,13 +14,9 @@ def bundled_photo(name: str = "astronaut") -> np.ndarray:
     return cv2.cvtColor(getattr(data, name)(), cv2.COLOR_RGB2BGR)
 
 
-def rotation(pan_deg: float, tilt_deg: float = 0.0, roll_deg: float = 0.0) -> np.ndarray:
-    """3x3 camera rotation from pan (about y), tilt (about x) and roll (about z), in degrees."""
-    return (
-        cv2.Rodrigues(np.deg2rad([0.0, pan_deg, 0.0]))[0]
-        @ cv2.Rodrigues(np.deg2rad([tilt_deg, 0.0, 0.0]))[0]
-        @ cv2.Rodrigues(np.deg2rad([0.0, 0.0, roll_deg]))[0]
-    )
+def pan(degrees: float) -> np.ndarray:
+    """3x3 rotation of a camera turning about its vertical (y) axis."""
+    return cv2.Rodrigues(np.deg2rad([0.0, degrees, 0.0]))[0]
 
 
 def rotating_camera_views(
@@ -35,8 +31,8 @@ def rotating_camera_views(
     K_view = np.array([[focal, 0, w / 2], [0, focal, h / 2], [0, 0, 1.0]])
     K_photo = np.array([[focal, 0, photo.shape[1] / 2], [0, focal, photo.shape[0] / 2], [0, 0, 1.0]])
     views, homographies = [], []
-    for pan in pans:
-        H = K_view @ rotation(pan).T @ np.linalg.inv(K_photo)
+    for angle in pans:
+        H = K_view @ pan(angle).T @ np.linalg.inv(K_photo)
         views.append(cv2.warpPerspective(photo, H, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT))
         homographies.append(H)
     return views, homographies
