@@ -1,7 +1,7 @@
 """Evaluate descriptors: ``python -m train.evaluate TASK ...`` with TASK one of
 
 - ``homography``: matching score on Oxford-layout sequences (train/evaluate/homography.py),
-- ``pairs``: FPR95 and ROC on PhotoTour patch pairs (train/evaluate/pairs.py),
+- ``pairs``: FPR95 and ROC on PS-format or PhotoTour patch pairs (train/evaluate/pairs.py),
 - ``reconstruct``: COLMAP reconstruction of Strecha-layout scenes (train/evaluate/reconstruct.py).
 
 ``python -m train.evaluate TASK --help`` gives each task's options.

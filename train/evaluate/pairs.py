@@ -1,5 +1,5 @@
-"""Patch-pair classification: ROC and FPR95 (false positive rate at 95% recall) on labelled pairs,
-and a reader for the Brown/UBC PhotoTour layout (Winder and Brown).
+"""Patch-pair classification: ROC and FPR95 (false positive rate at 95% recall) on labelled pairs of a
+PS scene (train/scenes/ps.py) or of the Brown/UBC PhotoTour layout (Winder and Brown), read here.
 
 PhotoTour layout: ``patches*.bmp`` sheets of 16 x 16 patches of 64 x 64 pixels, read row by row and
 sheet by sheet; ``info.txt`` with the 3D point id of each patch (first column); ``m50_*.txt`` with
@@ -81,6 +81,16 @@ def read_brown(folder: str | Path, pairs_file: str) -> PatchPairs:
     return PatchPairs(patches, point_ids, pairs, table[:, 1] == table[:, 4])
 
 
+def read_ps_pairs(folder: str | Path) -> PatchPairs:
+    """The labelled test pairs of a PS scene (``train/scenes/ps.py``)."""
+    from train.scenes.ps import read_ps
+
+    scene = read_ps(folder)
+    if scene.test_pairs is None:
+        raise FileNotFoundError(f"{folder} has no test_pairs.txt")
+    return PatchPairs(scene.patches, scene.point_ids, scene.test_pairs[:, :2], scene.test_pairs[:, 2] == 1)
+
+
 def pair_distances(descriptors: np.ndarray, pairs: np.ndarray) -> np.ndarray:
     """(P,) Euclidean distances between the descriptors of each pair."""
     return np.linalg.norm(descriptors[pairs[:, 0]] - descriptors[pairs[:, 1]], axis=1)
@@ -122,26 +132,27 @@ def describe_patches(
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``python -m train.evaluate.pairs FOLDER --pairs m50_... [--descriptors ...] [--out DIR]`` (PhotoTour)."""
+    """``python -m train.evaluate pairs FOLDER [--pairs m50_...] [--descriptors ...] [--out DIR]``: a PS scene
+    (patches.npy, test_pairs.txt) or a PhotoTour scene (with ``--pairs``)."""
     import argparse
     import json
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("folder", help="PhotoTour scene: patches*.bmp, info.txt and the pairs file")
-    p.add_argument("--pairs", required=True, help="pairs file in the folder, e.g. m50_100000_100000_0.txt")
+    p.add_argument("folder", help="PS scene (patches.npy, test_pairs.txt) or PhotoTour scene (patches*.bmp, info.txt)")
+    p.add_argument("--pairs", help="PhotoTour pairs file in the folder, e.g. m50_100000_100000_0.txt")
     p.add_argument("--descriptors", nargs="+", default=["mrdesc", "sift"])
     p.add_argument("--model", help="ONNX model for mrdesc")
     p.add_argument("--weights-dir", help="folder with the TFeat weights")
     p.add_argument("--out", help="folder for results.json and roc.png")
     args = p.parse_args(argv)
-    data = read_brown(args.folder, args.pairs)
+    data = read_brown(args.folder, args.pairs) if args.pairs else read_ps_pairs(args.folder)
     used = np.unique(data.pairs)
     index = np.full(len(data.patches), -1)
     index[used] = np.arange(len(used))
     results, curves = {}, {}
     print("| descriptor | FPR95 |\n|---|---|")
     for name in args.descriptors:
-        descriptors = describe_patches(name, data.patches[used], args.model, args.weights_dir)
+        descriptors = describe_patches(name, np.asarray(data.patches[used]), args.model, args.weights_dir)
         distances = pair_distances(descriptors, index[data.pairs])
         results[name] = fpr_at_recall(distances, data.matching)
         curves[name] = roc_curve(distances, data.matching)

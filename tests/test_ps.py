@@ -1,0 +1,56 @@
+import json
+
+import numpy as np
+import pytest
+from skimage import data as skdata
+
+from cvmrdesc.patches import PatchSampler, to_gray_float
+from train.evaluate.pairs import main as pairs_main
+from train.evaluate.pairs import read_ps_pairs
+from train.scenes.ps import PSScene, read_ps, write_ps
+
+
+def small_scene(n_points: int = 30) -> PSScene:
+    """Two patches per point, cut from two brightness versions of a photo at nearby scales."""
+    gray = to_gray_float(np.ascontiguousarray(skdata.camera()))
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(100, 400, (n_points, 2))
+    rows, patches = [], []
+    for image_id, (gain, scale) in enumerate(((1.0, 4.0), (0.8, 4.3))):
+        geometry = np.c_[xy, np.full(n_points, scale), np.zeros(n_points)]
+        patches.append((np.clip(PatchSampler(gray, 9.0)(geometry) * gain, 0, 1) * 255).astype(np.uint8))
+        rows.append(np.c_[np.arange(n_points), np.full(n_points, image_id), geometry])
+    info = np.concatenate(rows)
+    matching = np.c_[np.arange(n_points), np.arange(n_points) + n_points]
+    non_matching = np.c_[np.arange(n_points), (np.arange(n_points) + 5) % n_points + n_points]
+    test = np.r_[np.c_[matching, np.ones(n_points, int)], np.c_[non_matching, np.zeros(n_points, int)]]
+    return PSScene(np.concatenate(patches), info, matching, test)
+
+
+def test_ps_round_trip_is_memory_mapped(tmp_path):
+    scene = small_scene()
+    write_ps(tmp_path / "s", scene)
+    back = read_ps(tmp_path / "s")
+    assert isinstance(back.patches, np.memmap) and back.patches.shape == (60, 96, 96)
+    np.testing.assert_array_equal(back.patches, scene.patches)
+    np.testing.assert_allclose(back.info, scene.info, atol=1e-3)
+    np.testing.assert_array_equal(back.matches, scene.matches)
+    np.testing.assert_array_equal(back.test_pairs, scene.test_pairs)
+    np.testing.assert_array_equal(back.point_ids, np.r_[np.arange(30), np.arange(30)])
+    pairs = read_ps_pairs(tmp_path / "s")
+    assert pairs.matching.sum() == 30 and len(pairs.pairs) == 60
+
+
+def test_ps_rejects_inconsistent_scene(tmp_path):
+    scene = small_scene()
+    with pytest.raises(ValueError):
+        write_ps(tmp_path, PSScene(scene.patches.astype(np.float32), scene.info, scene.matches))
+    with pytest.raises(FileNotFoundError):
+        read_ps(tmp_path / "missing")
+
+
+def test_pairs_cli_on_a_ps_scene(tmp_path):
+    write_ps(tmp_path / "s", small_scene())
+    pairs_main([str(tmp_path / "s"), "--descriptors", "mrdesc", "sift", "--out", str(tmp_path / "o")])
+    fpr95 = json.loads((tmp_path / "o" / "results.json").read_text())["fpr95"]
+    assert fpr95["mrdesc"] < 0.5 and fpr95["sift"] < 0.5

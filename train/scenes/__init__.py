@@ -1,0 +1,1 @@
+"""Training and test scenes: the PS patch-scene format."""
