@@ -8,22 +8,32 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 import torch
+from torch import nn
 
-from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
-from train.model import MRDescNet
+from cvmrdesc.patches import PATCH_SIZE, PatchSampler, keypoint_geometry, to_gray_float
+from train.model import DESCRIPTOR_SIZE
 
 
 class TorchDescriber:
-    """``describer(image, keypoints) -> (N, 128) float32`` with a torch model in eval mode.
+    """``describer(image, keypoints) -> (N, 128) float32`` with a torch patch network in eval mode.
 
     Args:
-        model: the network (put into eval mode for each call, restored afterwards).
+        model: the network, (B, 1, P, P) -> (B, 128) (put into eval mode for each call, restored afterwards).
         support: support-region side in units of ``kp.size``.
         batch_size: patches per forward pass.
+        patch_size: P, the side of the network's input patch.
     """
 
-    def __init__(self, model: MRDescNet, support: float, batch_size: int = 256, oriented: bool = True):
+    def __init__(
+        self,
+        model: nn.Module,
+        support: float,
+        batch_size: int = 256,
+        oriented: bool = True,
+        patch_size: int = PATCH_SIZE,
+    ):
         self.model, self.support, self.batch_size, self.oriented = model, support, batch_size, oriented
+        self.patch_size = patch_size
 
     @torch.no_grad()
     def __call__(self, image: np.ndarray, keypoints: Sequence[cv2.KeyPoint]) -> np.ndarray:
@@ -31,10 +41,10 @@ class TorchDescriber:
 
     @torch.no_grad()
     def describe_geometry(self, image: np.ndarray, geometry: np.ndarray) -> np.ndarray:
-        sampler = PatchSampler(to_gray_float(image), self.support, self.oriented)
+        sampler = PatchSampler(to_gray_float(image), self.support, self.oriented, self.patch_size)
         was_training = self.model.training
         self.model.eval()
-        out = np.zeros((len(geometry), self.model.fc.out_features), np.float32)
+        out = np.zeros((len(geometry), DESCRIPTOR_SIZE), np.float32)
         for start in range(0, len(geometry), self.batch_size):
             patches = torch.from_numpy(sampler(geometry[start : start + self.batch_size]))[:, None]
             out[start : start + len(patches)] = self.model(patches).numpy()

@@ -71,24 +71,6 @@ def rootsift(**_) -> Describe:
     return describe
 
 
-def _torch_patches(model, support: float, patch_size: int) -> Describe:
-    import torch
-
-    from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
-
-    @torch.no_grad()
-    def describe(image: np.ndarray, keypoints) -> np.ndarray:
-        sampler = PatchSampler(to_gray_float(image), support, patch_size=patch_size)
-        geometry = keypoint_geometry(keypoints)
-        out = [
-            model(torch.from_numpy(sampler(geometry[i : i + 512]))[:, None]).numpy()
-            for i in range(0, len(geometry), 512)
-        ]
-        return np.concatenate(out) if out else np.zeros((0, 128), np.float32)
-
-    return describe
-
-
 def weights_path(weights_dir: str | None, name: str) -> str:
     if not weights_dir or not (Path(weights_dir) / name).is_file():
         raise FileNotFoundError(f"{name} not found in --weights-dir {weights_dir!r}")
@@ -98,16 +80,18 @@ def weights_path(weights_dir: str | None, name: str) -> str:
 @register("tfeat")
 def tfeat(weights_dir: str | None = None, **_) -> Describe:
     """TFeat trained on Liberty, 32x32 patches of side 12 x kp.size (the best factor measured for it)."""
+    from train.describe import TorchDescriber
     from train.evaluate.tfeat import PATCH_SIZE, TFeat
 
-    return _torch_patches(TFeat.load(weights_path(weights_dir, "tfeat-liberty.params")), 12.0, PATCH_SIZE)
+    return TorchDescriber(TFeat.load(weights_path(weights_dir, "tfeat-liberty.params")), 12.0, patch_size=PATCH_SIZE)
 
 
 @register("hardtfeat")
 def hardtfeat(weights_dir: str | None = None, **_) -> Describe:
+    from train.describe import TorchDescriber
     from train.evaluate.tfeat import PATCH_SIZE, TFeat
 
-    return _torch_patches(TFeat.load(weights_path(weights_dir, "hardtfeat.pth")), 12.0, PATCH_SIZE)
+    return TorchDescriber(TFeat.load(weights_path(weights_dir, "hardtfeat.pth")), 12.0, patch_size=PATCH_SIZE)
 
 
 @register("vgg")
