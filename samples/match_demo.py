@@ -14,6 +14,7 @@ import time
 
 import cv2
 import numpy as np
+from synthetic import corner_error
 
 from cvmrdesc import MRDescExtractor
 
@@ -43,16 +44,6 @@ def synthetic_view(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     )
     H = np.linalg.inv(centre) @ turn @ centre
     return cv2.warpPerspective(image, H, (w, h)), H
-
-
-def corner_error(H_est: np.ndarray, H_true: np.ndarray, shape: tuple[int, int]) -> float:
-    h, w = shape
-    corners = np.float64([[[0, 0], [w, 0], [w, h], [0, h]]])
-    return float(
-        np.linalg.norm(
-            cv2.perspectiveTransform(corners, H_est) - cv2.perspectiveTransform(corners, H_true), axis=2
-        ).mean()
-    )
 
 
 def main() -> None:

@@ -158,7 +158,7 @@ def main() -> None:
         if any(image is None for image in images):
             raise SystemExit("cannot read " + ", ".join(p for p, i in zip(args.images, images) if i is None))
     else:
-        from synthetic import bundled_photo, rotating_camera_views
+        from synthetic import bundled_photo, corner_error, rotating_camera_views
 
         images, truth = rotating_camera_views(bundled_photo(), pans=[-12.0, 0.0, 12.0])
     panorama, pairwise, cameras, timings = stitch(images, args.descriptor, args.keypoints, args.projection, args.blend)
@@ -168,15 +168,9 @@ def main() -> None:
         if i < j and info.confidence > 0:
             line = f"pair {i}-{j}: {info.num_inliers} inliers of {len(info.matches)} matches"
             if truth is not None:
-                h, w = images[i].shape[:2]
-                corners = np.float64([[[0, 0], [w, 0], [w, h], [0, h]]])
-                true = cv2.perspectiveTransform(corners, truth[j] @ np.linalg.inv(truth[i]))
-                err = np.linalg.norm(
-                    cv2.perspectiveTransform(corners, pixel_homography(info, images)) - true, axis=2
-                ).mean()
-                err_cam = np.linalg.norm(
-                    cv2.perspectiveTransform(corners, camera_homography(cameras, i, j)) - true, axis=2
-                ).mean()
+                true = truth[j] @ np.linalg.inv(truth[i])
+                err = corner_error(pixel_homography(info, images), true, images[i].shape)
+                err_cam = corner_error(camera_homography(cameras, i, j), true, images[i].shape)
                 line += f"; corner error vs truth {err:.2f} px (pairwise H), {err_cam:.2f} px (cameras)"
             print(line)
     print("time: " + ", ".join(f"{k} {v * 1000:.0f} ms" for k, v in timings.items()) + f" ({n} images)")

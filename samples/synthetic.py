@@ -76,3 +76,14 @@ def planar_target_video(
             truth.append(H)
         video.append(frame)
     return video, truth
+
+
+def corner_error(H_est: np.ndarray, H_true: np.ndarray, shape: tuple[int, ...]) -> float:
+    """Mean distance (px) between the corners of an (h, w) image mapped by an estimated and the true homography."""
+    h, w = shape[:2]
+    corners = np.float64([[[0, 0], [w, 0], [w, h], [0, h]]])
+    return float(
+        np.linalg.norm(
+            cv2.perspectiveTransform(corners, H_est) - cv2.perspectiveTransform(corners, H_true), axis=2
+        ).mean()
+    )

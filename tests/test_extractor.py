@@ -4,18 +4,11 @@ import pytest
 
 from cvmrdesc import MRDescExtractor
 from tests.conftest import warp_about_centre
+from train.evaluate.homography import corner_error
 
 
 def sift_keypoints(image: np.ndarray, n: int = 1000) -> tuple[cv2.KeyPoint, ...]:
     return cv2.SIFT_create(n).detect(image, None)
-
-
-def corner_error(H_est: np.ndarray, H_true: np.ndarray, shape: tuple[int, int]) -> float:
-    h, w = shape
-    corners = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float64)
-    a = cv2.perspectiveTransform(corners[None], H_est)[0]
-    b = cv2.perspectiveTransform(corners[None], H_true)[0]
-    return float(np.linalg.norm(a - b, axis=1).mean())
 
 
 def match_homography(extractor, img1, img2, n=1000):

@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from tests.test_extractor import corner_error
+from train.evaluate.homography import corner_error
 
 GRAF = (
     Path(os.environ.get("CVMRDESC_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))

@@ -12,14 +12,7 @@ from stitch_panorama import camera_homography, pixel_homography, stitch  # noqa:
 from synthetic import bundled_photo, planar_target_video, rotating_camera_views  # noqa: E402
 from track import track  # noqa: E402
 
-
-def corner_error(H_est: np.ndarray, H_true: np.ndarray, w: int, h: int) -> float:
-    corners = np.float64([[[0, 0], [w, 0], [w, h], [0, h]]])
-    return float(
-        np.linalg.norm(
-            cv2.perspectiveTransform(corners, H_est) - cv2.perspectiveTransform(corners, H_true), axis=2
-        ).mean()
-    )
+from train.evaluate.homography import corner_error  # noqa: E402
 
 
 @pytest.mark.parametrize("blend", ["multiband", "feather"])
@@ -35,8 +28,8 @@ def test_panorama_recovers_the_synthetic_homographies(blend):
         if i < j and info.confidence > 1:
             H_true = truth[j] @ np.linalg.inv(truth[i])
             assert info.num_inliers > 50
-            assert corner_error(pixel_homography(info, views), H_true, w, h) < 3.0
-            assert corner_error(camera_homography(cameras, i, j), H_true, w, h) < 3.0
+            assert corner_error(pixel_homography(info, views), H_true, (h, w)) < 3.0
+            assert corner_error(camera_homography(cameras, i, j), H_true, (h, w)) < 3.0
             checked += 1
     assert checked >= 2  # the neighbouring pairs at least
 
