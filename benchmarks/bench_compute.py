@@ -5,10 +5,11 @@
 
 For each keypoint count: descriptors/s and ms per image of every describer (MRDesc in each precision,
 SIFT, VGG, and TFeat in torch when ``--weights-dir`` has its weights), MRDesc's ratio to each, and its
-time split into image conversion, patch sampling and inference. ``--sweep`` also times inference
-alone over batch sizes and thread counts. Peak memory is measured in a fresh process for MRDesc in each
-precision and for SIFT (resident-set high-water mark while describing ``--memory-keypoints`` keypoints,
-and the mark before, after loading). The machine is whatever this runs on: compare figures within one run only.
+time split into image conversion, patch sampling (the affine shape estimation within it shown apart) and
+inference. ``--sweep`` also times inference alone over batch sizes and thread counts. Peak memory is
+measured in a fresh process for MRDesc in each precision and for SIFT (resident-set high-water mark
+while describing ``--memory-keypoints`` keypoints, and the mark before, after loading). The machine is
+whatever this runs on: compare figures within one run only.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import cv2
 import numpy as np
 
 from cvmrdesc import MRDescExtractor
-from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
+from cvmrdesc.patches import keypoint_geometry, to_gray_float
 
 # VmHWM (Linux) is the resident high-water mark of this process image; ru_maxrss would also count the
 # parent's resident set at fork time.
@@ -73,13 +74,15 @@ def best_time(fn, repeat: int) -> float:
 
 
 def stage_split(extractor: MRDescExtractor, image: np.ndarray, keypoints, repeat: int) -> dict:
-    """Seconds for each stage of compute(), run the way compute() runs them."""
+    """Seconds for each stage of compute(), run the way compute() runs them; ``shape_s`` is the part of
+    ``sampling_s`` spent estimating affine shapes."""
     geometry = keypoint_geometry(keypoints)
     gray = to_gray_float(image)
-    patches = PatchSampler(gray, extractor.support)(geometry)
+    patches = extractor.patch_sampler(gray)(geometry)
     return {
         "conversion_s": best_time(lambda: (to_gray_float(image), keypoint_geometry(keypoints)), repeat),
-        "sampling_s": best_time(lambda: PatchSampler(gray, extractor.support)(geometry), repeat),
+        "sampling_s": best_time(lambda: extractor.patch_sampler(gray)(geometry), repeat),
+        "shape_s": best_time(lambda: extractor.patch_sampler(gray).affine_shapes(geometry), repeat),
         "inference_s": best_time(lambda: extractor.session.run_batched(patches, extractor.batch_size), repeat),
     }
 
@@ -89,7 +92,7 @@ def sweep(image: np.ndarray, keypoints, precision: str, repeat: int) -> list[dic
     rows = []
     for threads in (1, 2):
         extractor = MRDescExtractor.create(precision=precision, num_threads=threads)
-        patches = PatchSampler(to_gray_float(image), extractor.support)(keypoint_geometry(keypoints))
+        patches = extractor.patch_sampler(to_gray_float(image))(keypoint_geometry(keypoints))
         for batch in (32, 64, 128, 256, 512, 1024):
             seconds = best_time(lambda e=extractor, p=patches, b=batch: e.session.run_batched(p, b), repeat)
             rows.append({"threads": threads, "batch_size": batch, "patches_per_s": len(patches) / seconds})
@@ -166,7 +169,7 @@ def main() -> None:
             name = f"mrdesc-{precision}"
             ratios = {other: rate[name] / rate[other] for other in rate if not other.startswith("mrdesc")}
             stages = stage_split(found[name], image, keypoints, args.repeat)
-            total = sum(stages.values())
+            total = stages["conversion_s"] + stages["sampling_s"] + stages["inference_s"]
             row[name].update(ratios={f"to_{k}": v for k, v in ratios.items()}, stages=stages)
             print(f"  {name} / " + ", ".join(f"{k} = {v:.2f}" for k, v in ratios.items()))
             print(

@@ -20,7 +20,8 @@ class MRDescExtractor:
     keypoint i, to be matched with ``cv2.NORM_L2`` (``cv2.BFMatcher``, FLANN).
 
     Each keypoint's support region is a square of side ``support * kp.size`` pixels centred on
-    ``kp.pt`` and turned by ``kp.angle`` (see :mod:`cvmrdesc.patches`); parts outside the image are
+    ``kp.pt`` and turned by ``kp.angle``, first stretched to the region's affine shape when the model
+    was trained so (``max_anisotropy`` > 1; see :mod:`cvmrdesc.patches`); parts outside the image are
     mirrored (``BORDER_REFLECT_101``).
 
     Args:
@@ -38,6 +39,8 @@ class MRDescExtractor:
             when None.
         precision: which shipped model to run when ``model_path`` is None: ``"fp32"``, ``"fp16"``,
             ``"int8"`` or ``"auto"`` (fp16 under CUDA, fp32 on the CPU).
+        max_anisotropy: affine shape normalisation of the support regions (see
+            :class:`cvmrdesc.patches.PatchSampler`; 1 = square regions); the model's (its metadata) when None.
     """
 
     def __init__(
@@ -51,6 +54,7 @@ class MRDescExtractor:
         providers: list[str] | None = None,
         detector: cv2.Feature2D | None = None,
         precision: str = "auto",
+        max_anisotropy: float | None = None,
     ):
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
@@ -61,6 +65,9 @@ class MRDescExtractor:
         self.support = float(support) if support is not None else info.support
         if not self.support > 0:
             raise ValueError(f"support must be > 0, got {self.support}")
+        self.max_anisotropy = float(max_anisotropy) if max_anisotropy is not None else info.max_anisotropy
+        if not self.max_anisotropy >= 1:
+            raise ValueError(f"max_anisotropy must be >= 1, got {self.max_anisotropy}")
         self.oriented = oriented
         self.fixed_size = fixed_size
         self.batch_size = batch_size
@@ -137,11 +144,15 @@ class MRDescExtractor:
             isinstance(out, np.ndarray) and out.shape == (n, dim) and out.dtype == np.float32 and out.flags.c_contiguous
         ):
             out = np.empty((n, dim), np.float32)
-        sampler = PatchSampler(gray, self.support, self.oriented, self.patch_size)
+        sampler = self.patch_sampler(gray)
         for start in range(0, n, self.batch_size):
             stop = min(start + self.batch_size, n)
             out[start:stop] = self._session.run(sampler(geometry[start:stop]))
         return keypoints, out
+
+    def patch_sampler(self, gray: np.ndarray) -> PatchSampler:
+        """The sampler :meth:`compute` cuts support regions with, on an (H, W) float32 grey image."""
+        return PatchSampler(gray, self.support, self.oriented, self.patch_size, self.max_anisotropy)
 
     def detectAndCompute(
         self,

@@ -13,6 +13,13 @@ the keypoint direction; ``kp.angle`` grows clockwise on screen (y down), so rect
 ``+kp.angle`` makes the patch invariant to in-plane rotation. An angle of -1 (OpenCV's "none") or
 ``oriented=False`` gives an upright patch.
 
+Affine shape normalisation (``max_anisotropy > 1``): ``s * R(angle)`` becomes ``s * A @ R(phi)``, where
+``A`` (symmetric, determinant 1) is the keypoint region's affine shape from Baumberg's iteration on the
+second-moment matrix of image gradients, its axis ratio capped at ``max_anisotropy``, and ``phi`` keeps
+the keypoint direction: the patch x axis still maps onto ``(cos angle, sin angle)`` in the image. A
+plane seen obliquely then gives nearly the same patch in both views up to a rotation, which the
+keypoint angle removes; the area covered, and so ``kp.size``, is unchanged.
+
 Anti-aliasing: each keypoint is sampled from the Gaussian pyramid level closest to its scale ``s``,
 so a large support region is never point-sampled from the full-resolution image. Bilinear
 interpolation; pixels outside the image are mirrored (``cv2.BORDER_REFLECT_101``), which keeps local
@@ -94,6 +101,38 @@ def keypoint_geometry(keypoints: Sequence[cv2.KeyPoint]) -> np.ndarray:
     return geometry
 
 
+# Affine shape estimation (Baumberg's iteration, with VLFeat's covdet proportions): the second-moment
+# matrix of gradients at derivative scale sigma, integrated over a Gaussian window of 3 sigma, on a grid
+# reaching 9 sigma (sigma = kp.size / 2, the keypoint's blob scale)
+_SHAPE_RADIUS = 10  # grid half-side in grid pixels
+_SHAPE_EXTENT = 9.0  # grid half-side in units of sigma
+_SHAPE_DERIVATIVE = 1.0  # derivative sigma in units of sigma
+_SHAPE_INTEGRATION = 3.0  # integration-window sigma in units of sigma
+_SHAPE_KERNEL_RADIUS = 3  # grid pixels each side of the derivative kernels
+
+
+def _rotations(theta: np.ndarray) -> np.ndarray:
+    """(N,) radians -> (N, 2, 2) rotations turning the x axis onto (cos, sin)."""
+    cos, sin = np.cos(theta), np.sin(theta)
+    return np.stack([np.stack([cos, -sin], -1), np.stack([sin, cos], -1)], -2)
+
+
+def _symmetric_power(matrices: np.ndarray, power: float) -> np.ndarray:
+    """(N, 2, 2) symmetric positive definite -> their ``power``-th matrix power."""
+    values, vectors = np.linalg.eigh(matrices)
+    return (vectors * values[:, None, :] ** power) @ vectors.transpose(0, 2, 1)
+
+
+def _gaussian_kernels(sigma: float, radius: int) -> tuple[np.ndarray, np.ndarray]:
+    """1D Gaussian (sum 1) and its derivative as correlation kernels (unit response to a unit ramp),
+    length 2 * radius + 1."""
+    t = np.arange(-radius, radius + 1, dtype=np.float64)
+    g = np.exp(-0.5 * (t / sigma) ** 2)
+    g /= g.sum()
+    dg = t * g / (t * t * g).sum()
+    return g.astype(np.float32), dg.astype(np.float32)
+
+
 class PatchSampler:
     """Cuts rectified support regions from one image; the pyramid is built once and grown on demand.
 
@@ -102,16 +141,32 @@ class PatchSampler:
         support: side of the support region in units of ``kp.size``.
         oriented: rectify by ``kp.angle``; False gives upright patches.
         patch_size: output side in pixels.
+        max_anisotropy: when > 1, each support region is first normalised by its affine shape (the
+            ellipse of the local second-moment matrix, area kept), its axis ratio capped at this value;
+            1 keeps the square region.
+        shape_iterations: Baumberg iterations of the shape estimate.
     """
 
-    def __init__(self, gray: np.ndarray, support: float, oriented: bool = True, patch_size: int = PATCH_SIZE):
+    def __init__(
+        self,
+        gray: np.ndarray,
+        support: float,
+        oriented: bool = True,
+        patch_size: int = PATCH_SIZE,
+        max_anisotropy: float = 1.0,
+        shape_iterations: int = 3,
+    ):
         if gray.dtype != np.float32 or gray.ndim != 2:
             raise ValueError(f"gray must be (H, W) float32, got {gray.shape} {gray.dtype}")
         if not support > 0:
             raise ValueError(f"support must be > 0, got {support}")
+        if not max_anisotropy >= 1:
+            raise ValueError(f"max_anisotropy must be >= 1, got {max_anisotropy}")
         self.support = float(support)
         self.oriented = oriented
         self.patch_size = patch_size
+        self.max_anisotropy = float(max_anisotropy)
+        self.shape_iterations = shape_iterations
         self._levels = [gray]
         self._max_level = max(0, int(np.log2(max(1, min(gray.shape) // 8))))
 
@@ -119,6 +174,80 @@ class PatchSampler:
         while len(self._levels) <= index:
             self._levels.append(cv2.pyrDown(self._levels[-1]))
         return self._levels[index]
+
+    def _warp(self, x: np.ndarray, y: np.ndarray, linear: np.ndarray, side: int, finer: int = 0) -> np.ndarray:
+        """Sample ``side`` x ``side`` grids: grid pixel (u, v) -> (x, y) + linear @ (u - c, v - c).
+
+        ``linear`` is (N, 2, 2) in image pixels per grid pixel; each grid is read from the pyramid level
+        nearest its pixel spacing ``sqrt(|det linear|)``, or ``finer`` levels below it.
+        """
+        n = len(x)
+        out = np.empty((n, side, side), np.float32)
+        if n == 0:
+            return out
+        spacing = np.sqrt(np.abs(np.linalg.det(linear)))
+        level = np.floor(np.log2(np.maximum(spacing, 1e-12)) + 0.5) - finer
+        level = np.clip(level, 0, self._max_level).astype(int)
+        factor = 2.0**level  # pyrDown's pixel i sits on pixel 2i of the level below
+        c = (side - 1) / 2.0
+        # inverse maps (grid pixel -> level pixel): one warpAffine per grid builds no per-pixel map
+        # arrays, measured 1.3x faster than one remap over stacked maps
+        maps = np.empty((n, 2, 3))
+        maps[:, :, :2] = linear / factor[:, None, None]
+        maps[:, :, 2] = np.stack([x, y], -1) / factor[:, None] - c * maps[:, :, :2].sum(-1)
+        levels = [self._level(lev) for lev in range(level.max() + 1)]
+        flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+        for k in range(n):
+            cv2.warpAffine(levels[level[k]], maps[k], (side, side), out[k], flags, cv2.BORDER_REFLECT_101)
+        return out
+
+    def affine_shapes(self, geometry: np.ndarray) -> np.ndarray:
+        """Affine shapes of the keypoints' regions.
+
+        Args:
+            geometry: (N, 4) float: x, y, size, angle per keypoint.
+
+        Returns:
+            (N, 2, 2) float64 symmetric, determinant 1, axis ratio at most ``max_anisotropy``: the map
+            from the normalised frame to the image, so ``shape @ circle`` is the region's ellipse.
+        """
+        n = len(geometry)
+        shapes = np.tile(np.eye(2), (n, 1, 1))
+        if n == 0 or self.max_anisotropy == 1:
+            return shapes
+        x, y, sigma = geometry[:, 0], geometry[:, 1], geometry[:, 2] / 2.0
+        r, m = _SHAPE_RADIUS, _SHAPE_KERNEL_RADIUS
+        spacing = _SHAPE_EXTENT * sigma / r  # image pixels per grid pixel
+        g, dg = _gaussian_kernels(_SHAPE_DERIVATIVE * r / _SHAPE_EXTENT, m)
+        t = np.arange(-r, r + 1) / (_SHAPE_INTEGRATION * r / _SHAPE_EXTENT)
+        window = np.exp(-0.5 * (t[:, None] ** 2 + t[None, :] ** 2)).astype(np.float32)
+        limit = np.sqrt(self.max_anisotropy)  # det 1: axis ratio = largest eigenvalue squared
+        side = 2 * (r + m) + 1
+        for _ in range(self.shape_iterations):
+            # filtering the grids stacked into one tall image is exact on each grid's inner part
+            # one level finer than the grid spacing: the pyramid's blur is round in the image, so it
+            # would bias the shapes toward round (an 8 x 4 blob measured 1.74:1, 1.93:1 one level finer)
+            stack = self._warp(x, y, spacing[:, None, None] * shapes, side, finer=1).reshape(n * side, side)
+            gx, gy = (
+                cv2.sepFilter2D(stack, cv2.CV_32F, kx, ky).reshape(n, side, side)[:, m:-m, m:-m]
+                for kx, ky in ((dg, g), (g, dg))
+            )
+            moment = np.empty((n, 2, 2))
+            moment[:, 0, 0] = (window * gx * gx).sum((1, 2))
+            moment[:, 0, 1] = moment[:, 1, 0] = (window * gx * gy).sum((1, 2))
+            moment[:, 1, 1] = (window * gy * gy).sum((1, 2))
+            det = np.linalg.det(moment)
+            textured = det > 1e-12 * np.maximum(np.trace(moment, axis1=1, axis2=2), 1e-30) ** 2
+            moment[textured] /= np.sqrt(det[textured])[:, None, None]
+            moment[~textured] = np.eye(2)  # flat or one-directional: keep the current shape
+            # the region's gradients are isotropic once mapped through shape @ moment^(-1/2)
+            updated = shapes @ _symmetric_power(moment, -0.5)
+            values, vectors = np.linalg.eigh(updated @ updated.transpose(0, 2, 1))
+            values = np.sqrt(np.maximum(values, 1e-12))
+            values /= np.sqrt(values.prod(-1, keepdims=True))
+            values = np.clip(values, 1 / limit, limit)
+            shapes = (vectors * values[:, None, :]) @ vectors.transpose(0, 2, 1)
+        return shapes
 
     def __call__(self, geometry: np.ndarray) -> np.ndarray:
         """Sample patches.
@@ -129,25 +258,15 @@ class PatchSampler:
         Returns:
             (N, P, P) float32 patches, row i for keypoint i.
         """
-        n = len(geometry)
-        size_px = self.patch_size
-        patches = np.empty((n, size_px, size_px), np.float32)
-        if n == 0:
-            return patches
-        x, y, size, angle = (geometry[:, i].astype(np.float64) for i in range(4))
-        scale = self.support * size / size_px  # image pixels per patch pixel
+        geometry = np.asarray(geometry, np.float64).reshape(-1, 4)
+        x, y, size, angle = geometry.T
         theta = np.where(self.oriented & (angle != -1), np.deg2rad(angle), 0.0)
-        level = np.clip(np.floor(np.log2(np.maximum(scale, 1e-12)) + 0.5), 0, self._max_level).astype(int)
-        factor = 2.0**level  # pyrDown's pixel i sits on pixel 2i of the level below
-        cos, sin = scale / factor * np.cos(theta), scale / factor * np.sin(theta)
-        c = (size_px - 1) / 2.0
-        # inverse maps (patch pixel -> level pixel): one warpAffine per patch builds no per-pixel map
-        # arrays, measured 1.3x faster than one remap over stacked maps
-        maps = np.empty((n, 2, 3))
-        maps[:, 0, 0], maps[:, 0, 1], maps[:, 0, 2] = cos, -sin, x / factor - c * (cos - sin)
-        maps[:, 1, 0], maps[:, 1, 1], maps[:, 1, 2] = sin, cos, y / factor - c * (sin + cos)
-        levels = [self._level(lev) for lev in range(level.max() + 1)]
-        flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
-        for k in range(n):
-            cv2.warpAffine(levels[level[k]], maps[k], (size_px, size_px), patches[k], flags, cv2.BORDER_REFLECT_101)
-        return patches
+        if self.max_anisotropy == 1:
+            linear = _rotations(theta)
+        else:
+            shapes = self.affine_shapes(geometry)
+            # keep the keypoint direction: the patch x axis maps onto (cos theta, sin theta) in the image
+            direction = np.linalg.solve(shapes, np.stack([np.cos(theta), np.sin(theta)], -1)[..., None])[..., 0]
+            linear = shapes @ _rotations(np.arctan2(direction[:, 1], direction[:, 0]))
+        scale = self.support * size / self.patch_size  # image pixels per patch pixel
+        return self._warp(x, y, scale[:, None, None] * linear, self.patch_size)

@@ -50,6 +50,8 @@ class ModelInfo:
         support: side of the support region in units of ``kp.size``.
         descriptor_size: length of the output descriptor.
         metadata: every ``cvmrdesc.*`` entry, JSON values decoded.
+        max_anisotropy: affine shape normalisation the model was trained with (1 = none; models from
+            before it lack the entry).
     """
 
     version: str
@@ -57,6 +59,7 @@ class ModelInfo:
     support: float
     descriptor_size: int
     metadata: dict
+    max_anisotropy: float = 1.0
 
 
 def default_providers() -> list[str]:
@@ -121,7 +124,12 @@ class DescriptorSession:
         if list(shape[1:]) != [1, meta["patch_size"], meta["patch_size"]]:
             raise ValueError(f"{self.path}: input shape {shape} does not match patch_size {meta['patch_size']}")
         return ModelInfo(
-            str(meta["version"]), int(meta["patch_size"]), float(meta["support"]), int(meta["descriptor_size"]), meta
+            str(meta["version"]),
+            int(meta["patch_size"]),
+            float(meta["support"]),
+            int(meta["descriptor_size"]),
+            meta,
+            float(meta.get("max_anisotropy", 1.0)),
         )
 
     @property

@@ -98,7 +98,7 @@ def test_bad_inputs(extractor, image, keypoints, error, message):
         extractor.compute(image, keypoints)
 
 
-@pytest.mark.parametrize("kwargs", [{"batch_size": 0}, {"support": -1.0}, {"fixed_size": 0}])
+@pytest.mark.parametrize("kwargs", [{"batch_size": 0}, {"support": -1.0}, {"fixed_size": 0}, {"max_anisotropy": 0.5}])
 def test_bad_options(kwargs):
     with pytest.raises(ValueError):
         MRDescExtractor.create(**kwargs)

@@ -112,3 +112,64 @@ def test_chunking_and_order_do_not_change_patches(photo):
     np.testing.assert_array_equal(all_at_once[::-1], sampler(geo[::-1]))
     np.testing.assert_array_equal(all_at_once[17:18], sampler(geo[17:18]))
     assert sampler(geo[:0]).shape == (0, PATCH_SIZE, PATCH_SIZE)
+
+
+def _blob(width: float, height: float, degrees: float) -> tuple[np.ndarray, np.ndarray]:
+    """A dark elliptical Gaussian blob (axes ``width``, ``height`` px as sigmas, major axis turned by
+    ``degrees`` clockwise on screen) and its centre."""
+    yy, xx = np.mgrid[0:200, 0:200].astype(np.float64) - 100.0
+    t = np.deg2rad(degrees)
+    u, v = np.cos(t) * xx + np.sin(t) * yy, -np.sin(t) * xx + np.cos(t) * yy
+    blob = 1 - 0.8 * np.exp(-0.5 * ((u / width) ** 2 + (v / height) ** 2))
+    return blob.astype(np.float32), np.array([100.0, 100.0])
+
+
+@pytest.mark.parametrize("degrees", [0.0, 35.0, 120.0])
+def test_affine_shape_recovers_an_elliptical_blob(degrees):
+    """The shape of an elliptical blob is its ellipse: axis ratio and major direction, area kept."""
+    image, centre = _blob(8.0, 4.0, degrees)
+    geometry = np.array([[*centre, 2 * np.sqrt(8.0 * 4.0), -1]])  # size = 2 sigma of the equal-area disc
+    shape = PatchSampler(image, 9, max_anisotropy=4, shape_iterations=6).affine_shapes(geometry)[0]
+    values, vectors = np.linalg.eigh(shape)
+    np.testing.assert_allclose(shape, shape.T, atol=1e-12)
+    assert abs(np.prod(values) - 1) < 1e-9
+    assert values[1] / values[0] == pytest.approx(2.0, rel=0.1)
+    major = vectors[:, 1]
+    assert abs(major @ [np.cos(np.deg2rad(degrees)), np.sin(np.deg2rad(degrees))]) > np.cos(np.deg2rad(5))
+
+
+def test_affine_shape_is_capped_and_off_by_default(photo):
+    gray = to_gray_float(photo)
+    rng = np.random.default_rng(2)
+    geo = np.c_[rng.uniform(50, 462, (300, 2)), rng.uniform(2, 12, 300), rng.uniform(0, 360, 300)]
+    shapes = PatchSampler(gray, 9, max_anisotropy=2.5).affine_shapes(geo)
+    values = np.linalg.eigvalsh(shapes)
+    assert (values[:, 1] / values[:, 0] <= 2.5 + 1e-6).all() and np.allclose(values.prod(1), 1)
+    assert (values[:, 1] / values[:, 0] > 1.2).mean() > 0.5  # the photo's regions are not all round
+    np.testing.assert_array_equal(PatchSampler(gray, 9).affine_shapes(geo), np.tile(np.eye(2), (300, 1, 1)))
+    with pytest.raises(ValueError, match="max_anisotropy"):
+        PatchSampler(gray, 9, max_anisotropy=0.5)
+
+
+def test_affine_normalisation_undoes_an_affine_warp(photo):
+    """Under a shear and squash of the image, shape-normalised patches of corresponding keypoints agree
+    better than square ones (the residual left is a rotation, which the keypoint angle fixes)."""
+    gray = to_gray_float(photo)
+    B = np.array([[1.0, 0.45], [0.0, 0.7]])
+    shift = np.array([60.0, 40.0])
+    warped = cv2.warpAffine(gray, np.c_[B, shift], (760, 560), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    keypoints = cv2.SIFT_create(300).detect((gray * 255).astype(np.uint8), None)
+    geo = keypoint_geometry(keypoints)
+    geo = geo[(geo[:, :2] > 80).all(1) & (geo[:, :2] < 432).all(1)]
+    moved = geo.copy()
+    moved[:, :2] = geo[:, :2] @ B.T + shift
+    moved[:, 2] = geo[:, 2] * np.sqrt(np.linalg.det(B))
+    direction = np.c_[np.cos(np.deg2rad(geo[:, 3])), np.sin(np.deg2rad(geo[:, 3]))] @ B.T
+    moved[:, 3] = np.rad2deg(np.arctan2(direction[:, 1], direction[:, 0])) % 360
+
+    def mismatch(max_anisotropy: float) -> float:
+        a = PatchSampler(gray, 9, max_anisotropy=max_anisotropy)(geo)
+        b = PatchSampler(warped, 9, max_anisotropy=max_anisotropy)(moved)
+        return float(np.median(np.abs(a - b).mean((1, 2))))
+
+    assert mismatch(3.0) < 0.8 * mismatch(1.0)

@@ -97,11 +97,12 @@ def test_hardest_in_batch_recipe_trains_and_can_keep_the_best_matching_score(tmp
     assert best["val_matching_score"] == max(scores) and state["best_val"] == -max(scores)
 
 
-def test_scenes_must_share_one_support(tmp_path, scenes):
+@pytest.mark.parametrize("geometry", [{"support": 12.0}, {"support": SUPPORT, "max_anisotropy": 3.0}])
+def test_scenes_must_share_one_patch_geometry(tmp_path, scenes, geometry):
     other = tmp_path / "other"
     warped_scene(np.ascontiguousarray(data.camera()), other, seed=3)
-    (other / "scene.json").write_text(json.dumps({"kind": "multi-view", "support": 12.0}))
-    with pytest.raises(ValueError, match="different supports"):
+    (other / "scene.json").write_text(json.dumps({"kind": "multi-view", **geometry}))
+    with pytest.raises(ValueError, match="different \\(support, max_anisotropy\\)"):
         train(config(tmp_path / "run", (scenes[0] + [str(other)], scenes[1]), max_steps=1))
 
 

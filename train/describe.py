@@ -21,8 +21,10 @@ class TorchDescriber:
         model: the network, (B, 1, P, P) -> (B, 128) (put into eval mode for each call, restored afterwards).
         support: support-region side in units of ``kp.size``.
         batch_size: patches per forward pass.
+        oriented: rectify patches by ``kp.angle``.
         patch_size: P, the side of the network's input patch.
         device: torch device of ``model``.
+        max_anisotropy: affine shape normalisation of the patches (see :class:`cvmrdesc.patches.PatchSampler`).
     """
 
     def __init__(
@@ -33,9 +35,10 @@ class TorchDescriber:
         oriented: bool = True,
         patch_size: int = PATCH_SIZE,
         device: str = "cpu",
+        max_anisotropy: float = 1.0,
     ):
         self.model, self.support, self.batch_size, self.oriented = model, support, batch_size, oriented
-        self.patch_size, self.device = patch_size, device
+        self.patch_size, self.device, self.max_anisotropy = patch_size, device, max_anisotropy
 
     @torch.no_grad()
     def __call__(self, image: np.ndarray, keypoints: Sequence[cv2.KeyPoint]) -> np.ndarray:
@@ -43,7 +46,7 @@ class TorchDescriber:
 
     @torch.no_grad()
     def describe_geometry(self, image: np.ndarray, geometry: np.ndarray) -> np.ndarray:
-        sampler = PatchSampler(to_gray_float(image), self.support, self.oriented, self.patch_size)
+        sampler = PatchSampler(to_gray_float(image), self.support, self.oriented, self.patch_size, self.max_anisotropy)
         return describe_patches(self.model, sampler(geometry), self.batch_size, self.device)
 
 

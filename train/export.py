@@ -46,13 +46,13 @@ def load_checkpoint(path: str | Path) -> tuple[MRDescNet, dict]:
     return model.eval(), ckpt
 
 
-def real_patches(support: float, count: int = 256) -> np.ndarray:
+def real_patches(support: float, count: int = 256, max_anisotropy: float = 1.0) -> np.ndarray:
     """(count, 96, 96) float32 patches at SIFT keypoints of a scikit-image photograph."""
     from skimage import data
 
     gray = cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2GRAY)
     keypoints = cv2.SIFT_create(count).detect(gray, None)[:count]
-    return PatchSampler(to_gray_float(gray), support)(keypoint_geometry(keypoints))
+    return PatchSampler(to_gray_float(gray), support, max_anisotropy=max_anisotropy)(keypoint_geometry(keypoints))
 
 
 def parity(model: MRDescNet, onnx_path: str | Path, patches: np.ndarray) -> float:
@@ -137,10 +137,12 @@ def quantize_int8(fp32_path: str | Path, out: str | Path, calibration: np.ndarra
     _write_metadata(Path(out), metadata)
 
 
-def calibration_patches(scene: str | Path | None, support: float, count: int = 1024, seed: int = 0) -> np.ndarray:
+def calibration_patches(
+    scene: str | Path | None, support: float, max_anisotropy: float, count: int = 1024, seed: int = 0
+) -> np.ndarray:
     """(count, 96, 96) float32 patches: random ones of a PS scene, or :func:`real_patches` when None."""
     if scene is None:
-        return real_patches(support, count)
+        return real_patches(support, count, max_anisotropy)
     patches = read_ps(scene).patches
     pick = np.sort(np.random.default_rng(seed).choice(len(patches), min(count, len(patches)), replace=False))
     return patches[pick].astype(np.float32) / 255
@@ -162,6 +164,7 @@ def model_metadata(ckpt: dict, model: MRDescNet, support: float | None = None) -
         "patch_size": PATCH_SIZE,
         "support": support or training_support,
         "training_support": training_support,
+        "max_anisotropy": ckpt.get("max_anisotropy", 1.0),
         "descriptor_size": 128,
         "architecture": model.architecture(),
         "training_command": " ".join(config.get("command", [])),
@@ -191,9 +194,9 @@ def main(argv: list[str] | None = None) -> None:
     export(model, out, {**metadata, "precision": "fp32"})
     siblings = {"fp16": out.with_name(out.stem + "-fp16.onnx"), "int8": out.with_name(out.stem + "-int8.onnx")}
     export(model, siblings["fp16"], {**metadata, "precision": "fp16"}, half=True)
-    calibration = calibration_patches(args.calibration, metadata["support"])
+    calibration = calibration_patches(args.calibration, metadata["support"], metadata["max_anisotropy"])
     quantize_int8(out, siblings["int8"], calibration, {**metadata, "precision": "int8"})
-    check = real_patches(metadata["support"])
+    check = real_patches(metadata["support"], max_anisotropy=metadata["max_anisotropy"])
     errors = {"fp32": parity(model, out, check), **{k: parity(model, p, check) for k, p in siblings.items()}}
     print(json.dumps({"out": str(out), "relative_error": errors, **metadata}, indent=1))
     # fp16 rounds every activation; int8 quantizes them: looser, but still a check of the graphs

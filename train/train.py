@@ -82,12 +82,14 @@ class TrainConfig:
     command: list[str] = field(default_factory=list)
 
 
-def scene_support(folders: list[str]) -> float:
-    """The support factor every scene was cut at (they must agree: training learns that support)."""
-    supports = {json.loads((Path(f) / "scene.json").read_text())["support"] for f in folders}
-    if len(supports) != 1:
-        raise ValueError(f"scenes were cut at different supports {sorted(supports)}: rebuild them at one")
-    return float(supports.pop())
+def scene_geometry(folders: list[str]) -> tuple[float, float]:
+    """The ``(support, max_anisotropy)`` every scene was cut at (they must agree: training learns that
+    patch geometry; scenes from before affine shape normalisation have none, 1)."""
+    built = [json.loads((Path(f) / "scene.json").read_text()) for f in folders]
+    geometries = {(float(b["support"]), float(b.get("max_anisotropy", 1.0))) for b in built}
+    if len(geometries) != 1:
+        raise ValueError(f"scenes were cut with different (support, max_anisotropy) {sorted(geometries)}: rebuild them")
+    return geometries.pop()
 
 
 def validation_photos(config: TrainConfig) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -115,11 +117,13 @@ def validation_photos(config: TrainConfig) -> list[tuple[np.ndarray, np.ndarray,
     return pairs
 
 
-def matching_score(model: MRDescNet, pairs: list, support: float, num_keypoints: int, device: str) -> float | None:
+def matching_score(
+    model: MRDescNet, pairs: list, support: float, num_keypoints: int, device: str, max_anisotropy: float = 1.0
+) -> float | None:
     """Mean matching score over validation photo pairs with independently detected SIFT keypoints."""
     if not pairs:
         return None
-    describe = TorchDescriber(model, support, device=device)
+    describe = TorchDescriber(model, support, device=device, max_anisotropy=max_anisotropy)
     detector = cv2.SIFT_create(num_keypoints)
     scores = []
     for image, warped, H in pairs:
@@ -199,7 +203,7 @@ def train(config: TrainConfig) -> dict:
     torch.set_num_threads(config.threads)
     cv2.setNumThreads(1)
     torch.manual_seed(config.seed)
-    support = scene_support(config.scenes + ([config.val_scene] if config.val_scene else []))
+    support, max_anisotropy = scene_geometry(config.scenes + ([config.val_scene] if config.val_scene else []))
     store = PatchStore(config.scenes, config.multiview_share)
     val_scene = read_ps(config.val_scene) if config.val_scene and rank == 0 else None
     if val_scene is not None:  # a fixed subset keeps validation short
@@ -208,11 +212,12 @@ def train(config: TrainConfig) -> dict:
     val_photos = validation_photos(config) if rank == 0 else []
     if rank == 0:
         LOG.info(
-            "%d patches, %d matching pairs in %d scenes; support %.1f",
+            "%d patches, %d matching pairs in %d scenes; support %.1f, max anisotropy %.1f",
             len(store),
             len(store.matches),
             len(config.scenes),
             support,
+            max_anisotropy,
         )
 
     model = build_model(config).to(device)
@@ -256,6 +261,7 @@ def train(config: TrainConfig) -> dict:
                 "optimizer": optimizer.state_dict(),
                 "state": state,
                 "support": support,
+                "max_anisotropy": max_anisotropy,
             }
             _atomic_save({**payload, "rng": rngs, "config": asdict(config)}, last)
 
@@ -266,7 +272,7 @@ def train(config: TrainConfig) -> dict:
         validated_at = state["step"]
         if rank == 0:
             fpr = scene_fpr95(model, val_scene, device)
-            score = matching_score(model, val_photos, support, config.val_keypoints, device)
+            score = matching_score(model, val_photos, support, config.val_keypoints, device, max_anisotropy)
             entry = {"step": state["step"], "epoch": state["epoch"], "minutes": state["elapsed"] / 60}
             entry.update({"val_fpr95": fpr, "val_matching_score": score})
             state["history"].append(entry)
@@ -278,6 +284,7 @@ def train(config: TrainConfig) -> dict:
                     "config": asdict(config),
                     "step": state["step"],
                     "support": support,
+                    "max_anisotropy": max_anisotropy,
                 }
                 _atomic_save({**best, **entry}, out / "best.pt")
             with open(out / "log.jsonl", "a") as f:

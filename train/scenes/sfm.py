@@ -228,6 +228,7 @@ def build_scene(
     max_track: int = 6,
     seed: int = 0,
     work_dir: str | Path | None = None,
+    max_anisotropy: float = 1.0,
 ) -> dict:
     """Build a PS scene in ``out`` from the images in ``image_dir`` and return its statistics (``scene.json``).
 
@@ -239,6 +240,7 @@ def build_scene(
         max_track: keep at most this many observations per point (a random subset), which bounds the
             matching pairs per point at ``max_track * (max_track - 1) / 2``.
         seed: fixes COLMAP, the point subset and the test pairs.
+        max_anisotropy: affine shape normalisation of the patches (see :class:`cvmrdesc.patches.PatchSampler`).
     """
     image_dir = Path(image_dir)
     names, images = readable_images(image_dir)
@@ -280,7 +282,7 @@ def build_scene(
     for name in tqdm(sorted(by_image), desc="patches", mininterval=5):
         observations = by_image[name]
         kps = [keypoints[name][idx] for _, idx in observations]
-        cut = PatchSampler(to_gray_float(images[name]), support)(keypoint_geometry(kps))
+        cut = PatchSampler(to_gray_float(images[name]), support, max_anisotropy=max_anisotropy)(keypoint_geometry(kps))
         patches.append(to_uint8(cut))
         image = rec.find_image_with_name(name)
         centres += [image.projection_center()] * len(kps)
@@ -316,6 +318,7 @@ def build_scene(
         "num_matches": len(matches),
         "num_test_pairs": len(scene.test_pairs),
         "support": support,
+        "max_anisotropy": max_anisotropy,
         "num_keypoints": num_keypoints,
         "matching": "exhaustive" if overlap is None else f"sequential {overlap}",
         "max_points": max_points,
@@ -339,6 +342,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("images", help="image folder (or a scene folder with images/)")
     p.add_argument("--out", required=True, help="PS scene folder to write")
     p.add_argument("--support", type=float, default=9.0, help="patch side in units of kp.size")
+    p.add_argument("--max-anisotropy", type=float, default=1.0, help="affine shape normalisation cap (1 = none)")
     p.add_argument("--keypoints", type=int, default=4000)
     p.add_argument("--overlap", type=int, help="sequential matching window (default: exhaustive)")
     p.add_argument("--max-points", type=int, default=20_000)
@@ -359,6 +363,7 @@ def main(argv: list[str] | None = None) -> None:
         args.max_track,
         args.seed,
         args.work,
+        args.max_anisotropy,
     )
     print(json.dumps({k: v for k, v in stats.items() if k != "images"}, indent=1))
 

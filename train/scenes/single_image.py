@@ -227,23 +227,30 @@ def holdout_split(photos: list[Path], every: int) -> tuple[list[Path], list[Path
     return [p for i, p in enumerate(photos) if i % every], photos[::every]
 
 
-def scene_patches(scene: Scene, support: float, max_pairs: int, rng: np.random.Generator) -> tuple:
+def scene_patches(
+    scene: Scene, support: float, max_pairs: int, rng: np.random.Generator, max_anisotropy: float = 1.0
+) -> tuple:
     """Patches of one scene: (K, 96, 96) uint8, (K, 5) float64 ``local_point x y size angle``, (M, 2) matches.
 
     A source keypoint matched in several warps is one point with a patch in each; at most ``max_pairs``
-    correspondences are kept per warp (a random subset).
+    correspondences are kept per warp (a random subset). ``max_anisotropy``: see
+    :class:`cvmrdesc.patches.PatchSampler`.
     """
     picks = [
         rng.choice(len(v.source_geometry), min(max_pairs, len(v.source_geometry)), replace=False) for v in scene.views
     ]
     sources = np.concatenate([v.source_geometry[k] for v, k in zip(scene.views, picks)])
     unique, point_of = np.unique(sources, axis=0, return_inverse=True)
-    patches = [to_uint8(PatchSampler(to_gray_float(scene.image), support)(unique))]
+
+    def cut(image: np.ndarray, geometry: np.ndarray) -> np.ndarray:
+        return to_uint8(PatchSampler(to_gray_float(image), support, max_anisotropy=max_anisotropy)(geometry))
+
+    patches = [cut(scene.image, unique)]
     rows = [np.c_[np.arange(len(unique)), unique]]
     offset = 0
     for view, pick in zip(scene.views, picks):
         geometry = view.warped_geometry[pick]
-        patches.append(to_uint8(PatchSampler(to_gray_float(view.image), support)(geometry)))
+        patches.append(cut(view.image, geometry))
         rows.append(np.c_[point_of.ravel()[offset : offset + len(pick)], geometry])
         offset += len(pick)
     info = np.concatenate(rows).astype(np.float64)
@@ -263,7 +270,9 @@ def _scene_job(job: tuple) -> tuple | None:
     scene = make_scene(
         Path(path).name, image, rng, args["views"], perspective=args["perspective"], max_tilt=args["max_tilt"]
     )
-    return None if scene is None else (index, *scene_patches(scene, args["support"], args["max_pairs"], rng))
+    if scene is None:
+        return None
+    return index, *scene_patches(scene, args["support"], args["max_pairs"], rng, args["max_anisotropy"])
 
 
 def build_scene(
@@ -278,6 +287,7 @@ def build_scene(
     seed: int = 0,
     processes: int = 1,
     max_tilt: float = 1.0,
+    max_anisotropy: float = 1.0,
 ) -> dict:
     """Write the single-image scenes of the training photos under ``photos`` as one PS scene in ``out``.
 
@@ -286,13 +296,14 @@ def build_scene(
         views: warps per photo. max_side: photos are shrunk to this longer side first.
         max_pairs: correspondences kept per warp. perspective, max_tilt: see :func:`random_homography`.
         holdout_every: every n-th photo is held out (not written). seed: fixes warps and subsets.
-        processes: worker processes.
+        processes: worker processes. max_anisotropy: affine shape normalisation of the patches (see
+            :class:`cvmrdesc.patches.PatchSampler`; 1 = none).
     """
     train_photos, _ = holdout_split(list_images(photos), holdout_every)
     if not train_photos:
         raise FileNotFoundError(f"no training photos under {photos}")
     args = {"max_side": max_side, "seed": seed, "views": views, "perspective": perspective, "support": support}
-    args |= {"max_pairs": max_pairs, "max_tilt": max_tilt}
+    args |= {"max_pairs": max_pairs, "max_tilt": max_tilt, "max_anisotropy": max_anisotropy}
     jobs = [(str(p), i, args) for i, p in enumerate(train_photos)]
     patches, infos, matches, count = [], [], [], 0
     # spawned workers: forking a process whose torch/onnxruntime thread pools are running can deadlock
@@ -323,6 +334,7 @@ def build_scene(
         "num_patches": len(info_array),
         "num_matches": len(all_matches),
         "support": support,
+        "max_anisotropy": max_anisotropy,
         "views": views,
         "max_side": max_side,
         "max_pairs": max_pairs,
@@ -340,6 +352,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("photos", help="folder of photographs (searched recursively)")
     p.add_argument("--out", required=True, help="PS scene folder to write")
     p.add_argument("--support", type=float, default=9.0, help="patch side in units of kp.size")
+    p.add_argument("--max-anisotropy", type=float, default=1.0, help="affine shape normalisation cap (1 = none)")
     p.add_argument("--views", type=int, default=2, help="warps per photo")
     p.add_argument("--max-side", type=int, default=640)
     p.add_argument("--max-pairs", type=int, default=48, help="correspondences kept per warp")
@@ -362,6 +375,7 @@ def main(argv: list[str] | None = None) -> None:
         args.seed,
         args.processes,
         args.max_tilt,
+        args.max_anisotropy,
     )
     print(json.dumps(stats, indent=1))
 

@@ -1,0 +1,63 @@
+import json
+
+import cv2
+import numpy as np
+import pytest
+from skimage import data
+
+from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
+from train.scenes.ps import PSScene, read_ps, to_uint8, write_ps
+from train.scenes.recut import recut_scene
+
+
+@pytest.fixture()
+def multiview_scene(tmp_path):
+    """A two-image multi-view scene as the SfM builder writes it (patches at SIFT keypoints)."""
+    images = tmp_path / "images"
+    images.mkdir()
+    grays = [cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2GRAY), data.camera()]
+    rows, patches = [], []
+    for image_id, gray in enumerate(grays):
+        cv2.imwrite(str(images / f"{image_id}.png"), gray)
+        geometry = keypoint_geometry(cv2.SIFT_create(40).detect(gray, None))
+        geometry[:, :4] = np.round(geometry[:, :4], 3)  # as info.txt stores them
+        patches.append(to_uint8(PatchSampler(to_gray_float(gray), 9)(geometry)))
+        rows.append(np.c_[np.arange(len(geometry)), np.full(len(geometry), image_id), geometry])
+    info = np.concatenate(rows)
+    count = min(len(rows[0]), len(rows[1]))
+    matches = np.c_[np.arange(count), len(rows[0]) + np.arange(count)]
+    test_pairs = np.c_[matches, np.ones(count, np.int64)]
+    scene_dir = tmp_path / "scene"
+    write_ps(scene_dir, PSScene(np.concatenate(patches), info, matches, test_pairs))
+    stats = {"kind": "multi-view", "source": str(images), "images": ["0.png", "1.png"], "support": 9.0}
+    (scene_dir / "scene.json").write_text(json.dumps(stats))
+    return scene_dir, grays
+
+
+def test_recut_keeps_the_scene_and_cuts_with_the_new_geometry(multiview_scene, tmp_path):
+    scene_dir, grays = multiview_scene
+    original = read_ps(scene_dir)
+    recut_scene(scene_dir, tmp_path / "same")
+    np.testing.assert_array_equal(read_ps(tmp_path / "same").patches, original.patches)
+
+    stats = recut_scene(scene_dir, tmp_path / "affine", max_anisotropy=3)
+    affine = read_ps(tmp_path / "affine")
+    assert stats["max_anisotropy"] == 3 and stats["support"] == 9.0 and stats["recut_from"] == str(scene_dir)
+    np.testing.assert_array_equal(affine.info, original.info)
+    np.testing.assert_array_equal(affine.matches, original.matches)
+    np.testing.assert_array_equal(affine.test_pairs, original.test_pairs)
+    first = original.info[:, 1] == 0
+    expected = to_uint8(PatchSampler(to_gray_float(grays[0]), 9, max_anisotropy=3)(original.info[first, 2:6]))
+    np.testing.assert_array_equal(affine.patches[first], expected)
+    assert np.abs(affine.patches.astype(int) - original.patches).mean() > 1
+
+
+def test_recut_refuses_single_image_scenes_and_changed_sources(multiview_scene, tmp_path):
+    scene_dir, _ = multiview_scene
+    stats = json.loads((scene_dir / "scene.json").read_text())
+    (scene_dir / "scene.json").write_text(json.dumps({**stats, "images": ["0.png", "2.png"]}))
+    with pytest.raises(ValueError, match="not those"):
+        recut_scene(scene_dir, tmp_path / "out")
+    (scene_dir / "scene.json").write_text(json.dumps({**stats, "kind": "single-image"}))
+    with pytest.raises(ValueError, match="only multi-view"):
+        recut_scene(scene_dir, tmp_path / "out")
