@@ -85,3 +85,16 @@ def test_homography_cli_on_a_generated_sequence(tmp_path, photo):
     # Upright patches lose to oriented ones under a 25-degree rotation.
     assert results["mrdesc (unnormalized)"]["matching_score"][1] < results["mrdesc (normalized)"]["matching_score"][1]
     assert (out / "matching_score.png").exists() and "| mrdesc (normalized) |" in (out / "table.md").read_text()
+
+
+def test_registry_passes_the_patch_geometry_to_mrdesc(photo):
+    from cvmrdesc import MRDescExtractor
+    from train.evaluate.descriptors import make
+
+    keypoints = cv2.SIFT_create(50).detect(photo, None)
+    for name, precision in (("mrdesc", "fp32"), ("mrdesc-int8", "int8")):
+        square = make(name, max_anisotropy=1.0)(photo, keypoints)
+        shaped = make(name, max_anisotropy=2.5)(photo, keypoints)
+        reference = MRDescExtractor.create(precision=precision, max_anisotropy=2.5).compute(photo, keypoints)[1]
+        np.testing.assert_allclose(shaped, reference, atol=1e-5)
+        assert np.abs(square - shaped).max() > 1e-3

@@ -48,19 +48,24 @@ def _compute(feature: cv2.Feature2D) -> Describe:
 
 
 @register("mrdesc")
-def mrdesc(model_path: str | None = None, support: float | None = None, **_) -> Describe:
+def mrdesc(
+    model_path: str | None = None, support: float | None = None, max_anisotropy: float | None = None, **_
+) -> Describe:
     from cvmrdesc import MRDescExtractor
 
     # fp32 whatever the providers, so that figures do not depend on the machine
-    return _compute(MRDescExtractor.create(model_path=model_path, support=support, precision="fp32"))
+    extractor = MRDescExtractor.create(
+        model_path=model_path, support=support, precision="fp32", max_anisotropy=max_anisotropy
+    )
+    return _compute(extractor)
 
 
 @register("mrdesc-int8")
-def mrdesc_int8(support: float | None = None, **_) -> Describe:
+def mrdesc_int8(support: float | None = None, max_anisotropy: float | None = None, **_) -> Describe:
     """The shipped statically quantized sibling (``precision="int8"``)."""
     from cvmrdesc import MRDescExtractor
 
-    return _compute(MRDescExtractor.create(precision="int8", support=support))
+    return _compute(MRDescExtractor.create(precision="int8", support=support, max_anisotropy=max_anisotropy))
 
 
 @register("sift")

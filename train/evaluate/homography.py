@@ -233,6 +233,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--threshold", type=float, default=3.0, help="pixel distance of a correct match")
     p.add_argument("--model", help="ONNX model for mrdesc (default: the shipped one)")
     p.add_argument("--support", type=float, help="support factor for mrdesc (default: the model's)")
+    p.add_argument("--max-anisotropy", type=float, help="affine shape cap for mrdesc (default: the model's)")
     p.add_argument("--weights-dir", help="folder with tfeat-liberty.params and hardtfeat.pth")
     p.add_argument("--out", help="folder for results.json, table.md and matching_score.png")
     args = p.parse_args(argv)
@@ -240,7 +241,8 @@ def main(argv: list[str] | None = None) -> None:
     results: dict[str, dict] = {}
     for name in tqdm(args.descriptors, desc="descriptors", disable=len(args.descriptors) < 2):
         try:
-            describe = make(name, model_path=args.model, support=args.support, weights_dir=args.weights_dir)
+            options = {"model_path": args.model, "support": args.support, "max_anisotropy": args.max_anisotropy}
+            describe = make(name, weights_dir=args.weights_dir, **options)
         except FileNotFoundError as error:
             print(f"{name}: skipped ({error})")
             continue
@@ -278,7 +280,8 @@ def main(argv: list[str] | None = None) -> None:
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        settings = {k: getattr(args, k) for k in ("keypoints", "detector", "fixed_size", "threshold", "support")}
+        keys = ("keypoints", "detector", "fixed_size", "threshold", "support", "max_anisotropy")
+        settings = {k: getattr(args, k) for k in keys}
         (out / "results.json").write_text(
             json.dumps(
                 {"sequences": args.sequences, "pairs": pair_names, "settings": settings, "results": results}, indent=1
