@@ -145,9 +145,10 @@ class MRDescExtractor:
         ):
             out = np.empty((n, dim), np.float32)
         sampler = self.patch_sampler(gray)
+        shapes = sampler.affine_shapes(geometry)  # once: vectorised over all keypoints, small per keypoint
         for start in range(0, n, self.batch_size):
             stop = min(start + self.batch_size, n)
-            out[start:stop] = self._session.run(sampler(geometry[start:stop]))
+            out[start:stop] = self._session.run(sampler(geometry[start:stop], shapes[start:stop]))
         return keypoints, out
 
     def patch_sampler(self, gray: np.ndarray) -> PatchSampler:

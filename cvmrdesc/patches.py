@@ -109,6 +109,7 @@ _SHAPE_EXTENT = 9.0  # grid half-side in units of sigma
 _SHAPE_DERIVATIVE = 1.0  # derivative sigma in units of sigma
 _SHAPE_INTEGRATION = 3.0  # integration-window sigma in units of sigma
 _SHAPE_KERNEL_RADIUS = 3  # grid pixels each side of the derivative kernels
+_SHAPE_CHUNK = 2048  # keypoints per estimation pass: bounds its memory (about 7 MB per grid stack)
 
 
 def _rotations(theta: np.ndarray) -> np.ndarray:
@@ -202,7 +203,8 @@ class PatchSampler:
         return out
 
     def affine_shapes(self, geometry: np.ndarray) -> np.ndarray:
-        """Affine shapes of the keypoints' regions.
+        """Affine shapes of the keypoints' regions, each estimated on its own (any chunking gives the
+        same rows).
 
         Args:
             geometry: (N, 4) float: x, y, size, angle per keypoint.
@@ -211,6 +213,13 @@ class PatchSampler:
             (N, 2, 2) float64 symmetric, determinant 1, axis ratio at most ``max_anisotropy``: the map
             from the normalised frame to the image, so ``shape @ circle`` is the region's ellipse.
         """
+        geometry = np.asarray(geometry, np.float64).reshape(-1, 4)
+        if self.max_anisotropy == 1 or len(geometry) <= _SHAPE_CHUNK:
+            return self._affine_shapes(geometry)
+        chunks = range(0, len(geometry), _SHAPE_CHUNK)
+        return np.concatenate([self._affine_shapes(geometry[k : k + _SHAPE_CHUNK]) for k in chunks])
+
+    def _affine_shapes(self, geometry: np.ndarray) -> np.ndarray:
         n = len(geometry)
         shapes = np.tile(np.eye(2), (n, 1, 1))
         if n == 0 or self.max_anisotropy == 1:
@@ -249,11 +258,14 @@ class PatchSampler:
             shapes = (vectors * values[:, None, :]) @ vectors.transpose(0, 2, 1)
         return shapes
 
-    def __call__(self, geometry: np.ndarray) -> np.ndarray:
+    def __call__(self, geometry: np.ndarray, shapes: np.ndarray | None = None) -> np.ndarray:
         """Sample patches.
 
         Args:
             geometry: (N, 4) float: x, y, size, angle per keypoint, as from :func:`keypoint_geometry`.
+            shapes: (N, 2, 2) rows of :meth:`affine_shapes` for these keypoints, when already estimated
+                (the estimate is vectorised: one call for many small batches is faster); estimated
+                here when None. Ignored when ``max_anisotropy`` is 1.
 
         Returns:
             (N, P, P) float32 patches, row i for keypoint i.
@@ -264,7 +276,7 @@ class PatchSampler:
         if self.max_anisotropy == 1:
             linear = _rotations(theta)
         else:
-            shapes = self.affine_shapes(geometry)
+            shapes = self.affine_shapes(geometry) if shapes is None else shapes
             # keep the keypoint direction: the patch x axis maps onto (cos theta, sin theta) in the image
             direction = np.linalg.solve(shapes, np.stack([np.cos(theta), np.sin(theta)], -1)[..., None])[..., 0]
             linear = shapes @ _rotations(np.arctan2(direction[:, 1], direction[:, 0]))

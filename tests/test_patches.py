@@ -102,16 +102,23 @@ def test_border_is_mirrored_and_finite(photo):
     assert np.isfinite(corner).all() and corner.std() > 0.01
 
 
-def test_chunking_and_order_do_not_change_patches(photo):
+@pytest.mark.parametrize("max_anisotropy", [1.0, 3.0])
+def test_chunking_and_order_do_not_change_patches(photo, max_anisotropy, monkeypatch):
+    import cvmrdesc.patches
+
     gray = to_gray_float(photo)
     rng = np.random.default_rng(1)
     geo = np.c_[rng.uniform(0, 512, (800, 2)), rng.uniform(1, 40, 800), rng.uniform(0, 360, 800)]
-    sampler = PatchSampler(gray, 12)
+    sampler = PatchSampler(gray, 12, max_anisotropy=max_anisotropy)
     all_at_once = sampler(geo)
     assert all_at_once.shape == (800, PATCH_SIZE, PATCH_SIZE) and all_at_once.dtype == np.float32
     np.testing.assert_array_equal(all_at_once[::-1], sampler(geo[::-1]))
     np.testing.assert_array_equal(all_at_once[17:18], sampler(geo[17:18]))
     assert sampler(geo[:0]).shape == (0, PATCH_SIZE, PATCH_SIZE)
+    shapes = sampler.affine_shapes(geo)
+    np.testing.assert_array_equal(sampler(geo[100:132], shapes[100:132]), all_at_once[100:132])
+    monkeypatch.setattr(cvmrdesc.patches, "_SHAPE_CHUNK", 96)  # estimated in 9 chunks
+    np.testing.assert_array_equal(sampler.affine_shapes(geo), shapes)
 
 
 def _blob(width: float, height: float, degrees: float) -> tuple[np.ndarray, np.ndarray]:
