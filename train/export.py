@@ -30,7 +30,7 @@ from train.losses import MARGIN
 from train.model import MRDescNet
 from train.scenes.ps import read_ps
 
-MODEL_VERSION = "0.3.0"
+MODEL_VERSION = "0.4.0"
 
 
 def load_checkpoint(path: str | Path) -> tuple[MRDescNet, dict]:
