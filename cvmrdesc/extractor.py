@@ -20,9 +20,9 @@ class MRDescExtractor:
     keypoint i, to be matched with ``cv2.NORM_L2`` (``cv2.BFMatcher``, FLANN).
 
     Each keypoint's support region is a square of side ``support * kp.size`` pixels centred on
-    ``kp.pt`` and turned by ``kp.angle``, first stretched to the region's affine shape when the model
-    was trained so (``max_anisotropy`` > 1; see :mod:`cvmrdesc.patches`); parts outside the image are
-    mirrored (``BORDER_REFLECT_101``).
+    ``kp.pt`` and turned by ``kp.angle``, first stretched to the region's affine shape when
+    ``max_anisotropy`` > 1 (the model's own setting by default; see :mod:`cvmrdesc.patches`); parts
+    outside the image are mirrored (``BORDER_REFLECT_101``).
 
     Args:
         model_path: ONNX model; the one shipped with the package for ``precision`` when None.
@@ -30,7 +30,8 @@ class MRDescExtractor:
             (stored in its metadata) when None.
         oriented: rectify patches by ``kp.angle``; False describes upright patches.
         fixed_size: when set, every support region is ``fixed_size`` pixels wide whatever
-            ``kp.size`` is (with ``oriented=False``: the paper's "unnormalized patches").
+            ``kp.size`` is (with ``oriented=False``: the paper's "unnormalized patches"); the affine
+            shape is then measured at that size too.
         batch_size: patches per inference call; bounds memory for any number of keypoints. 32 measured
             fastest on 2 CPU cores (benchmarks/bench_compute.py --sweep).
         num_threads: onnxruntime intra-op threads; 0 = one per core.

@@ -20,8 +20,12 @@ the keypoint direction: the patch x axis still maps onto ``(cos angle, sin angle
 plane seen obliquely then gives nearly the same patch in both views up to a rotation, which the
 keypoint angle removes; the area covered, and so ``kp.size``, is unchanged.
 
+Near the image border the shape is estimated partly on mirrored pixels, so it is less reliable there.
+
 Anti-aliasing: each keypoint is sampled from the Gaussian pyramid level closest to its scale ``s``,
-so a large support region is never point-sampled from the full-resolution image. Bilinear
+so a large support region is never point-sampled from the full-resolution image (with affine regions
+the level follows the mean spacing ``s``; along the long axis the spacing is up to
+``sqrt(max_anisotropy)`` times coarser). Bilinear
 interpolation; pixels outside the image are mirrored (``cv2.BORDER_REFLECT_101``), which keeps local
 statistics plausible where a support region crosses the border instead of adding a hard edge.
 """
@@ -145,7 +149,8 @@ class PatchSampler:
         max_anisotropy: when > 1, each support region is first normalised by its affine shape (the
             ellipse of the local second-moment matrix, area kept), its axis ratio capped at this value;
             1 keeps the square region.
-        shape_iterations: Baumberg iterations of the shape estimate.
+        shape_iterations: Baumberg iterations of the shape estimate (>= 1); the shipped models were
+            trained with the default.
     """
 
     def __init__(
@@ -163,6 +168,8 @@ class PatchSampler:
             raise ValueError(f"support must be > 0, got {support}")
         if not max_anisotropy >= 1:
             raise ValueError(f"max_anisotropy must be >= 1, got {max_anisotropy}")
+        if shape_iterations < 1:
+            raise ValueError(f"shape_iterations must be >= 1, got {shape_iterations}")
         self.support = float(support)
         self.oriented = oriented
         self.patch_size = patch_size
@@ -214,7 +221,7 @@ class PatchSampler:
             from the normalised frame to the image, so ``shape @ circle`` is the region's ellipse.
         """
         geometry = np.asarray(geometry, np.float64).reshape(-1, 4)
-        if self.max_anisotropy == 1 or len(geometry) <= _SHAPE_CHUNK:
+        if len(geometry) <= _SHAPE_CHUNK:
             return self._affine_shapes(geometry)
         chunks = range(0, len(geometry), _SHAPE_CHUNK)
         return np.concatenate([self._affine_shapes(geometry[k : k + _SHAPE_CHUNK]) for k in chunks])
@@ -276,7 +283,12 @@ class PatchSampler:
         if self.max_anisotropy == 1:
             linear = _rotations(theta)
         else:
-            shapes = self.affine_shapes(geometry) if shapes is None else shapes
+            if shapes is None:
+                shapes = self.affine_shapes(geometry)
+            elif shapes.shape != (len(geometry), 2, 2):
+                raise ValueError(
+                    f"shapes must be ({len(geometry)}, 2, 2) for {len(geometry)} keypoints, got {shapes.shape}"
+                )
             # keep the keypoint direction: the patch x axis maps onto (cos theta, sin theta) in the image
             direction = np.linalg.solve(shapes, np.stack([np.cos(theta), np.sin(theta)], -1)[..., None])[..., 0]
             linear = shapes @ _rotations(np.arctan2(direction[:, 1], direction[:, 0]))

@@ -180,3 +180,13 @@ def test_affine_normalisation_undoes_an_affine_warp(photo):
         return float(np.median(np.abs(a - b).mean((1, 2))))
 
     assert mismatch(3.0) < 0.8 * mismatch(1.0)
+
+
+def test_precomputed_shapes_and_iterations_are_checked(photo):
+    gray = to_gray_float(photo)
+    geo = np.array([[256.0, 256.0, 5.0, 30.0], [200.0, 220.0, 8.0, -1]])
+    sampler = PatchSampler(gray, 9, max_anisotropy=3)
+    with pytest.raises(ValueError, match="shapes must be"):
+        sampler(geo, sampler.affine_shapes(geo[:1]))
+    with pytest.raises(ValueError, match="shape_iterations"):
+        PatchSampler(gray, 9, max_anisotropy=3, shape_iterations=0)

@@ -117,3 +117,13 @@ def test_data_parallel_on_cpu_with_two_processes(tmp_path, scenes):
     ckpt = torch.load(tmp_path / "last.pt", weights_only=False)
     assert ckpt["state"]["step"] == 6 and len(ckpt["rng"]) == 2  # one sampler state per rank
     assert ckpt["rng"][0] != ckpt["rng"][1]
+
+
+def test_resume_refuses_scenes_of_another_patch_geometry(tmp_path, scenes):
+    train(config(tmp_path / "run", scenes, max_steps=1))
+    last = tmp_path / "run" / "last.pt"
+    ckpt = torch.load(last, weights_only=False)
+    assert (ckpt["support"], ckpt["max_anisotropy"]) == (SUPPORT, 1.0)
+    torch.save({**ckpt, "max_anisotropy": 3.0}, last)
+    with pytest.raises(ValueError, match="was trained on"):
+        train(config(tmp_path / "run", scenes, max_steps=2))

@@ -229,6 +229,12 @@ def train(config: TrainConfig) -> dict:
     last = out / "last.pt"
     if last.exists():
         ckpt = torch.load(last, map_location=device, weights_only=False)
+        trained = (ckpt.get("support", support), ckpt.get("max_anisotropy", 1.0))
+        if trained != (support, max_anisotropy):
+            raise ValueError(
+                f"{last} was trained on (support, max_anisotropy) {trained}, the scenes give "
+                f"{(support, max_anisotropy)}: use the scenes it was trained on, or another --out"
+            )
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         state = ckpt["state"]

@@ -21,8 +21,6 @@ from cvmrdesc.patches import PatchSampler, to_gray_float
 from train.scenes.ps import PSScene, read_ps, to_uint8, write_ps
 from train.scenes.sfm import readable_images
 
-LOG = logging.getLogger("train.scenes.recut")
-
 
 def recut_scene(
     scene_dir: str | Path, out: str | Path, support: float | None = None, max_anisotropy: float = 1.0
