@@ -116,8 +116,8 @@ _SHAPE_KERNEL_RADIUS = 3  # grid pixels each side of the derivative kernels
 _SHAPE_CHUNK = 2048  # keypoints per estimation pass: bounds its memory (about 7 MB per grid stack)
 
 
-def _rotations(theta: np.ndarray) -> np.ndarray:
-    """(N,) radians -> (N, 2, 2) rotations turning the x axis onto (cos, sin)."""
+def rotation_matrices(theta: np.ndarray | float) -> np.ndarray:
+    """(...) radians -> (..., 2, 2) rotations turning the x axis onto (cos, sin); a scalar gives one 2 x 2."""
     cos, sin = np.cos(theta), np.sin(theta)
     return np.stack([np.stack([cos, -sin], -1), np.stack([sin, cos], -1)], -2)
 
@@ -281,7 +281,7 @@ class PatchSampler:
         x, y, size, angle = geometry.T
         theta = np.where(self.oriented & (angle != -1), np.deg2rad(angle), 0.0)
         if self.max_anisotropy == 1:
-            linear = _rotations(theta)
+            linear = rotation_matrices(theta)
         else:
             if shapes is None:
                 shapes = self.affine_shapes(geometry)
@@ -291,6 +291,6 @@ class PatchSampler:
                 )
             # keep the keypoint direction: the patch x axis maps onto (cos theta, sin theta) in the image
             direction = np.linalg.solve(shapes, np.stack([np.cos(theta), np.sin(theta)], -1)[..., None])[..., 0]
-            linear = shapes @ _rotations(np.arctan2(direction[:, 1], direction[:, 0]))
+            linear = shapes @ rotation_matrices(np.arctan2(direction[:, 1], direction[:, 0]))
         scale = self.support * size / self.patch_size  # image pixels per patch pixel
         return self._warp(x, y, scale[:, None, None] * linear, self.patch_size)

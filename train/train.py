@@ -42,11 +42,11 @@ from train.scenes.single_image import holdout_split, list_images, load_gray, pho
 
 LOG = logging.getLogger("train")
 
+RECIPES = ("mined", "hardest")
+SELECTIONS = ("fpr95", "matching-score")  # the validation figure that picks best.pt
 # Validation photos are warped harder than training (wider rotation and scale, strong perspective, tilts
 # of planes seen up to 66 degrees off their normal) so that checkpoints are compared where descriptors
 # differ, closer to wide-baseline test conditions.
-RECIPES = ("mined", "hardest")
-SELECTIONS = ("fpr95", "matching-score")  # the validation figure that picks best.pt
 VALIDATION_WARP = {"max_angle": np.pi / 6, "log_scale": 0.7, "anisotropy": 0.3, "perspective": 0.5, "max_tilt": 2.5}
 
 

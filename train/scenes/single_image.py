@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from cvmrdesc.patches import PatchSampler, to_gray_float
+from cvmrdesc.patches import PatchSampler, rotation_matrices, to_gray_float
 from train.evaluate.homography import project
 from train.scenes.ps import PSScene, to_uint8, write_ps
 from train.scenes.sfm import split_tracks, track_pairs
@@ -77,12 +77,6 @@ def load_gray(path: str | Path, max_side: int) -> np.ndarray | None:
     return image
 
 
-def _rotation(angle: float) -> np.ndarray:
-    """2x2 rotation by ``angle`` radians."""
-    c, s = np.cos(angle), np.sin(angle)
-    return np.array([[c, -s], [s, c]])
-
-
 def random_homography(
     rng: np.random.Generator,
     width: int,
@@ -109,9 +103,9 @@ def random_homography(
     foreshortening = np.eye(2)
     if max_tilt > 1:  # drawn only then, so warps without tilt stay those of earlier builds
         tilt = np.exp(rng.uniform(0.0, np.log(max_tilt)))
-        turn = _rotation(rng.uniform(0.0, np.pi))
+        turn = rotation_matrices(rng.uniform(0.0, np.pi))
         foreshortening = turn @ np.diag([tilt**-0.5, tilt**0.5]) @ turn.T
-    linear = _rotation(angle) @ np.diag([scale * aspect, scale / aspect]) @ foreshortening
+    linear = rotation_matrices(angle) @ np.diag([scale * aspect, scale / aspect]) @ foreshortening
     A = np.eye(3)
     A[:2, :2] = linear
     P = np.eye(3)
