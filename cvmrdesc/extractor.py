@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 
 from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
-from cvmrdesc.runtime import DescriptorSession
+from cvmrdesc.runtime import DescriptorSession, check_integer, check_real
 
 
 class MRDescExtractor:
@@ -22,7 +22,8 @@ class MRDescExtractor:
     Each keypoint's support region is a square of side ``support * kp.size`` pixels centred on
     ``kp.pt`` and turned by ``kp.angle``, first stretched to the region's affine shape when
     ``max_anisotropy`` > 1 (the model's own setting by default; see :mod:`cvmrdesc.patches`); parts
-    outside the image are mirrored (``BORDER_REFLECT_101``).
+    outside the image are mirrored (``BORDER_REFLECT_101``). A region that shows none of the image
+    (:meth:`cvmrdesc.patches.PatchSampler.describable`) gets a zero row, as SIFT gives.
 
     Args:
         model_path: ONNX model; the one shipped with the package for ``precision`` when None.
@@ -42,6 +43,10 @@ class MRDescExtractor:
             ``"int8"`` or ``"auto"`` (fp16 under CUDA, fp32 on the CPU).
         max_anisotropy: affine shape normalisation of the support regions (see
             :class:`cvmrdesc.patches.PatchSampler`; 1 = square regions); the model's (its metadata) when None.
+
+    Raises:
+        TypeError, ValueError: an option of the wrong type or out of range (the message names it);
+            see :class:`cvmrdesc.runtime.DescriptorSession` for the model file's own errors.
     """
 
     def __init__(
@@ -57,21 +62,23 @@ class MRDescExtractor:
         precision: str = "auto",
         max_anisotropy: float | None = None,
     ):
-        if batch_size < 1:
-            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-        if fixed_size is not None and not fixed_size > 0:
-            raise ValueError(f"fixed_size must be > 0 pixels, got {fixed_size}")
+        self.batch_size = check_integer("batch_size", batch_size, minimum=1)
+        if not isinstance(oriented, (bool, np.bool_)):
+            raise TypeError(f"oriented must be True or False, got {oriented!r}")
+        if fixed_size is not None:
+            fixed_size = check_real("fixed_size", fixed_size, "> 0 pixels", lambda v: v > 0)
+        if support is not None:
+            support = check_real("support", support, "> 0", lambda v: v > 0)
+        if max_anisotropy is not None:
+            max_anisotropy = check_real("max_anisotropy", max_anisotropy, ">= 1", lambda v: v >= 1)
+        if detector is not None and not callable(getattr(detector, "detect", None)):
+            raise TypeError(f"detector must be a cv2.Feature2D such as cv2.SIFT_create(), got {detector!r}")
         self._session = DescriptorSession(model_path, providers, num_threads, precision)
         info = self._session.info
-        self.support = float(support) if support is not None else info.support
-        if not self.support > 0:
-            raise ValueError(f"support must be > 0, got {self.support}")
-        self.max_anisotropy = float(max_anisotropy) if max_anisotropy is not None else info.max_anisotropy
-        if not self.max_anisotropy >= 1:
-            raise ValueError(f"max_anisotropy must be >= 1, got {self.max_anisotropy}")
-        self.oriented = oriented
+        self.support = support if support is not None else info.support
+        self.max_anisotropy = max_anisotropy if max_anisotropy is not None else info.max_anisotropy
+        self.oriented = bool(oriented)
         self.fixed_size = fixed_size
-        self.batch_size = batch_size
         self.patch_size = info.patch_size
         self.detector = detector if detector is not None else cv2.SIFT_create()
 
@@ -111,7 +118,12 @@ class MRDescExtractor:
         return False
 
     def detect(self, image: np.ndarray, mask: np.ndarray | None = None) -> tuple[cv2.KeyPoint, ...]:
-        """Keypoints of the configured detector (SIFT by default) on ``image``."""
+        """Keypoints of the configured detector (SIFT by default) on ``image``.
+
+        uint8 images go to the detector as they are; uint16 and float32 images are first scaled to
+        8 bits by their peak value, as :func:`cvmrdesc.patches.to_gray_float` scales them for
+        :meth:`compute`, so any intensity scale finds the keypoints of the 8-bit rendering.
+        """
         return tuple(self.detector.detect(self._detector_image(image), mask))
 
     def compute(
@@ -146,10 +158,13 @@ class MRDescExtractor:
         ):
             out = np.empty((n, dim), np.float32)
         sampler = self.patch_sampler(gray)
-        shapes = sampler.affine_shapes(geometry)  # once: vectorised over all keypoints, small per keypoint
-        for start in range(0, n, self.batch_size):
-            stop = min(start + self.batch_size, n)
-            out[start:stop] = self._session.run(sampler(geometry[start:stop], shapes[start:stop]))
+        shown = sampler.describable(geometry)
+        out[~shown] = 0.0  # regions that show none of the image: SIFT's zero rows, far from real ones
+        rows = np.flatnonzero(shown)
+        shapes = sampler.affine_shapes(geometry[rows])  # once: vectorised over all keypoints, small per keypoint
+        for start in range(0, len(rows), self.batch_size):
+            batch = rows[start : start + self.batch_size]
+            out[batch] = self._session.run(sampler(geometry[batch], shapes[start : start + self.batch_size]))
         return keypoints, out
 
     def patch_sampler(self, gray: np.ndarray) -> PatchSampler:
@@ -171,7 +186,9 @@ class MRDescExtractor:
 
     @staticmethod
     def _detector_image(image: np.ndarray) -> np.ndarray:
-        """OpenCV detectors want 8-bit images: convert other depths through the grey float path."""
+        """OpenCV detectors want 8-bit images: other depths go through the grey path of :meth:`compute`
+        (scaled by their peak), so a float image in [0, 255] or 12-bit data in uint16 is detected as
+        its 8-bit rendering would be."""
         if isinstance(image, np.ndarray) and image.dtype == np.uint8 and image.size:
             return image
         return (to_gray_float(image) * 255.0 + 0.5).clip(0, 255).astype(np.uint8)

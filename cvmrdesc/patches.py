@@ -43,12 +43,18 @@ PATCH_SIZE = 96
 def to_gray_float(image: np.ndarray) -> np.ndarray:
     """Convert an OpenCV image to a contiguous float32 grey image in [0, 1].
 
+    uint8 images are divided by 255. uint16 and float32 images, whose intensity scale varies (12-bit
+    sensors, floats in [0, 1] or in [0, 255], very dark renderings), are divided by their largest
+    absolute value, so any scale gives the same grey image: the network's per-patch standardisation
+    has a variance floor (1e-6) meant for [0, 1] intensities, under which dark patches would lose
+    their contrast.
+
     Args:
-        image: (H, W), (H, W, 1), (H, W, 3) BGR or (H, W, 4) BGRA; uint8, uint16 or float32 (float32
-            is taken as is, nominally in [0, 1]). Any strides.
+        image: (H, W), (H, W, 1), (H, W, 3) BGR or (H, W, 4) BGRA; uint8, uint16 or float32 of any
+            intensity scale. Any strides.
 
     Returns:
-        (H, W) float32, C-contiguous.
+        (H, W) float32, C-contiguous (all zero for an all-zero image).
 
     Raises:
         TypeError: ``image`` is not a numpy array or has an unsupported dtype.
@@ -64,17 +70,24 @@ def to_gray_float(image: np.ndarray) -> np.ndarray:
     channels = 1 if image.ndim == 2 else image.shape[2]
     if channels not in (1, 3, 4):
         raise ValueError(f"image must have 1, 3 (BGR) or 4 (BGRA) channels, got {channels}")
-    scales = {np.dtype(np.uint8): 1.0 / 255.0, np.dtype(np.uint16): 1.0 / 65535.0, np.dtype(np.float32): 1.0}
-    if image.dtype not in scales:
+    if image.dtype not in (np.uint8, np.uint16, np.float32):
         raise TypeError(f"image dtype must be uint8, uint16 or float32, got {image.dtype}")
+    if image.dtype == np.float32 and not np.isfinite(image).all():
+        raise ValueError("image holds NaN or infinite values")
     image = np.ascontiguousarray(image)
+    if image.dtype == np.float32:
+        # scaled before the colour conversion, whose weighted sum could overflow near float32's limit
+        peak = np.abs(image).max()
+        image = image / peak if peak > 0 else image
     if channels == 3:
         image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
     elif channels == 4:
         image = cv2.cvtColor(image, cv2.COLOR_BGRA2GRAY)
-    gray = image.reshape(image.shape[0], image.shape[1]).astype(np.float32) * np.float32(scales[image.dtype])
-    if image.dtype == np.float32 and not np.isfinite(gray).all():
-        raise ValueError("image holds NaN or infinite values")
+    gray = image.reshape(image.shape[0], image.shape[1]).astype(np.float32)
+    if image.dtype == np.uint8:
+        gray *= np.float32(1.0 / 255.0)
+    elif image.dtype == np.uint16:
+        gray /= np.float32(max(float(gray.max()), 1.0))
     return np.ascontiguousarray(gray)
 
 
@@ -177,6 +190,29 @@ class PatchSampler:
         self.shape_iterations = shape_iterations
         self._levels = [gray]
         self._max_level = max(0, int(np.log2(max(1, min(gray.shape) // 8))))
+
+    def describable(self, geometry: np.ndarray) -> np.ndarray:
+        """Which keypoints have a support region that shows the image.
+
+        A region shows nothing of the image when its circumscribed circle (the square's, stretched by
+        up to ``sqrt(max_anisotropy)`` along an axis) misses the image rectangle, or when one patch
+        pixel would span more than the whole image; sampling it would give mirrored or constant
+        content that can look like a real patch.
+
+        Args:
+            geometry: (N, 4) float: x, y, size, angle per keypoint.
+
+        Returns:
+            (N,) bool.
+        """
+        geometry = np.asarray(geometry, np.float64).reshape(-1, 4)
+        height, width = self._levels[0].shape
+        x, y, size = geometry[:, 0], geometry[:, 1], geometry[:, 2]
+        radius = self.support * size / 2 * np.sqrt(2 * self.max_anisotropy)
+        dx = np.maximum(np.maximum(-0.5 - x, x - (width - 0.5)), 0.0)
+        dy = np.maximum(np.maximum(-0.5 - y, y - (height - 0.5)), 0.0)
+        meets = np.hypot(dx, dy) <= radius
+        return meets & (self.support * size / self.patch_size <= max(height, width))
 
     def _level(self, index: int) -> np.ndarray:
         while len(self._levels) <= index:

@@ -12,6 +12,11 @@ CPU, where int8 measured slower (``benchmarks/bench_compute.py``).
 from __future__ import annotations
 
 import json
+import math
+import numbers
+import os
+import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -24,6 +29,55 @@ PRECISIONS = ("auto", *MODEL_FILES)
 META_PREFIX = "cvmrdesc."
 
 
+def check_integer(name: str, value: object, minimum: int) -> int:
+    """``value`` as an int, or a TypeError / ValueError that names the option ``name``."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{name} must be an integer, got {value!r}")
+    if value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value}")
+    return int(value)
+
+
+def check_real(name: str, value: object, rule: str, accept: Callable[[float], bool]) -> float:
+    """``value`` as a finite float that ``accept`` takes, or a TypeError / ValueError naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name} must be a number, got {value!r}")
+    if not (math.isfinite(value) and accept(float(value))):
+        raise ValueError(f"{name} must be finite and {rule}, got {value}")
+    return float(value)
+
+
+def available_cores() -> int:
+    """CPU cores this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def check_providers(providers: object) -> list[str]:
+    """A list of onnxruntime provider names, or a TypeError / ValueError.
+
+    A provider that onnxruntime knows but this build lacks (CUDA on a CPU build) is allowed: the
+    session falls back to the next one, so one providers list serves every machine.
+    """
+    if isinstance(providers, str) or not isinstance(providers, (list, tuple)) or not providers:
+        raise TypeError(f"providers must be a non-empty list such as ['CPUExecutionProvider'], got {providers!r}")
+    known = ort.get_all_providers()
+    for provider in providers:
+        if provider not in known:
+            raise ValueError(f"providers: {provider!r} is not an onnxruntime execution provider; known: {known}")
+    return list(providers)
+
+
+def check_threads(num_threads: object) -> int:
+    """``num_threads`` (0 = one per core), clamped with a warning to the cores available."""
+    num_threads = check_integer("num_threads", num_threads, minimum=0)
+    cores = available_cores()
+    if num_threads > cores:
+        # more intra-op threads than cores measured 10 to 70 times slower (they spin-wait on each other)
+        warnings.warn(f"num_threads={num_threads} is more than the {cores} cores here: using {cores}", stacklevel=3)
+        return cores
+    return num_threads
+
+
 def default_model_path(precision: str = "fp32") -> Path:
     """The model of ``precision`` (fp32, fp16 or int8) shipped inside the package."""
     if precision not in MODEL_FILES:
@@ -33,7 +87,7 @@ def default_model_path(precision: str = "fp32") -> Path:
 
 def resolve_precision(precision: str, providers: list[str]) -> str:
     """``auto`` -> fp16 when the CUDA provider leads ``providers``, else fp32; other values pass through."""
-    if precision not in PRECISIONS:
+    if not isinstance(precision, str) or precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     if precision != "auto":
         return precision
@@ -68,19 +122,31 @@ def default_providers() -> list[str]:
     return [p for p in ("CUDAExecutionProvider", "CPUExecutionProvider") if p in available]
 
 
+def _open(path: Path, options: ort.SessionOptions, providers: list[str]) -> ort.InferenceSession:
+    try:
+        return ort.InferenceSession(str(path), options, providers=providers)
+    except Exception as error:  # onnxruntime raises its own unexported types for bad files
+        raise ValueError(f"{path} is not an ONNX model onnxruntime can load: {error}") from error
+
+
 class DescriptorSession:
     """An onnxruntime session over a descriptor model.
 
     Args:
         model_path: ONNX file; the shipped model of ``precision`` when None.
         providers: onnxruntime execution providers, in priority order; :func:`default_providers` when None.
-        num_threads: intra-op threads for the CPU provider; 0 lets onnxruntime choose (one per core).
+        num_threads: intra-op threads for the CPU provider; 0 lets onnxruntime choose (one per core);
+            more than the cores available is clamped to them, with a warning.
         precision: which shipped model to load when ``model_path`` is None: fp32, fp16, int8, or auto
             (:func:`resolve_precision`).
 
     Raises:
         FileNotFoundError: the model file does not exist.
-        ValueError: the file lacks the cvmrdesc metadata or has an unexpected input shape.
+        IsADirectoryError: ``model_path`` is a folder.
+        TypeError: ``providers``, ``num_threads`` or ``precision`` is of the wrong type.
+        ValueError: a provider is not in this onnxruntime build, ``num_threads`` < 0, or the file is
+            not a loadable ONNX model, lacks the cvmrdesc metadata, holds metadata of the wrong type,
+            or has an input or output shape that disagrees with it.
     """
 
     def __init__(
@@ -90,23 +156,26 @@ class DescriptorSession:
         num_threads: int = 0,
         precision: str = "auto",
     ):
-        providers = providers or default_providers()
+        providers = default_providers() if providers is None else check_providers(providers)
         resolved = resolve_precision(precision, providers)
         path = Path(model_path) if model_path is not None else default_model_path(resolved)
+        if path.is_dir():
+            raise IsADirectoryError(f"model_path {path} is a folder, not an ONNX model file")
         if not path.is_file():
             raise FileNotFoundError(f"descriptor model not found: {path}")
         options = ort.SessionOptions()
-        options.intra_op_num_threads = num_threads
+        options.intra_op_num_threads = check_threads(num_threads)
         options.inter_op_num_threads = 1
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        self.session = ort.InferenceSession(str(path), options, providers=providers)
+        self.session = _open(path, options, providers)
         if model_path is None and precision == "auto" and self.session.get_providers()[0] != providers[0]:
             # the CUDA provider was asked for but did not load: the CPU runs the fp32 model instead
             resolved, path = "fp32", default_model_path("fp32")
-            self.session = ort.InferenceSession(str(path), options, providers=providers)
+            self.session = _open(path, options, providers)
         self.path, self.precision = path, resolved
         self.info = self._read_info()
         self._input = self.session.get_inputs()[0].name
+        self._check_output()
 
     def _read_info(self) -> ModelInfo:
         raw = self.session.get_modelmeta().custom_metadata_map
@@ -120,17 +189,38 @@ class DescriptorSession:
         missing = {"version", "patch_size", "support", "descriptor_size"} - meta.keys()
         if missing:
             raise ValueError(f"{self.path} is not a cvmrdesc model: metadata lacks {sorted(missing)}")
-        shape = self.session.get_inputs()[0].shape
-        if list(shape[1:]) != [1, meta["patch_size"], meta["patch_size"]]:
-            raise ValueError(f"{self.path}: input shape {shape} does not match patch_size {meta['patch_size']}")
-        return ModelInfo(
+        info = ModelInfo(
             str(meta["version"]),
-            int(meta["patch_size"]),
-            float(meta["support"]),
-            int(meta["descriptor_size"]),
+            self._entry(meta, "patch_size", int),
+            self._entry(meta, "support", float),
+            self._entry(meta, "descriptor_size", int),
             meta,
-            float(meta.get("max_anisotropy", 1.0)),
+            self._entry({"max_anisotropy": 1.0, **meta}, "max_anisotropy", float),
         )
+        if info.max_anisotropy < 1:
+            raise ValueError(f"{self.path}: metadata {META_PREFIX}max_anisotropy = {info.max_anisotropy} is below 1")
+        shape = self.session.get_inputs()[0].shape
+        if list(shape[1:]) != [1, info.patch_size, info.patch_size]:
+            raise ValueError(f"{self.path}: input shape {shape} does not match patch_size {info.patch_size}")
+        return info
+
+    def _entry(self, meta: dict, key: str, kind: type) -> int | float:
+        """Metadata entry ``key`` as a positive finite ``kind``, or a ValueError naming the file and key."""
+        value = meta[key]
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value > 0:
+            if kind is float or float(value).is_integer():
+                return kind(value)
+        raise ValueError(f"{self.path}: metadata {META_PREFIX}{key} = {value!r} is not a positive {kind.__name__}")
+
+    def _check_output(self) -> None:
+        """Run one blank patch: a model whose output is not (1, descriptor_size) fails here, not in compute."""
+        size = self.info.patch_size
+        shape = np.shape(self.session.run(None, {self._input: np.zeros((1, 1, size, size), np.float32)})[0])
+        if shape != (1, self.info.descriptor_size):
+            raise ValueError(
+                f"{self.path}: output shape {shape} for one patch disagrees with its metadata "
+                f"{META_PREFIX}descriptor_size = {self.info.descriptor_size}"
+            )
 
     @property
     def providers(self) -> list[str]:

@@ -1,8 +1,10 @@
 import cv2
 import numpy as np
+import onnx
 import pytest
 
 from cvmrdesc import MRDescExtractor
+from cvmrdesc.runtime import default_model_path
 from tests.conftest import warp_about_centre
 from train.evaluate.homography import corner_error
 
@@ -98,15 +100,124 @@ def test_bad_inputs(extractor, image, keypoints, error, message):
         extractor.compute(image, keypoints)
 
 
-@pytest.mark.parametrize("kwargs", [{"batch_size": 0}, {"support": -1.0}, {"fixed_size": 0}, {"max_anisotropy": 0.5}])
-def test_bad_options(kwargs):
-    with pytest.raises(ValueError):
+@pytest.mark.parametrize(
+    "kwargs, error",
+    [
+        ({"batch_size": 0}, ValueError),
+        ({"batch_size": 2.5}, TypeError),
+        ({"batch_size": float("nan")}, TypeError),
+        ({"batch_size": True}, TypeError),
+        ({"support": -1.0}, ValueError),
+        ({"support": float("inf")}, ValueError),
+        ({"fixed_size": 0}, ValueError),
+        ({"fixed_size": float("inf")}, ValueError),
+        ({"fixed_size": "48"}, TypeError),
+        ({"max_anisotropy": 0.5}, ValueError),
+        ({"max_anisotropy": float("nan")}, ValueError),
+        ({"oriented": "no"}, TypeError),
+        ({"oriented": None}, TypeError),
+        ({"detector": "sift"}, TypeError),
+        ({"providers": "CPUExecutionProvider"}, TypeError),
+        ({"providers": ["CPU"]}, ValueError),
+        ({"providers": []}, TypeError),
+        ({"num_threads": -1}, ValueError),
+        ({"num_threads": 1.5}, TypeError),
+        ({"precision": 16}, ValueError),
+    ],
+)
+def test_bad_options_fail_at_construction_naming_the_option(kwargs, error):
+    (name,) = kwargs
+    with pytest.raises(error, match=name):
         MRDescExtractor.create(**kwargs)
+
+
+def test_too_many_threads_are_clamped_with_a_warning(monkeypatch):
+    monkeypatch.setattr("cvmrdesc.runtime.available_cores", lambda: 2)
+    with pytest.warns(UserWarning, match="num_threads=64 is more than the 2 cores"):
+        extractor = MRDescExtractor.create(num_threads=64)
+    assert extractor.session.session.get_session_options().intra_op_num_threads == 2
 
 
 def test_missing_model_file(tmp_path):
     with pytest.raises(FileNotFoundError):
         MRDescExtractor.create(model_path=tmp_path / "none.onnx")
+    with pytest.raises(IsADirectoryError, match="is a folder"):
+        MRDescExtractor.create(model_path=tmp_path)
+    (tmp_path / "junk.onnx").write_bytes(b"not a model")
+    with pytest.raises(ValueError, match="junk.onnx is not an ONNX model"):
+        MRDescExtractor.create(model_path=tmp_path / "junk.onnx")
+
+
+def _edited_model(tmp_path, **entries):
+    model = onnx.load(str(default_model_path()))
+    for prop in model.metadata_props:
+        if prop.key.removeprefix("cvmrdesc.") in entries:
+            prop.value = entries[prop.key.removeprefix("cvmrdesc.")]
+    path = tmp_path / "edited.onnx"
+    onnx.save(model, str(path))
+    return path
+
+
+@pytest.mark.parametrize(
+    "entries, message",
+    [
+        ({"descriptor_size": "64"}, "output shape \\(1, 128\\) .*descriptor_size = 64"),
+        ({"support": '"wide"'}, "edited.onnx: metadata cvmrdesc.support = 'wide' is not a positive float"),
+        ({"patch_size": "96.5"}, "cvmrdesc.patch_size = 96.5 is not a positive int"),
+        ({"max_anisotropy": "-3"}, "cvmrdesc.max_anisotropy = -3"),
+    ],
+)
+def test_inconsistent_model_metadata_fails_at_load_naming_file_and_key(tmp_path, entries, message):
+    with pytest.raises(ValueError, match=message):
+        MRDescExtractor.create(model_path=_edited_model(tmp_path, **entries))
+
+
+@pytest.mark.parametrize(
+    "keypoint",
+    [
+        cv2.KeyPoint(1e30, 5, 10),
+        cv2.KeyPoint(100, 100, 3e38),
+        cv2.KeyPoint(1e30, 1e30, 1e30, 45),
+        cv2.KeyPoint(-1e30, 100, 1e-30),
+        cv2.KeyPoint(100, 100, 1e-30, 359.9),
+    ],
+)
+def test_every_finite_keypoint_gets_a_finite_row(extractor, photo, keypoint):
+    _, desc = extractor.compute(photo, [keypoint, cv2.KeyPoint(256, 256, 12)])
+    assert np.isfinite(desc).all()
+
+
+def test_huge_fixed_size_gives_finite_rows(photo):
+    _, desc = MRDescExtractor.create(fixed_size=1e30, num_threads=1).compute(photo, sift_keypoints(photo, 20))
+    assert np.isfinite(desc).all()
+
+
+def test_regions_off_the_image_get_zero_rows_that_match_nothing(extractor, photo):
+    H = warp_about_centre(photo.shape, 10, 0.9)
+    warped = cv2.warpPerspective(photo, H, photo.shape[::-1])
+    off = [cv2.KeyPoint(-200, 100, 10, 30), cv2.KeyPoint(900, 900, 8, 0), cv2.KeyPoint(256, -300, 20, 90)]
+    edge = cv2.KeyPoint(-20, 100, 10, 30)  # partly inside: described, from mirrored content beyond the border
+    k1, d1 = extractor.compute(photo, list(sift_keypoints(photo, 500)) + off + [edge])
+    _, d2 = extractor.compute(warped, sift_keypoints(warped, 500))
+    assert not d1[-4:-1].any() and d1[-1].any()
+    nearest_real = np.linalg.norm(d1[-4:-1, None] - d2[None], axis=2).min()
+    assert nearest_real > 2.0  # beyond the contrastive margin that separates matches from non-matches
+    matched = {m.queryIdx for m in cv2.BFMatcher(cv2.NORM_L2, crossCheck=True).match(d1, d2)}
+    assert matched.isdisjoint(range(len(k1) - 4, len(k1) - 1))
+    assert len(matched) > 100
+
+
+def test_any_intensity_scale_gives_the_same_keypoints_and_descriptors(extractor, photo):
+    keypoints = extractor.detect(photo)
+    _, ref = extractor.compute(photo, keypoints)
+    for image in (
+        photo.astype(np.float32),  # floats in [0, 255]
+        photo.astype(np.float32) / 255 * 1e-3,  # a very dark float rendering
+        photo.astype(np.uint16) * 16,  # 12-bit sensor data
+    ):
+        found = extractor.detect(image)
+        assert [k.pt for k in found] == [k.pt for k in keypoints]
+        np.testing.assert_allclose(extractor.compute(image, keypoints)[1], ref, rtol=1e-3, atol=1e-3)
 
 
 def test_detect_and_compute(extractor, photo):
