@@ -13,6 +13,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from train.checkpoint import CheckpointError, load_weights
+
 PATCH_SIZE = 32
 
 
@@ -41,9 +43,17 @@ class TFeat(nn.Module):
 
     @classmethod
     def load(cls, path: str | Path) -> TFeat:
-        """A TFeat or HardTFeat model (eval mode) from a weights file; the layout is told by its keys."""
-        state = torch.load(path, map_location="cpu", weights_only=False)
+        """A TFeat or HardTFeat model (eval mode) from a weights file; the layout is told by its keys.
+
+        The file is read weights-only (nothing in it is run): a state dict, or a dict with ``state_dict``.
+
+        Raises:
+            CheckpointError: the file is missing, unsafe or not TFeat weights (the message names it).
+        """
+        state = load_weights(path)
         state = state.get("state_dict", state)
+        if not isinstance(state, dict) or not any(k in state for k in ("classifier.1.weight", "descr.0.weight")):
+            raise CheckpointError(f"{path}: no TFeat or HardTFeat weights (descr.0 or classifier.1) in it")
         hard = "classifier.1.weight" in state
         model = cls(hard)
         model.load_state_dict(
