@@ -58,3 +58,78 @@ def test_fp16_and_int8_siblings_stay_close_to_fp32(tmp_path):
     assert parity(model, tmp_path / "m8.onnx", patches) < 0.1
     int8 = DescriptorSession(tmp_path / "m8.onnx").info
     assert int8.metadata["precision"] == "int8" and int8.max_anisotropy == 1.0  # no entry: square regions
+
+
+def training_checkpoint(path, **extra) -> None:
+    """A checkpoint laid out as train.train saves best.pt (tensors and plain data only)."""
+    from dataclasses import asdict
+
+    from train.train import TrainConfig, build_model
+
+    config = TrainConfig(out="runs/x", scenes=["scenes/a"], command=["python", "-m", "train.train"])
+    torch.manual_seed(0)
+    model = build_model(config).eval()
+    ckpt = {"model": model.state_dict(), "config": asdict(config), "step": 3, "support": 9.0, "max_anisotropy": 1.0}
+    torch.save({**ckpt, "epoch": 1, "minutes": 0.1, "val_fpr95": 0.2, "val_matching_score": None, **extra}, path)
+
+
+def test_crafted_checkpoint_is_refused_and_not_run(tmp_path, capsys):
+    import pytest
+
+    from tests.crafted import crafted_torch_file
+    from train.checkpoint import CheckpointError
+    from train.export import load_checkpoint, main
+
+    marker = tmp_path / "marker"
+    path = crafted_torch_file(tmp_path / "best.pt", marker, "model", config={"bank_channels": [16, 32, 32]})
+    with pytest.raises(CheckpointError, match="best.pt"):
+        load_checkpoint(path)
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--checkpoint", str(path), "--out", str(tmp_path / "models" / "m.onnx")])
+    assert exit_info.value.code == 2 and "best.pt" in capsys.readouterr().err
+    assert not marker.exists() and not (tmp_path / "models").exists()
+
+
+def fast_export(monkeypatch) -> None:
+    """Calibrate and check on few patches, to keep the CLI tests short."""
+    import train.export as module
+
+    patches = real_patches(9.0, 64)
+    monkeypatch.setattr(module, "calibration_patches", lambda *a, **k: patches)
+    monkeypatch.setattr(module, "real_patches", lambda *a, **k: patches)
+
+
+def test_export_cli_replaces_the_models_only_with_overwrite_and_after_every_check(tmp_path, monkeypatch, capsys):
+    import pytest
+
+    import train.export as module
+
+    fast_export(monkeypatch)
+    training_checkpoint(tmp_path / "best.pt")
+    models = tmp_path / "models"
+    models.mkdir()
+    names = ("m.onnx", "m-fp16.onnx", "m-int8.onnx")
+    for name in names:
+        (models / name).write_bytes(b"shipped " + name.encode())
+    before = {name: (models / name).read_bytes() for name in names}
+    command = ["--checkpoint", str(tmp_path / "best.pt"), "--out", str(models / "m.onnx")]
+    with pytest.raises(SystemExit) as exit_info:  # existing models: refused without --overwrite, before any work
+        module.main(command)
+    assert exit_info.value.code == 2 and "--overwrite" in capsys.readouterr().err
+
+    # a failing parity check (here of int8) leaves all three models as they were, and no temporary file
+    real_parity = module.parity
+    monkeypatch.setattr(
+        module, "parity", lambda model, path, p: 1.0 if "int8" in str(path) else real_parity(model, path, p)
+    )
+    with pytest.raises(SystemExit, match="int8"):
+        module.main([*command, "--overwrite"])
+    assert {name: (models / name).read_bytes() for name in names} == before
+    assert sorted(p.name for p in models.iterdir()) == sorted(names)
+
+    monkeypatch.setattr(module, "parity", real_parity)
+    module.main([*command, "--overwrite"])
+    assert sorted(p.name for p in models.iterdir()) == sorted(names)
+    for name, precision in zip(names, ("fp32", "fp16", "int8")):
+        info = DescriptorSession(models / name).info
+        assert info.metadata["precision"] == precision and info.support == 9.0 and info.metadata["training_steps"] == 3

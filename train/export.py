@@ -1,7 +1,7 @@
 """Export a trained MRDescNet to ONNX for the runtime, with its metadata, and check parity.
 
 ``python -m train.export --checkpoint runs/NAME/best.pt --out cvmrdesc/models/mrdesc.onnx
-[--calibration SCENE]`` writes the fp32 model and, beside it, ``mrdesc-fp16.onnx`` (fp16 weights and
+[--calibration SCENE] [--overwrite]`` writes the fp32 model and, beside it, ``mrdesc-fp16.onnx`` (fp16 weights and
 arithmetic behind float32 input and output, for GPUs) and ``mrdesc-int8.onnx`` (static QDQ
 quantization, per-channel int8 weights and uint8 activations, calibrated on real patches).
 """
@@ -9,6 +9,7 @@ quantization, per-channel int8 weights and uint8 activations, calibrated on real
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import json
 import tempfile
@@ -24,8 +25,10 @@ from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantTy
 from onnxruntime.quantization.shape_inference import quant_pre_process
 from torch import nn
 
+from cvmrdesc.files import atomic_file, check_output
 from cvmrdesc.patches import PATCH_SIZE, PatchSampler, keypoint_geometry, to_gray_float
 from cvmrdesc.runtime import META_PREFIX
+from train.checkpoint import load_weights
 from train.losses import MARGIN
 from train.model import MRDescNet
 from train.scenes.ps import read_ps
@@ -34,8 +37,13 @@ MODEL_VERSION = "0.4.0"
 
 
 def load_checkpoint(path: str | Path) -> tuple[MRDescNet, dict]:
-    """Model (eval mode) and the checkpoint's dictionary (config, step, validation score)."""
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    """Model (eval mode) and the checkpoint's dictionary (config, step, validation score).
+
+    Raises:
+        CheckpointError: the file is missing, unsafe (read weights-only: nothing in it is run) or not a
+            training checkpoint; the message names it.
+    """
+    ckpt = load_weights(path, keys=("model", "config"))
     config = ckpt["config"]
     model = MRDescNet(
         tuple(config["bank_channels"]),
@@ -180,6 +188,15 @@ def model_metadata(ckpt: dict, model: MRDescNet, support: float | None = None) -
     }
 
 
+def sibling_paths(out: Path) -> dict[str, Path]:
+    """The three files one export writes: ``out`` (fp32) and its fp16 and int8 siblings."""
+    return {
+        "fp32": out,
+        "fp16": out.with_name(out.stem + "-fp16.onnx"),
+        "int8": out.with_name(out.stem + "-int8.onnx"),
+    }
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", required=True)
@@ -187,23 +204,40 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--support", type=float, help="support factor for the runtime (default: the training one)")
     p.add_argument("--tolerance", type=float, default=1e-4, help="largest relative parity error of fp32")
     p.add_argument("--calibration", help="PS scene whose patches calibrate int8 (default: a scikit-image photo)")
+    p.add_argument("--overwrite", action="store_true", help="replace existing models (the shipped ones on re-export)")
     args = p.parse_args(argv)
-    model, ckpt = load_checkpoint(args.checkpoint)
-    metadata = model_metadata(ckpt, model, args.support)
     out = Path(args.out)
-    export(model, out, {**metadata, "precision": "fp32"})
-    siblings = {"fp16": out.with_name(out.stem + "-fp16.onnx"), "int8": out.with_name(out.stem + "-int8.onnx")}
-    export(model, siblings["fp16"], {**metadata, "precision": "fp16"}, half=True)
-    calibration = calibration_patches(args.calibration, metadata["support"], metadata["max_anisotropy"])
-    quantize_int8(out, siblings["int8"], calibration, {**metadata, "precision": "int8"})
-    check = real_patches(metadata["support"], max_anisotropy=metadata["max_anisotropy"])
-    errors = {"fp32": parity(model, out, check), **{k: parity(model, p, check) for k, p in siblings.items()}}
-    print(json.dumps({"out": str(out), "relative_error": errors, **metadata}, indent=1))
-    # fp16 rounds every activation; int8 quantizes them: looser, but still a check of the graphs
-    tolerances = {"fp32": args.tolerance, "fp16": 1e-2, "int8": 0.1}
-    for precision, error in errors.items():
-        if error > tolerances[precision]:
-            raise SystemExit(f"{precision}: onnxruntime and torch disagree, relative error {error:.2e}")
+    targets = sibling_paths(out)
+    inputs = [args.checkpoint] + ([args.calibration] if args.calibration else [])
+    try:  # every input and output checked before the export
+        model, ckpt = load_checkpoint(args.checkpoint)
+        if args.calibration:
+            read_ps(args.calibration)
+        for target in targets.values():
+            check_output(target, inputs, args.overwrite)
+    except (ValueError, OSError) as error:
+        p.error(str(error))
+    except RuntimeError as error:  # load_state_dict: weights of another architecture
+        p.error(f"{args.checkpoint}: weights do not fit the architecture of its config ({error})")
+    metadata = model_metadata(ckpt, model, args.support)
+    # all three are written beside their targets under temporary names and moved in only when every check passed
+    with contextlib.ExitStack() as stack:
+        partial = {k: stack.enter_context(atomic_file(t, args.overwrite)) for k, t in targets.items()}
+        export(model, partial["fp32"], {**metadata, "precision": "fp32"})
+        export(model, partial["fp16"], {**metadata, "precision": "fp16"}, half=True)
+        calibration = calibration_patches(args.calibration, metadata["support"], metadata["max_anisotropy"])
+        quantize_int8(partial["fp32"], partial["int8"], calibration, {**metadata, "precision": "int8"})
+        check = real_patches(metadata["support"], max_anisotropy=metadata["max_anisotropy"])
+        errors = {k: parity(model, path, check) for k, path in partial.items()}
+        print(json.dumps({"out": str(out), "relative_error": errors, **metadata}, indent=1))
+        # fp16 rounds every activation; int8 quantizes them: looser, but still a check of the graphs
+        tolerances = {"fp32": args.tolerance, "fp16": 1e-2, "int8": 0.1}
+        for precision, error in errors.items():
+            if error > tolerances[precision]:
+                raise SystemExit(
+                    f"{precision}: onnxruntime and torch disagree, relative error {error:.2e}; "
+                    f"{', '.join(str(t) for t in targets.values())} left as they were"
+                )
 
 
 if __name__ == "__main__":
