@@ -54,3 +54,34 @@ def test_pairs_cli_on_a_ps_scene(tmp_path):
     pairs_main([str(tmp_path / "s"), "--descriptors", "mrdesc", "sift", "--out", str(tmp_path / "o")])
     fpr95 = json.loads((tmp_path / "o" / "results.json").read_text())["fpr95"]
     assert fpr95["mrdesc"] < 0.5 and fpr95["sift"] < 0.5
+
+
+@pytest.mark.parametrize(
+    "file, content, says",
+    [
+        ("test_pairs.txt", "0 1 1\n5 250 0\n", "patch index 250"),
+        ("test_pairs.txt", "0 1 2\n", "labels"),
+        ("matches.txt", "0 60\n", "patch index 60"),
+        ("info.txt", "1 0 10 10 4 0\n", "1 info rows"),
+        ("info.txt", "1 0 10\n", "columns"),
+    ],
+)
+def test_read_ps_names_the_file_that_disagrees_with_the_patches(tmp_path, file, content, says):
+    write_ps(tmp_path / "s", small_scene())  # 60 patches
+    (tmp_path / "s" / file).write_text(content)
+    with pytest.raises(ValueError, match=says) as error:
+        read_ps(tmp_path / "s")
+    assert file in str(error.value)
+
+
+def test_pairs_cli_refuses_a_scene_with_stale_test_pairs(tmp_path, capsys):
+    scene = small_scene()
+    write_ps(tmp_path / "s", scene)
+    # test pairs left from an earlier, larger scene in the same folder
+    np.savetxt(tmp_path / "s" / "test_pairs.txt", np.c_[np.arange(40), np.arange(40) + 100, np.ones(40, int)], fmt="%d")
+    with pytest.raises(SystemExit) as exit_info:
+        pairs_main([str(tmp_path / "s"), "--descriptors", "sift"])
+    assert exit_info.value.code == 2 and "test_pairs.txt" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:
+        pairs_main([str(tmp_path / "missing"), "--descriptors", "sift"])
+    assert exit_info.value.code == 2 and "missing" in capsys.readouterr().err

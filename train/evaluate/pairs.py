@@ -16,6 +16,7 @@ import numpy as np
 
 BROWN_PATCH = 64
 BROWN_GRID = 16
+DESCRIPTORS = ("mrdesc", "mrdesc-int8", "tfeat", "hardtfeat", "sift")
 
 
 def roc_curve(distances: np.ndarray, matching: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -60,16 +61,28 @@ class PatchPairs:
 
 
 def read_brown(folder: str | Path, pairs_file: str) -> PatchPairs:
-    """Read a PhotoTour scene (``folder`` with patches*.bmp, info.txt and ``pairs_file``)."""
+    """Read a PhotoTour scene (``folder`` with patches*.bmp, info.txt and ``pairs_file``).
+
+    Raises:
+        FileNotFoundError, NotADirectoryError: no such folder or file. ValueError, ImageReadError: a file is
+            unreadable or disagrees with the others (pair indices outside the patches); the message names it.
+    """
+    from cvmrdesc.files import read_image
+
     folder = Path(folder)
+    if not folder.is_dir():
+        raise (NotADirectoryError if folder.exists() else FileNotFoundError)(f"not a PhotoTour folder: {folder}")
+    for name in ("info.txt", pairs_file):
+        if not (folder / name).is_file():
+            raise FileNotFoundError(f"{folder / name}: no such file")
     point_ids = np.loadtxt(folder / "info.txt", dtype=np.int64, usecols=0, ndmin=1)
     sheets = sorted(folder.glob("patches*.bmp"))
     if not sheets:
         raise FileNotFoundError(f"no patches*.bmp in {folder}")
     tiles = []
     for sheet_path in sheets:
-        sheet = cv2.imread(str(sheet_path), cv2.IMREAD_GRAYSCALE)
-        if sheet is None or sheet.shape != (BROWN_GRID * BROWN_PATCH,) * 2:
+        sheet = read_image(sheet_path, cv2.IMREAD_GRAYSCALE)
+        if sheet.shape != (BROWN_GRID * BROWN_PATCH,) * 2:
             raise ValueError(f"{sheet_path} is not a {BROWN_GRID}x{BROWN_GRID} sheet of {BROWN_PATCH}px patches")
         grid = sheet.reshape(BROWN_GRID, BROWN_PATCH, BROWN_GRID, BROWN_PATCH).swapaxes(1, 2)
         tiles.append(grid.reshape(-1, BROWN_PATCH, BROWN_PATCH))
@@ -77,7 +90,11 @@ def read_brown(folder: str | Path, pairs_file: str) -> PatchPairs:
     if len(patches) < len(point_ids):
         raise ValueError(f"{len(point_ids)} patches listed in info.txt but {len(patches)} in the sheets")
     table = np.loadtxt(folder / pairs_file, dtype=np.int64, ndmin=2)
+    if table.shape[1] < 5:
+        raise ValueError(f"{folder / pairs_file}: {table.shape[1]} columns, expected patch1 point1 _ patch2 point2 ...")
     pairs = table[:, [0, 3]]
+    if len(pairs) and (pairs.min() < 0 or pairs.max() >= len(patches)):
+        raise ValueError(f"{folder / pairs_file}: patch index outside the {len(patches)} patches")
     return PatchPairs(patches, point_ids, pairs, table[:, 1] == table[:, 4])
 
 
@@ -141,12 +158,20 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("folder", help="PS scene (patches.npy, test_pairs.txt) or PhotoTour scene (patches*.bmp, info.txt)")
     p.add_argument("--pairs", help="PhotoTour pairs file in the folder, e.g. m50_100000_100000_0.txt")
-    p.add_argument("--descriptors", nargs="+", default=["mrdesc", "sift"])
+    p.add_argument("--descriptors", nargs="+", default=["mrdesc", "sift"], choices=DESCRIPTORS)
     p.add_argument("--model", help="ONNX model for mrdesc")
     p.add_argument("--weights-dir", help="folder with the TFeat weights")
     p.add_argument("--out", help="folder for results.json and roc.png")
     args = p.parse_args(argv)
-    data = read_brown(args.folder, args.pairs) if args.pairs else read_ps_pairs(args.folder)
+    try:  # the pairs and every weights file checked before any description
+        data = read_brown(args.folder, args.pairs) if args.pairs else read_ps_pairs(args.folder)
+        for name in set(args.descriptors) & {"tfeat", "hardtfeat"}:
+            from train.evaluate.descriptors import weights_path
+            from train.evaluate.tfeat import TFeat
+
+            TFeat.load(weights_path(args.weights_dir, "tfeat-liberty.params" if name == "tfeat" else "hardtfeat.pth"))
+    except (ValueError, OSError) as error:
+        p.error(str(error))
     used = np.unique(data.pairs)
     index = np.full(len(data.patches), -1)
     index[used] = np.arange(len(used))
