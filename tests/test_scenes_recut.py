@@ -61,3 +61,25 @@ def test_recut_refuses_single_image_scenes_and_changed_sources(multiview_scene, 
     (scene_dir / "scene.json").write_text(json.dumps({**stats, "kind": "single-image"}))
     with pytest.raises(ValueError, match="only multi-view"):
         recut_scene(scene_dir, tmp_path / "out")
+
+
+def test_recut_refuses_an_existing_output_and_rebuilds_it_afresh(multiview_scene, tmp_path):
+    scene_dir, _ = multiview_scene
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "stale.txt").write_text("an earlier scene")
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        recut_scene(scene_dir, out)
+    assert (out / "stale.txt").exists()
+    recut_scene(scene_dir, out, overwrite=True)
+    assert not (out / "stale.txt").exists() and len(read_ps(out).patches) == len(read_ps(scene_dir).patches)
+    with pytest.raises(FileExistsError, match="input"):  # never onto the scene it reads
+        recut_scene(scene_dir, scene_dir, overwrite=True)
+
+
+def test_recut_cli_names_a_missing_scene(tmp_path, capsys):
+    from train.scenes.recut import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main([str(tmp_path / "missing"), "--out", str(tmp_path / "out")])
+    assert exit_info.value.code == 2 and "missing" in capsys.readouterr().err

@@ -92,3 +92,78 @@ def test_kermit_scene_is_consistent_and_deterministic(tmp_path):
     finally:
         cv2.setNumThreads(threads)
     np.testing.assert_array_equal(read_ps(tmp_path / "b").info, scene.info)
+
+
+def truncated_jpeg(path: Path, image: np.ndarray) -> None:
+    """A JPEG cut short halfway: OpenCV decodes it (grey below the cut) and says so only on stderr."""
+    data = cv2.imencode(".jpg", image)[1].tobytes()
+    path.write_bytes(data[: len(data) // 2])
+
+
+def test_truncated_images_are_skipped_with_a_warning_naming_them(tmp_path, photo, caplog):
+    cv2.imwrite(str(tmp_path / "a.png"), photo)
+    truncated_jpeg(tmp_path / "b.jpg", photo)
+    assert cv2.imread(str(tmp_path / "b.jpg")) is not None  # what the builder used to take as a whole image
+    names, _ = readable_images(tmp_path)
+    assert names == ["a.png"] and "b.jpg" in caplog.text and "truncated" in caplog.text
+
+
+def corner_images(folder: Path) -> Path:
+    from tests.test_reconstruct import render_corner_scene
+
+    render_corner_scene(folder, num_views=4)
+    return folder / "images"
+
+
+def test_existing_work_and_scene_folders_are_refused_before_any_work(tmp_path, photo):
+    images = tmp_path / "images"
+    images.mkdir()
+    for k in range(2):
+        cv2.imwrite(str(images / f"{k}.png"), photo)
+    work = tmp_path / "work"
+    (work / "sparse" / "1").mkdir(parents=True)
+    (work / "database.db").write_bytes(b"someone's COLMAP database")
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        build_scene(images, tmp_path / "scene", support=9.0, work_dir=work)
+    assert (work / "database.db").read_bytes() == b"someone's COLMAP database" and (work / "sparse" / "1").is_dir()
+    (tmp_path / "scene").mkdir()
+    (tmp_path / "scene" / "test_pairs.txt").write_text("0 1 1\n")
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        build_scene(images, tmp_path / "scene", support=9.0)
+    assert (tmp_path / "scene" / "test_pairs.txt").read_text() == "0 1 1\n"
+
+
+def test_cli_errors_name_the_folder(tmp_path, photo, capsys):
+    from train.scenes.sfm import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main([str(tmp_path / "missing"), "--out", str(tmp_path / "scene")])
+    assert exit_info.value.code == 2 and "missing" in capsys.readouterr().err
+    (tmp_path / "scene").mkdir()
+    (tmp_path / "scene" / "patches.npy").write_bytes(b"old")
+    cv2.imwrite(str(tmp_path / "a.png"), photo)
+    with pytest.raises(SystemExit) as exit_info:
+        main([str(tmp_path), "--out", str(tmp_path / "scene")])
+    assert exit_info.value.code == 2 and "--overwrite" in capsys.readouterr().err
+
+
+def test_rebuilt_scene_and_work_folder_hold_nothing_of_the_old_ones(tmp_path):
+    images = corner_images(tmp_path / "corner")
+    scene, work = tmp_path / "scene", tmp_path / "work"
+    for folder in (scene, work / "sparse" / "1"):
+        folder.mkdir(parents=True)
+    (scene / "test_pairs.txt").write_text("0 99999 1\n")  # a stale file of an earlier build
+    (work / "database.db").write_bytes(b"stale")
+    stats = build_scene(images, scene, support=9.0, num_keypoints=800, work_dir=work, overwrite=True)
+    assert sorted(p.name for p in scene.iterdir()) == [
+        "info.txt",
+        "matches.txt",
+        "patches.npy",
+        "scene.json",
+        "test_pairs.txt",
+    ]
+    rebuilt = read_ps(scene)  # the new test pairs, consistent with the new patches
+    assert len(rebuilt.test_pairs) == stats["num_test_pairs"] and rebuilt.test_pairs[:, :2].max() < len(rebuilt.patches)
+    assert stats["num_registered"] == 4 and not (work / "sparse" / "1").exists()
+    assert (work / "database.db").read_bytes()[:6] == b"SQLite" and (work / "sparse" / "0").is_dir()
+    assert not [p for p in tmp_path.iterdir() if ".partial-" in p.name]

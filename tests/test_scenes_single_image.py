@@ -105,3 +105,40 @@ def test_build_scene_writes_a_ps_scene_of_the_training_photos(tmp_path):
     # per photo: at most 20 source-warp pairs per warp, plus warp-warp pairs of points matched in both
     assert len(scene.matches) <= 3 * 3 * 20 and scene.patches.shape[1:] == (96, 96)
     assert json.loads((tmp_path / "scene" / "scene.json").read_text())["num_patches"] == len(pid)
+
+
+def test_rebuild_refuses_an_existing_scene_and_starts_afresh_with_overwrite(tmp_path, caplog):
+    import json
+
+    from skimage import data
+
+    from tests.test_scenes_sfm import truncated_jpeg
+    from train.scenes.ps import read_ps
+
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for name in ("astronaut", "coffee", "chelsea"):  # astronaut: index 0, held out
+        cv2.imwrite(str(photos / f"{name}.png"), cv2.cvtColor(getattr(data, name)(), cv2.COLOR_RGB2BGR))
+    truncated_jpeg(photos / "broken.jpg", data.camera())
+    scene = tmp_path / "scene"
+    scene.mkdir()
+    (scene / "test_pairs.txt").write_text("0 99999 1\n")  # left by an earlier multi-view scene
+    options = {"support": 9.0, "max_side": 200, "max_pairs": 12, "holdout_every": 100}
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        build_scene(photos, scene, **options)
+    assert (scene / "test_pairs.txt").read_text() == "0 99999 1\n"
+    stats = build_scene(photos, scene, overwrite=True, **options)
+    # sorted: astronaut (held out), broken (truncated: skipped, named), chelsea, coffee
+    assert stats["num_photos"] == 3 and stats["num_scenes"] == 2
+    assert "broken.jpg" in caplog.text and "truncated" in caplog.text
+    assert not (scene / "test_pairs.txt").exists() and read_ps(scene).test_pairs is None
+    assert json.loads((scene / "scene.json").read_text())["num_patches"] == len(read_ps(scene).patches)
+
+
+def test_cli_names_a_missing_photo_folder(tmp_path, capsys):
+    from train.scenes.single_image import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main([str(tmp_path / "missing"), "--out", str(tmp_path / "scene")])
+    assert exit_info.value.code == 2 and "missing" in capsys.readouterr().err
+    assert not (tmp_path / "scene").exists()

@@ -17,7 +17,6 @@ matching pair) and the scale range (log2 of the keypoint size ratio) in ``scene.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import logging
 import tempfile
@@ -32,12 +31,12 @@ import pycolmap
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
+from cvmrdesc.files import ImageReadError, atomic_dir, check_output, list_images, read_image
 from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
 from train.evaluate.homography import mutual_nearest
 from train.scenes.ps import PSScene, to_uint8, write_ps
 
 LOG = logging.getLogger("train.scenes.sfm")
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".ppm", ".pgm", ".tif", ".tiff")
 TEST_PAIRS = 25_000
 
 
@@ -155,12 +154,18 @@ def rootsift(descriptors: np.ndarray) -> np.ndarray:
 
 
 def readable_images(folder: Path) -> tuple[list[str], dict[str, np.ndarray]]:
-    """Sorted names and grey images of the readable images in ``folder``; unreadable ones are skipped with a warning."""
+    """Sorted names and grey images of the whole, readable images in ``folder``; unreadable or truncated
+    ones are skipped with a warning naming each (:func:`cvmrdesc.files.read_image`).
+
+    Raises:
+        FileNotFoundError, NotADirectoryError: ``folder`` is missing or not a folder.
+    """
     names, images = [], {}
-    for path in sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES):
-        image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-        if image is None:
-            LOG.warning("skipping unreadable image %s", path)
+    for path in list_images(folder):
+        try:
+            image = read_image(path, cv2.IMREAD_GRAYSCALE)
+        except ImageReadError as error:
+            LOG.warning("skipping %s", error)
             continue
         names.append(path.name)
         images[path.name] = image
@@ -229,8 +234,12 @@ def build_scene(
     seed: int = 0,
     work_dir: str | Path | None = None,
     max_anisotropy: float = 1.0,
+    overwrite: bool = False,
 ) -> dict:
     """Build a PS scene in ``out`` from the images in ``image_dir`` and return its statistics (``scene.json``).
+
+    The scene is built in a fresh temporary folder beside ``out`` and moved into place when complete, so
+    nothing of an earlier scene stays in it; so is ``work_dir`` (COLMAP's database and models), when given.
 
     Args:
         support: support factor of the patches, in units of ``kp.size`` (training must use the same).
@@ -241,8 +250,20 @@ def build_scene(
             matching pairs per point at ``max_track * (max_track - 1) / 2``.
         seed: fixes COLMAP, the point subset and the test pairs.
         max_anisotropy: affine shape normalisation of the patches (see :class:`cvmrdesc.patches.PatchSampler`).
+        overwrite: replace an existing ``out`` (a non-empty folder) and ``work_dir``; refused otherwise.
+
+    Raises:
+        OutputExistsError: ``out`` or ``work_dir`` exists and ``overwrite`` is False, or is, or holds, the
+            images (checked before any work).
+        FileNotFoundError, NotADirectoryError: ``image_dir`` is missing, not a folder, or has fewer than two
+            readable images.
     """
     image_dir = Path(image_dir)
+    check_output(out, [image_dir], overwrite)
+    if work_dir is not None:
+        check_output(work_dir, [image_dir, out], overwrite)
+        if Path(out).resolve() in Path(work_dir).resolve().parents:
+            raise ValueError(f"--work {work_dir} is inside --out {out}: choose a folder outside the scene")
     names, images = readable_images(image_dir)
     if len(names) < 2:
         raise FileNotFoundError(f"need at least two readable images in {image_dir}")
@@ -252,7 +273,7 @@ def build_scene(
     for name in tqdm(names, desc="SIFT", mininterval=5):
         keypoints[name], raw = sift.detectAndCompute(images[name], None)
         descriptors[name] = rootsift(raw)
-    with tempfile.TemporaryDirectory() if work_dir is None else contextlib.nullcontext(work_dir) as root:
+    with tempfile.TemporaryDirectory() if work_dir is None else atomic_dir(work_dir, overwrite) as root:
         model = sparse_reconstruction(
             image_dir,
             names,
@@ -306,7 +327,6 @@ def build_scene(
     log_scale = np.abs(np.log2(info_array[matches[:, 1], 4] / info_array[matches[:, 0], 4]))
 
     scene = PSScene(patch_array, info_array, matches, labelled_test_pairs(matches, info_array, rng, TEST_PAIRS))
-    write_ps(out, scene)
     stats = {
         "kind": "multi-view",
         "source": str(image_dir),
@@ -333,7 +353,9 @@ def build_scene(
             "seconds": round(model.matching_s + model.verification_s + model.mapping_s, 1),
         },
     }
-    (Path(out) / "scene.json").write_text(json.dumps(stats, indent=1))
+    with atomic_dir(out, overwrite) as partial:
+        write_ps(partial, scene)
+        (partial / "scene.json").write_text(json.dumps(stats, indent=1))
     return stats
 
 
@@ -348,23 +370,26 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--max-points", type=int, default=20_000)
     p.add_argument("--max-track", type=int, default=6)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--work", help="keep COLMAP's database and models here (default: a temporary folder)")
+    p.add_argument("--work", help="keep COLMAP's database and models here, built afresh (default: a temporary folder)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out scene and --work folder")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     folder = Path(args.images)
     folder = folder / "images" if (folder / "images").is_dir() else folder
-    stats = build_scene(
-        folder,
-        args.out,
-        args.support,
-        args.keypoints,
-        args.overlap,
-        args.max_points,
-        args.max_track,
-        args.seed,
-        args.work,
-        args.max_anisotropy,
-    )
+    try:
+        list_images(folder)
+        check_output(args.out, [folder], args.overwrite)
+        if args.work:
+            check_output(args.work, [folder, args.out], args.overwrite)
+            if Path(args.out).resolve() in Path(args.work).resolve().parents:
+                raise ValueError(f"--work {args.work} is inside --out {args.out}: choose a folder outside the scene")
+    except (ValueError, OSError) as error:
+        p.error(str(error))
+    options = (args.keypoints, args.overlap, args.max_points, args.max_track, args.seed, args.work)
+    try:
+        stats = build_scene(folder, args.out, args.support, *options, args.max_anisotropy, args.overwrite)
+    except FileNotFoundError as error:  # fewer than two readable images
+        p.error(str(error))
     print(json.dumps({k: v for k, v in stats.items() if k != "images"}, indent=1))
 
 

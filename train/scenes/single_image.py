@@ -25,13 +25,14 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from cvmrdesc import files
+from cvmrdesc.files import ImageReadError, atomic_dir, check_output, read_image
 from cvmrdesc.patches import PatchSampler, rotation_matrices, to_gray_float
 from train.evaluate.homography import project
 from train.scenes.ps import PSScene, to_uint8, write_ps
 from train.scenes.sfm import split_tracks, track_pairs
 
 LOG = logging.getLogger(__name__)
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".ppm", ".pgm", ".tif", ".tiff")
 
 
 @dataclass
@@ -61,15 +62,21 @@ class Scene:
 
 
 def list_images(folder: str | Path) -> list[Path]:
-    """Image files under ``folder`` (recursive), sorted for determinism."""
-    return sorted(p for p in Path(folder).rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES)
+    """Image files under ``folder`` (recursive), sorted for determinism.
+
+    Raises:
+        FileNotFoundError, NotADirectoryError: ``folder`` is missing or not a folder.
+    """
+    return files.list_images(folder, recursive=True)
 
 
 def load_gray(path: str | Path, max_side: int) -> np.ndarray | None:
-    """Read an image as uint8 grey, shrunk so its longer side is at most ``max_side``; None if unreadable."""
-    image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if image is None:
-        LOG.warning("skipping unreadable image %s", path)
+    """Read an image as uint8 grey, shrunk so its longer side is at most ``max_side``; None, with a
+    warning naming the file, if it is unreadable or truncated (:func:`cvmrdesc.files.read_image`)."""
+    try:
+        image = read_image(path, cv2.IMREAD_GRAYSCALE)
+    except ImageReadError as error:
+        LOG.warning("skipping %s", error)
         return None
     scale = max_side / max(image.shape)
     if scale < 1:
@@ -282,8 +289,12 @@ def build_scene(
     processes: int = 1,
     max_tilt: float = 1.0,
     max_anisotropy: float = 1.0,
+    overwrite: bool = False,
 ) -> dict:
     """Write the single-image scenes of the training photos under ``photos`` as one PS scene in ``out``.
+
+    The scene is built in a fresh temporary folder beside ``out`` and moved into place when complete, so
+    nothing of an earlier scene (a stale ``test_pairs.txt``) stays in it.
 
     Args:
         support: support factor of the patches, in units of ``kp.size``.
@@ -292,7 +303,14 @@ def build_scene(
         holdout_every: every n-th photo is held out (not written). seed: fixes warps and subsets.
         processes: worker processes. max_anisotropy: affine shape normalisation of the patches (see
             :class:`cvmrdesc.patches.PatchSampler`; 1 = none).
+        overwrite: replace an existing ``out`` (a non-empty folder); refused otherwise.
+
+    Raises:
+        OutputExistsError: ``out`` exists and ``overwrite`` is False, or is, or holds, ``photos`` (checked
+            before any work).
+        FileNotFoundError, NotADirectoryError: ``photos`` is missing, not a folder, or has no training photo.
     """
+    check_output(out, [photos], overwrite)
     train_photos, _ = holdout_split(list_images(photos), holdout_every)
     if not train_photos:
         raise FileNotFoundError(f"no training photos under {photos}")
@@ -318,7 +336,6 @@ def build_scene(
     info_array = np.concatenate(infos)
     all_matches = np.concatenate(matches)
     scene = PSScene(np.concatenate(patches), info_array, all_matches)
-    write_ps(out, scene)
     stats = {
         "kind": "single-image",
         "source": str(photos),
@@ -337,7 +354,9 @@ def build_scene(
         "holdout_every": holdout_every,
         "seed": seed,
     }
-    (Path(out) / "scene.json").write_text(json.dumps(stats, indent=1))
+    with atomic_dir(out, overwrite) as partial:
+        write_ps(partial, scene)
+        (partial / "scene.json").write_text(json.dumps(stats, indent=1))
     return stats
 
 
@@ -355,8 +374,15 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--holdout-every", type=int, default=20)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--processes", type=int, default=1)
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out scene")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    try:
+        check_output(args.out, [args.photos], args.overwrite)
+        if not holdout_split(list_images(args.photos), args.holdout_every)[0]:
+            raise FileNotFoundError(f"no training photos under {args.photos}")
+    except (ValueError, OSError) as error:
+        p.error(str(error))
     stats = build_scene(
         args.photos,
         args.out,
@@ -370,6 +396,7 @@ def main(argv: list[str] | None = None) -> None:
         args.processes,
         args.max_tilt,
         args.max_anisotropy,
+        args.overwrite,
     )
     print(json.dumps(stats, indent=1))
 
