@@ -98,3 +98,38 @@ def test_registry_passes_the_patch_geometry_to_mrdesc(photo):
         reference = MRDescExtractor.create(precision=precision, max_anisotropy=2.5).compute(photo, keypoints)[1]
         np.testing.assert_allclose(shaped, reference, atol=1e-5)
         assert np.abs(square - shaped).max() > 1e-3
+
+
+@pytest.mark.parametrize("bad", ["unreadable", "truncated"])
+def test_homography_cli_stops_on_a_bad_image_before_describing(tmp_path, photo, bad, capsys, monkeypatch):
+    import train.evaluate.descriptors as registry
+    from tests.test_scenes_sfm import truncated_jpeg
+    from train.evaluate.homography import main
+
+    cv2.imwrite(str(tmp_path / "img1.jpg"), photo)
+    cv2.imwrite(str(tmp_path / "img2.jpg"), photo)
+    if bad == "truncated":
+        truncated_jpeg(tmp_path / "img3.jpg", photo)
+    else:
+        (tmp_path / "img3.jpg").write_bytes(b"not an image")
+    for k in (2, 3):
+        np.savetxt(tmp_path / f"H1to{k}p", np.eye(3))
+    monkeypatch.setattr(registry, "make", lambda *a, **k: pytest.fail("described before the images were checked"))
+    with pytest.raises(SystemExit) as exit_info:
+        main([str(tmp_path), "--descriptors", "sift", "--out", str(tmp_path / "out")])
+    assert exit_info.value.code == 2 and "img3.jpg" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_homography_cli_names_a_missing_folder_or_homography(tmp_path, photo, capsys):
+    from train.evaluate.homography import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main([str(tmp_path / "missing"), "--descriptors", "sift"])
+    assert exit_info.value.code == 2 and "missing" in capsys.readouterr().err
+    cv2.imwrite(str(tmp_path / "img1.png"), photo)
+    cv2.imwrite(str(tmp_path / "img2.png"), photo)
+    (tmp_path / "H1to2p").write_text("1 0 0\n0 1 0\n")
+    with pytest.raises(SystemExit) as exit_info:
+        main([str(tmp_path), "--descriptors", "sift"])
+    assert exit_info.value.code == 2 and "H1to2p" in capsys.readouterr().err

@@ -250,3 +250,24 @@ def test_fountain_sift(tmp_path):
     # the principal point stays at the image centre, 8 px from the true one: about 0.3 degrees of rotation
     assert report.rotation_error_median_deg < 1.0
     assert report.position_error_median < 0.05  # metres, cameras about 10 m from the fountain
+
+
+@pytest.mark.parametrize("bad", ["unreadable", "truncated", "missing folder"])
+def test_cli_stops_on_a_bad_image_or_folder_before_describing(tmp_path, bad, capsys, monkeypatch):
+    import train.evaluate.reconstruct as module
+    from tests.test_scenes_sfm import truncated_jpeg
+
+    scene = tmp_path / "corner"
+    render_corner_scene(scene, num_views=3)
+    named = "0001.jpg"
+    if bad == "truncated":
+        truncated_jpeg(scene / "images" / named, cv2.imread(str(scene / "images" / "0001.png")))
+    elif bad == "unreadable":
+        (scene / "images" / named).write_bytes(b"not an image")
+    else:
+        scene, named = tmp_path / "nowhere", "nowhere"
+    monkeypatch.setattr(module, "make", lambda *a, **k: pytest.fail("described before the images were checked"))
+    with pytest.raises(SystemExit) as exit_info:
+        main([str(scene), "--descriptors", "sift", "--out", str(tmp_path / "out")])
+    assert exit_info.value.code == 2 and named in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

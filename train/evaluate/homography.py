@@ -18,7 +18,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-IMAGE_SUFFIXES = (".png", ".ppm", ".jpg", ".pgm")
+from cvmrdesc.files import IMAGE_SUFFIXES, read_image
+
 Describe = Callable[[np.ndarray, Sequence[cv2.KeyPoint]], np.ndarray]
 
 
@@ -128,10 +129,33 @@ def match_pair(
     )
 
 
+def read_homography(path: Path) -> np.ndarray:
+    """A 3 x 3 homography from a text file, or an error naming the file."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such homography file")
+    try:
+        H = np.loadtxt(path)
+    except ValueError as error:
+        raise ValueError(f"{path}: not a 3 x 3 homography ({error})") from None
+    if H.shape != (3, 3) or not np.isfinite(H).all():
+        raise ValueError(f"{path}: not a 3 x 3 homography (shape {H.shape})")
+    return H
+
+
 def load_sequence(folder: str | Path) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Grey images and homographies (image 1 -> image k) of a sequence in the Oxford layout
-    (img1..imgK, H1to2p..H1toKp) or the HPatches layout (1..K.ppm, H_1_2..H_1_K)."""
+    (img1..imgK, H1to2p..H1toKp) or the HPatches layout (1..K.ppm, H_1_2..H_1_K).
+
+    Raises:
+        FileNotFoundError, NotADirectoryError: no such folder, no sequence in it, or a homography file missing.
+        ImageReadError: an image is unreadable or truncated (names it). ValueError: a homography file is not
+            a 3 x 3 matrix (names it).
+    """
     folder = Path(folder)
+    if not folder.exists():
+        raise FileNotFoundError(f"sequence folder not found: {folder}")
+    if not folder.is_dir():
+        raise NotADirectoryError(f"not a sequence folder: {folder}")
     oxford = (folder / "H1to2p").exists()
     images, homographies = [], []
     for k in range(1, 100):
@@ -139,9 +163,9 @@ def load_sequence(folder: str | Path) -> tuple[list[np.ndarray], list[np.ndarray
         path = next((p for p in sorted(folder.glob(f"{stem}.*")) if p.suffix.lower() in IMAGE_SUFFIXES), None)
         if path is None:
             break
-        images.append(cv2.imread(str(path), cv2.IMREAD_GRAYSCALE))
+        images.append(read_image(path, cv2.IMREAD_GRAYSCALE))
         if k > 1:
-            homographies.append(np.loadtxt(folder / (f"H1to{k}p" if oxford else f"H_1_{k}")))
+            homographies.append(read_homography(folder / (f"H1to{k}p" if oxford else f"H_1_{k}")))
     if len(images) < 2:
         raise FileNotFoundError(f"no Oxford (img1.*, H1to2p) or HPatches (1.ppm, H_1_2) sequence in {folder}")
     return images, homographies
@@ -237,15 +261,21 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--weights-dir", help="folder with tfeat-liberty.params and hardtfeat.pth")
     p.add_argument("--out", help="folder for results.json, table.md and matching_score.png")
     args = p.parse_args(argv)
-    sequences = {Path(folder).name: load_sequence(folder) for folder in args.sequences}
-    results: dict[str, dict] = {}
-    for name in tqdm(args.descriptors, desc="descriptors", disable=len(args.descriptors) < 2):
+    try:  # every image and homography read before any description, so a bad file stops the run at once
+        sequences = {Path(folder).name: load_sequence(folder) for folder in args.sequences}
+    except (ValueError, OSError) as error:
+        p.error(str(error))
+    describers = {}
+    for name in args.descriptors:
         try:
             options = {"model_path": args.model, "support": args.support, "max_anisotropy": args.max_anisotropy}
-            describe = make(name, weights_dir=args.weights_dir, **options)
+            describers[name] = make(name, weights_dir=args.weights_dir, **options)
         except FileNotFoundError as error:
             print(f"{name}: skipped ({error})")
-            continue
+        except ValueError as error:  # a weights file that is corrupt or unsafe, a model that does not load
+            p.error(f"{name}: {error}")
+    results: dict[str, dict] = {}
+    for name, describe in tqdm(describers.items(), desc="descriptors", disable=len(describers) < 2):
         for mode in args.patches:
             pairs = []
             for images, homographies in sequences.values():

@@ -30,11 +30,10 @@ import cv2
 import numpy as np
 import pycolmap
 
+from cvmrdesc.files import list_images, read_image
 from train.evaluate.descriptors import REGISTRY, make
 from train.evaluate.homography import Describe
 from train.scenes.sfm import sparse_reconstruction
-
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".ppm", ".pgm")
 
 
 @dataclass
@@ -64,7 +63,10 @@ def read_strecha_camera(path: str | Path) -> StrechaCamera:
     rows = [line.split() for line in Path(path).read_text().splitlines() if line.strip()]
     if len(rows) < 9:
         raise ValueError(f"{path}: expected 9 lines (K, distortion, R, C, size), found {len(rows)}")
-    values = [[float(v) for v in row] for row in rows]
+    try:
+        values = [[float(v) for v in row] for row in rows]
+    except ValueError as error:
+        raise ValueError(f"{path}: not a Strecha camera file ({error})") from None
     return StrechaCamera(
         K=np.array(values[0:3]),
         distortion=np.array(values[3]),
@@ -184,13 +186,35 @@ class ReconstructionReport:
 
 
 def scene_images(scene_dir: str | Path) -> tuple[Path, list[str]]:
-    """The image folder of a scene (``images/`` if present, else the scene folder) and its sorted file names."""
+    """The image folder of a scene (``images/`` if present, else the scene folder) and its sorted file names.
+
+    Raises:
+        FileNotFoundError, NotADirectoryError: no such folder, or fewer than two images in it.
+    """
     scene_dir = Path(scene_dir)
     folder = scene_dir / "images" if (scene_dir / "images").is_dir() else scene_dir
-    names = sorted(p.name for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    names = [p.name for p in list_images(folder)]
     if len(names) < 2:
         raise FileNotFoundError(f"need at least two images in {folder}")
     return folder, names
+
+
+def read_scene(scene_dir: str | Path) -> tuple[Path, list[str], dict[str, np.ndarray], dict[str, StrechaCamera]]:
+    """Image folder, sorted image names, grey images and ground-truth cameras of a scene, all read at once.
+
+    Raises:
+        FileNotFoundError, NotADirectoryError: see :func:`scene_images`.
+        ImageReadError: an image is unreadable or truncated (names it).
+        ValueError: a ``*.camera`` file is malformed (names it).
+    """
+    image_dir, names = scene_images(scene_dir)
+    images = {name: read_image(image_dir / name, cv2.IMREAD_GRAYSCALE) for name in names}
+    ground_truth = {
+        name: read_strecha_camera(path)
+        for name in names
+        if (path := Path(scene_dir) / "cameras" / f"{name}.camera").is_file()
+    }
+    return image_dir, names, images, ground_truth
 
 
 def reconstruct(
@@ -208,17 +232,12 @@ def reconstruct(
     COLMAP's database and sparse model go into ``work_dir/descriptor`` (a temporary folder if None; an existing
     database there is replaced). ``seed`` fixes COLMAP's RANSAC and mapper sampling.
     """
-    image_dir, names = scene_images(scene_dir)
-    ground_truth = {
-        name: read_strecha_camera(path)
-        for name in names
-        if (path := Path(scene_dir) / "cameras" / f"{name}.camera").is_file()
-    }
+    image_dir, names, images, ground_truth = read_scene(scene_dir)
     with tempfile.TemporaryDirectory() if work_dir is None else contextlib.nullcontext(work_dir) as root:
         detector = cv2.SIFT_create(num_keypoints)
         keypoints, descriptors, detect_s, describe_s = {}, {}, 0.0, 0.0
         for name in names:
-            image = cv2.imread(str(image_dir / name), cv2.IMREAD_GRAYSCALE)
+            image = images[name]
             start = time.perf_counter()
             keypoints[name] = detector.detect(image, None)
             middle = time.perf_counter()
@@ -296,6 +315,11 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--weights-dir", help="folder with tfeat-liberty.params and hardtfeat.pth")
     p.add_argument("--out", default="runs/reconstruct", help="folder for reconstruct.json and work/ (COLMAP files)")
     args = p.parse_args(argv)
+    for scene in args.scenes:  # every image and camera read before any description
+        try:
+            read_scene(scene)
+        except (ValueError, OSError) as error:
+            p.error(str(error))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     describers = {}
@@ -304,6 +328,8 @@ def main(argv: list[str] | None = None) -> None:
             describers[name] = make(name, model_path=args.model, support=args.support, weights_dir=args.weights_dir)
         except FileNotFoundError as error:
             print(f"skipping {name}: {error}")
+        except ValueError as error:  # a weights file that is corrupt or unsafe, a model that does not load
+            p.error(f"{name}: {error}")
     results = []
     for scene in args.scenes:
         reports = [
