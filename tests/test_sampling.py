@@ -135,3 +135,29 @@ def test_perturb_identity_and_range():
     # rotation of at most 22.5 degrees and zoom of at most 1.1 keep the centre dark, the right border bright
     assert (out[:, 48, 40] < 0.05).all() and (out[:, 48, 90] > 0.95).all()
     assert np.abs(out - patch / 255.0).max() > 0.5  # and they do perturb
+
+
+@pytest.mark.parametrize("kind", ["single-image", "multi-view"])
+def test_one_kind_of_scene_alone_gets_all_the_sampling_weight(tmp_path, kind):
+    from train.sampling import HardestInBatchSampler
+
+    write_scene(tmp_path / "a", kind, points=150, per_point=2, images=5, seed=0)
+    write_scene(tmp_path / "b", kind, points=100, per_point=3, images=5, seed=1)
+    store = PatchStore([tmp_path / "a", tmp_path / "b"], multiview_share=0.5)
+    assert np.isfinite(store.match_weights).all() and store.match_weights.sum() == pytest.approx(1.0)
+    np.testing.assert_allclose(store.match_weights, 1 / len(store.matches))  # one kind: uniform over its pairs
+    rng = np.random.default_rng(0)
+    batch = HardestInBatchSampler(store, 32).batch(rng)
+    np.testing.assert_array_equal(store.point_ids[batch.matching[:, 0]], store.point_ids[batch.matching[:, 1]])
+
+    def describe(patches):
+        return np.random.default_rng(len(patches)).normal(size=(len(patches), 8)).astype(np.float32)
+
+    batches = MinedSampler(store, batches=5, pool=400).epoch(describe, rng)
+    assert len(batches) == 5 and all(len(b.matching) == 16 and len(b.non_matching) == 48 for b in batches)
+
+
+def test_store_refuses_scenes_without_matching_pairs(tmp_path):
+    write_scene(tmp_path / "a", "single-image", points=20, per_point=1, images=2, seed=0)
+    with pytest.raises(ValueError, match="no matching pairs"):
+        PatchStore([tmp_path / "a"])

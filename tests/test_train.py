@@ -73,12 +73,12 @@ def test_mined_training_learns_validates_each_epoch_and_resumes(tmp_path, scenes
     # 80 steps on 3 toy scenes: FPR95 on 400 validation pairs wanders by a few points from run to run
     # (two torch threads), so ask for an improvement at some epoch, not at the last one
     assert min(h["val_fpr95"] for h in history[1:]) < history[0]["val_fpr95"]
-    best = torch.load(tmp_path / "best.pt", weights_only=False)
+    best = torch.load(tmp_path / "best.pt", weights_only=True)
     assert best["val_fpr95"] == min(h["val_fpr95"] for h in history) and best["support"] == SUPPORT
     # Resume: step, epoch, optimiser and history continue from last.pt
     resumed = train(config(tmp_path, scenes, recipe="mined", epoch_batches=20, max_steps=90))
     assert resumed["step"] == 90 and resumed["history"][: len(history)] == history
-    assert torch.load(tmp_path / "last.pt", weights_only=False)["state"]["step"] == 90
+    assert torch.load(tmp_path / "last.pt", weights_only=True)["state"]["step"] == 90
 
 
 @pytest.mark.slow
@@ -93,7 +93,7 @@ def test_hardest_in_batch_recipe_trains_and_can_keep_the_best_matching_score(tmp
     assert state["step"] == 30 and state["epoch"] == 2 and all(np.isfinite(loss) for _, loss in state["loss"])
     scores = [h["val_matching_score"] for h in state["history"]]
     assert len(scores) == 3 and all(0 < s <= 1 for s in scores)
-    best = torch.load(tmp_path / "run" / "best.pt", weights_only=False)
+    best = torch.load(tmp_path / "run" / "best.pt", weights_only=True)
     assert best["val_matching_score"] == max(scores) and state["best_val"] == -max(scores)
 
 
@@ -114,7 +114,7 @@ def test_data_parallel_on_cpu_with_two_processes(tmp_path, scenes):
     command += ["--device", "cpu", "--epoch-batches", "8", "--max-steps", "6", "--pool", "2000", "--threads", "1"]
     result = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-3000:]
-    ckpt = torch.load(tmp_path / "last.pt", weights_only=False)
+    ckpt = torch.load(tmp_path / "last.pt", weights_only=True)
     assert ckpt["state"]["step"] == 6 and len(ckpt["rng"]) == 2  # one sampler state per rank
     assert ckpt["rng"][0] != ckpt["rng"][1]
 
@@ -122,8 +122,62 @@ def test_data_parallel_on_cpu_with_two_processes(tmp_path, scenes):
 def test_resume_refuses_scenes_of_another_patch_geometry(tmp_path, scenes):
     train(config(tmp_path / "run", scenes, max_steps=1))
     last = tmp_path / "run" / "last.pt"
-    ckpt = torch.load(last, weights_only=False)
+    ckpt = torch.load(last, weights_only=True)
     assert (ckpt["support"], ckpt["max_anisotropy"]) == (SUPPORT, 1.0)
     torch.save({**ckpt, "max_anisotropy": 3.0}, last)
     with pytest.raises(ValueError, match="was trained on"):
         train(config(tmp_path / "run", scenes, max_steps=2))
+
+
+@pytest.mark.parametrize("site", ["init", "last"])
+def test_crafted_init_or_last_checkpoint_is_refused_and_not_run(tmp_path, scenes, site, capsys):
+    from tests.crafted import crafted_torch_file
+    from train.checkpoint import CheckpointError
+    from train.train import main
+
+    marker, out = tmp_path / "marker", tmp_path / "run"
+    out.mkdir()
+    path = crafted_torch_file(tmp_path / "init.pt" if site == "init" else out / "last.pt", marker, "model")
+    run = config(out, scenes, max_steps=1, init=str(path) if site == "init" else None)
+    with pytest.raises(CheckpointError, match=path.name):
+        train(run)
+    assert not marker.exists()
+    command = ["--out", str(out), "--scenes", *scenes[0], "--max-steps", "1"]
+    with pytest.raises(SystemExit) as exit_info:
+        main(command + (["--init", str(path)] if site == "init" else []))
+    assert exit_info.value.code == 2 and path.name in capsys.readouterr().err
+    assert not marker.exists() and not (out / "best.pt").exists()
+
+
+def test_cli_refuses_scene_folders_that_are_missing_or_not_ps_scenes(tmp_path, scenes, capsys):
+    from train.train import main
+
+    (tmp_path / "photos").mkdir()
+    for bad, says in ((tmp_path / "missing", "not found"), (tmp_path / "photos", "not a PS scene")):
+        with pytest.raises(SystemExit) as exit_info:
+            main(["--out", str(tmp_path / "run"), "--scenes", scenes[0][0], str(bad), "--max-steps", "1"])
+        err = capsys.readouterr().err
+        assert exit_info.value.code == 2 and str(bad) in err and says in err
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--out", str(tmp_path / "run"), "--scenes", *scenes[0], "--val-scene", str(tmp_path / "missing")])
+    assert exit_info.value.code == 2 and "--val-scene" in capsys.readouterr().err
+    assert not (tmp_path / "run" / "last.pt").exists()
+
+
+@pytest.fixture(scope="module")
+def photo_scene(tmp_path_factory) -> str:
+    """A single-image-kind scene (patches grouped per view image, no test pairs)."""
+    folder = tmp_path_factory.mktemp("photo") / "photos"
+    warped_scene(cv2.cvtColor(data.coffee(), cv2.COLOR_RGB2GRAY), folder, seed=5)
+    (folder / "test_pairs.txt").unlink()
+    (folder / "scene.json").write_text(json.dumps({"kind": "single-image", "support": SUPPORT}))
+    return str(folder)
+
+
+@pytest.mark.parametrize("recipe", ["hardest", "mined"])
+def test_training_on_photo_scenes_alone(tmp_path, photo_scene, recipe):
+    run = TrainConfig(out=str(tmp_path), scenes=[photo_scene], recipe=recipe, threads=2, max_steps=3)
+    run.epoch_batches, run.pool, run.in_batch_pairs = 3, 450, 16
+    state = train(run)
+    assert state["step"] == 3 and all(np.isfinite(loss) for loss in state["loss"] or [0.0])
+    assert torch.load(tmp_path / "last.pt", weights_only=True)["state"]["step"] == 3

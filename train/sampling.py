@@ -54,7 +54,8 @@ class PatchStore:
             the photograph for single-image ones (``scene.json`` ``kind``).
         image_ids: (N,) int64 image of each patch, unique over scenes. xy: (N, 2) float32 keypoint position.
         matches: (M, 2) int64 matching pairs. match_weights: (M,) sampling weights summing to 1, so that
-            multi-view scenes give ``multiview_share`` of the matching pairs.
+            multi-view scenes give ``multiview_share`` of the matching pairs when both kinds are present
+            (scenes of one kind alone share all the weight).
     """
 
     def __init__(self, folders: list[str | Path], multiview_share: float = 0.5):
@@ -67,14 +68,17 @@ class PatchStore:
         point_ids, groups, image_ids, matches, weights = [], [], [], [], []
         multiview_matches = sum(len(s.matches) for s, k in zip(self.scenes, kinds) if k == "multi-view")
         single_matches = sum(len(s.matches) for s, k in zip(self.scenes, kinds) if k != "multi-view")
-        share = multiview_share if multiview_matches and single_matches else 1.0
+        if not multiview_matches + single_matches:
+            raise ValueError(f"no matching pairs in the training scenes {[str(f) for f in folders]}")
+        # the share applies only when both kinds are present; one kind alone gets all the weight
+        share = multiview_share if multiview_matches and single_matches else float(multiview_matches > 0)
         for i, (scene, kind) in enumerate(zip(self.scenes, kinds)):
             pid, image = scene.point_ids, scene.info[:, 1].astype(np.int64)
             point_ids.append(pid + (i << 40))
             image_ids.append(image + (i << 40))
             groups.append(image + (i << 40) if kind == "single-image" else np.full(len(pid), i << 40))
             matches.append(scene.matches + self.offsets[i])
-            total = multiview_matches if kind == "multi-view" else single_matches
+            total = max(multiview_matches if kind == "multi-view" else single_matches, 1)
             weights.append(np.full(len(scene.matches), (share if kind == "multi-view" else 1 - share) / total))
         self.point_ids = np.concatenate(point_ids)
         self.groups = np.concatenate(groups)

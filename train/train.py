@@ -31,6 +31,7 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
+from train.checkpoint import load_weights
 from train.describe import TorchDescriber, describe_patches
 from train.evaluate.homography import match_pair
 from train.evaluate.pairs import fpr_at_recall, pair_distances
@@ -82,10 +83,35 @@ class TrainConfig:
     command: list[str] = field(default_factory=list)
 
 
+def scene_stats(folder: str | Path, option: str = "--scenes") -> dict:
+    """The ``scene.json`` of a PS scene folder, checked to be one (folder, json, the PS files).
+
+    Raises:
+        FileNotFoundError: the folder does not exist. NotADirectoryError: it is not a folder.
+        ValueError: it is not a PS scene (no or unreadable ``scene.json``, no ``patches.npy``).
+    """
+    folder = Path(folder)
+    if not folder.exists():
+        raise FileNotFoundError(f"{option}: scene folder not found: {folder}")
+    if not folder.is_dir():
+        raise NotADirectoryError(f"{option}: not a scene folder: {folder}")
+    files = ("scene.json", "patches.npy", "info.txt", "matches.txt")
+    missing = [name for name in files if not (folder / name).is_file()]
+    if missing:
+        raise ValueError(f"{option}: {folder} is not a PS scene (no {', '.join(missing)}): build it with train.scenes")
+    try:
+        stats = json.loads((folder / "scene.json").read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise ValueError(f"{option}: {folder / 'scene.json'} cannot be read ({error})") from None
+    if not isinstance(stats, dict) or "support" not in stats:
+        raise ValueError(f"{option}: {folder / 'scene.json'} is not a scene description (no support)")
+    return stats
+
+
 def scene_geometry(folders: list[str]) -> tuple[float, float]:
     """The ``(support, max_anisotropy)`` every scene was cut at (they must agree: training learns that
     patch geometry; scenes from before affine shape normalisation have none, 1)."""
-    built = [json.loads((Path(f) / "scene.json").read_text()) for f in folders]
+    built = [scene_stats(f) for f in folders]
     geometries = {(float(b["support"]), float(b.get("max_anisotropy", 1.0))) for b in built}
     if len(geometries) != 1:
         raise ValueError(f"scenes were cut with different (support, max_anisotropy) {sorted(geometries)}: rebuild them")
@@ -180,14 +206,54 @@ def build_model(config: TrainConfig) -> MRDescNet:
     return MRDescNet(config.bank_channels, config.pool_after, head_kernels=config.head_kernels)
 
 
-def train(config: TrainConfig) -> dict:
-    """Run (or resume) training; returns the final state: step, epoch, history, losses, and the best
-    validation (``best_val``: the lowest FPR95, or minus the best matching score when ``select`` is
-    ``matching-score`` or there is no validation scene)."""
+def check_inputs(config: TrainConfig) -> None:
+    """Every input of a run, checked before any training: the options, the scenes (PS scenes, consistent,
+    of one patch geometry), the validation photos, ``init`` and a ``last.pt`` to resume from (read
+    weights-only, so nothing in them runs; of the scenes' geometry).
+
+    Raises:
+        ValueError (CheckpointError for checkpoints), FileNotFoundError, NotADirectoryError: naming the
+        option and the file or folder.
+    """
     if config.recipe not in RECIPES:
         raise ValueError(f"unknown recipe {config.recipe!r}: one of {RECIPES}")
     if config.select not in SELECTIONS:
         raise ValueError(f"unknown select {config.select!r}: one of {SELECTIONS}")
+    if not config.scenes:
+        raise ValueError("--scenes: no training scenes given")
+    if not 0.0 <= config.multiview_share <= 1.0:
+        raise ValueError(f"--multiview-share must be within [0, 1], got {config.multiview_share}")
+    for folder in config.scenes:
+        scene_stats(folder)
+        read_ps(folder)  # consistency: info rows, match and test-pair indices
+    if config.val_scene:
+        scene_stats(config.val_scene, "--val-scene")
+        if read_ps(config.val_scene).test_pairs is None:
+            raise ValueError(f"--val-scene: {config.val_scene} has no test_pairs.txt")
+    support, max_anisotropy = scene_geometry(config.scenes + ([config.val_scene] if config.val_scene else []))
+    if config.val_photos:
+        list_images(config.val_photos)  # a clear error for a missing folder
+    out = Path(config.out)
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"--out: not a folder: {out}")
+    if config.init:
+        load_weights(config.init, keys=("model",))
+    last = out / "last.pt"
+    if last.exists():
+        ckpt = load_weights(last, keys=("model", "optimizer", "state", "rng"))
+        trained = (ckpt.get("support", support), ckpt.get("max_anisotropy", 1.0))
+        if trained != (support, max_anisotropy):
+            raise ValueError(
+                f"{last} was trained on (support, max_anisotropy) {trained}, the scenes give "
+                f"{(support, max_anisotropy)}: use the scenes it was trained on, or another --out"
+            )
+
+
+def train(config: TrainConfig) -> dict:
+    """Run (or resume) training; returns the final state: step, epoch, history, losses, and the best
+    validation (``best_val``: the lowest FPR95, or minus the best matching score when ``select`` is
+    ``matching-score`` or there is no validation scene)."""
+    check_inputs(config)
     distributed = "WORLD_SIZE" in os.environ and int(os.environ["WORLD_SIZE"]) > 1
     device = _device(config.device)
     if distributed:
@@ -222,19 +288,13 @@ def train(config: TrainConfig) -> dict:
 
     model = build_model(config).to(device)
     if config.init:
-        model.load_state_dict(torch.load(config.init, map_location=device, weights_only=False)["model"])
+        model.load_state_dict(load_weights(config.init, device, keys=("model",))["model"])
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     state = {"step": 0, "epoch": 0, "elapsed": 0.0, "best_val": math.inf, "best_step": -1, "history": [], "loss": []}
     rng = np.random.default_rng([config.seed, rank])
     last = out / "last.pt"
     if last.exists():
-        ckpt = torch.load(last, map_location=device, weights_only=False)
-        trained = (ckpt.get("support", support), ckpt.get("max_anisotropy", 1.0))
-        if trained != (support, max_anisotropy):
-            raise ValueError(
-                f"{last} was trained on (support, max_anisotropy) {trained}, the scenes give "
-                f"{(support, max_anisotropy)}: use the scenes it was trained on, or another --out"
-            )
+        ckpt = load_weights(last, device, keys=("model", "optimizer", "state", "rng"))  # checked by check_inputs
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         state = ckpt["state"]
@@ -417,6 +477,10 @@ def main(argv: list[str] | None = None) -> None:
         init=args.init,
         command=["python", "-m", "train.train", *(argv if argv is not None else sys.argv[1:])],
     )
+    try:
+        check_inputs(config)
+    except (ValueError, OSError) as error:
+        p.error(str(error))
     state = train(config)
     print(json.dumps({"step": state["step"], "best_val": state["best_val"], "best_step": state["best_step"]}))
 
