@@ -6,8 +6,9 @@ import cv2
 import numpy as np
 import pytest
 
+from cvmrdesc.sfm import image_pairs
 from train.scenes.ps import read_ps
-from train.scenes.sfm import build_scene, image_pairs, labelled_test_pairs, readable_images, track_pairs
+from train.scenes.sfm import build_scene, labelled_test_pairs, readable_images, track_pairs
 
 KERMIT = (
     Path(os.environ.get("CVMRDESC_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
@@ -26,9 +27,9 @@ def test_track_pairs_are_all_pairs_of_a_track():
 
 def test_image_pairs_exhaustive_and_sequential():
     names = list("abcde")
-    assert len(image_pairs(names, None)) == 10
-    assert image_pairs(names, 1) == [("a", "b"), ("b", "c"), ("c", "d"), ("d", "e")]
-    assert len(image_pairs(names, 2)) == 7
+    assert len(image_pairs(names, "exhaustive")) == 10
+    assert image_pairs(names, "sequential:1") == [("a", "b"), ("b", "c"), ("c", "d"), ("d", "e")]
+    assert len(image_pairs(names, "sequential:2")) == 7
 
 
 def test_test_pairs_are_balanced_labelled_by_point_and_half_near_negatives():

@@ -27,7 +27,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from train.evaluate.homography import squared_distances
+from cvmrdesc.matching import squared_distances
 from train.losses import MARGIN
 from train.scenes.ps import read_ps
 

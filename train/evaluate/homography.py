@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 from cvmrdesc.files import IMAGE_SUFFIXES, read_image
+from cvmrdesc.matching import mutual_nearest
 
 Describe = Callable[[np.ndarray, Sequence[cv2.KeyPoint]], np.ndarray]
 
@@ -27,28 +28,6 @@ def project(H: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Map (N, 2) points by a 3x3 homography."""
     q = np.c_[points, np.ones(len(points))] @ H.T
     return q[:, :2] / q[:, 2:]
-
-
-def squared_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(N, M) squared Euclidean distances between the rows of (N, D) ``a`` and (M, D) ``b``, by one
-    matrix product (may dip slightly below 0 by rounding)."""
-    return (a * a).sum(1)[:, None] + (b * b).sum(1)[None] - 2 * a @ b.T
-
-
-def mutual_nearest(desc1: np.ndarray, desc2: np.ndarray, norm: int = cv2.NORM_L2) -> np.ndarray:
-    """(M, 2) index pairs (i, j) of mutual nearest neighbours under ``norm`` (L2, or Hamming for binary),
-    ordered by i."""
-    if norm == cv2.NORM_L2:
-        # one matrix product instead of BFMatcher's pairwise loop: 50x faster for 4,000 x 4,000 SIFT
-        a, b = np.asarray(desc1, np.float32), np.asarray(desc2, np.float32)
-        if len(a) == 0 or len(b) == 0:
-            return np.zeros((0, 2), np.int64)
-        d = squared_distances(a, b)
-        nearest2, nearest1 = d.argmin(axis=1), d.argmin(axis=0)
-        i = np.flatnonzero(nearest1[nearest2] == np.arange(len(a)))
-        return np.c_[i, nearest2[i]].astype(np.int64)
-    matches = cv2.BFMatcher(norm, crossCheck=True).match(desc1, desc2)
-    return np.array([(m.queryIdx, m.trainIdx) for m in matches], np.int64).reshape(-1, 2)
 
 
 @dataclass

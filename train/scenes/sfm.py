@@ -22,7 +22,6 @@ import logging
 import tempfile
 import time
 from dataclasses import dataclass
-from itertools import combinations
 from pathlib import Path
 
 import cv2
@@ -32,8 +31,9 @@ from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from cvmrdesc.files import ImageReadError, atomic_dir, check_output, list_images, read_image
+from cvmrdesc.matching import mutual_nearest
 from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
-from train.evaluate.homography import mutual_nearest
+from cvmrdesc.sfm import image_pairs, map_images, verify, write_database
 from train.scenes.ps import PSScene, to_uint8, write_ps
 
 LOG = logging.getLogger("train.scenes.sfm")
@@ -60,21 +60,6 @@ class SparseModel:
     mapping_s: float
 
 
-def image_pairs(names: list[str], overlap: int | None) -> list[tuple[str, str]]:
-    """Exhaustive pairs, or with ``overlap`` each image paired with the next ``overlap`` ones."""
-    if overlap is None:
-        return list(combinations(names, 2))
-    return [(names[i], names[j]) for i in range(len(names)) for j in range(i + 1, min(i + 1 + overlap, len(names)))]
-
-
-def verified_inliers(database: pycolmap.Database) -> tuple[int, int]:
-    """(number of verified image pairs, sum of their inlier matches) from the database's two-view geometries."""
-    unverified = (pycolmap.TwoViewGeometryConfiguration.UNDEFINED, pycolmap.TwoViewGeometryConfiguration.DEGENERATE)
-    _, geometries = database.read_two_view_geometries()
-    verified = [g for g in geometries if g.config not in unverified]
-    return len(verified), sum(len(g.inlier_matches) for g in verified)
-
-
 def sparse_reconstruction(
     image_dir: Path,
     names: list[str],
@@ -86,56 +71,29 @@ def sparse_reconstruction(
     seed: int = 0,
     camera_mode: pycolmap.CameraMode = pycolmap.CameraMode.SINGLE,
 ) -> SparseModel:
-    """COLMAP verification and incremental mapping on given keypoints and descriptors.
+    """COLMAP verification and incremental mapping on given keypoints and descriptors
+    (:mod:`cvmrdesc.sfm`'s steps).
 
     One camera shared by all images (``camera_mode`` SINGLE; AUTO gives one per image size), of
-    ``camera_model``; putative matches are mutual nearest neighbours
-    under L2. The database and sparse models go into ``work`` (an existing database is replaced). COLMAP's
-    points2D of image ``name`` are ``keypoints[name]`` in order, so a track element's ``point2D_idx``
-    indexes that list. ``seed`` fixes COLMAP's RANSAC and mapper sampling.
+    ``camera_model``; putative matches are mutual nearest neighbours under L2. The database and
+    sparse models go into ``work``, which must be new or empty. COLMAP's points2D of image ``name``
+    are ``keypoints[name]`` in order, so a track element's ``point2D_idx`` indexes that list.
+    ``seed`` fixes COLMAP's RANSAC and mapper sampling.
     """
     work.mkdir(parents=True, exist_ok=True)
     database_path = work / "database.db"
-    database_path.unlink(missing_ok=True)
     start = time.perf_counter()
     matches = {(a, b): mutual_nearest(descriptors[a], descriptors[b]) for a, b in pairs}
     matching_s = time.perf_counter() - start
-
-    options = pycolmap.ImageReaderOptions()
-    options.camera_model = camera_model
-    pycolmap.Database.open(database_path).close()  # import_images needs the file to exist
-    pycolmap.import_images(database_path, image_dir, camera_mode, names, options)
-    with pycolmap.Database.open(database_path) as database:
-        image_ids = {image.name: image.image_id for image in database.read_all_images()}
-        for name in names:
-            # COLMAP puts the centre of the top-left pixel at (0.5, 0.5), OpenCV at (0, 0)
-            xy = np.array([k.pt for k in keypoints[name]], np.float32).reshape(-1, 2) + 0.5
-            database.write_keypoints(image_ids[name], xy)
-        for (a, b), pair_matches in matches.items():
-            database.write_matches(image_ids[a], image_ids[b], pair_matches.astype(np.uint32))
-    pairs_path = work / "pairs.txt"
-    pairs_path.write_text("".join(f"{a} {b}\n" for a, b in pairs))
-
+    points = {name: np.array([k.pt for k in keypoints[name]], np.float32) for name in names}
+    write_database(database_path, image_dir, points, matches, camera_model, camera_mode)
     start = time.perf_counter()
-    verification = pycolmap.TwoViewGeometryOptions()
-    verification.ransac.random_seed = seed
-    pycolmap.verify_matches(database_path, pairs_path, verification)
+    num_verified_pairs, num_inliers = verify(database_path, pairs, seed)
     verification_s = time.perf_counter() - start
-    with pycolmap.Database.open(database_path) as database:
-        num_verified_pairs, num_inliers = verified_inliers(database)
-
     start = time.perf_counter()
-    mapping = pycolmap.IncrementalPipelineOptions()
-    mapping.random_seed = seed
-    # multithreaded bundle adjustment sums in a timing-dependent order, which changes which points survive
-    mapping.num_threads = 1
     (work / "sparse").mkdir(exist_ok=True)
-    models = pycolmap.incremental_mapping(database_path, image_dir, work / "sparse", mapping)
+    largest = map_images(database_path, image_dir, work / "sparse", "incremental", seed)
     mapping_s = time.perf_counter() - start
-    # several models when the images split into disconnected groups; an empty one when nothing registered
-    largest = max(
-        models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()), default=pycolmap.Reconstruction()
-    )
     return SparseModel(
         largest,
         sum(len(m) for m in matches.values()),
@@ -280,7 +238,7 @@ def build_scene(
             keypoints,
             descriptors,
             Path(root),
-            image_pairs(names, overlap),
+            image_pairs(names, "exhaustive" if overlap is None else f"sequential:{overlap}"),
             "SIMPLE_RADIAL",
             seed,
             pycolmap.CameraMode.AUTO,  # photo collections mix portrait and landscape frames

@@ -1,0 +1,97 @@
+"""``cvmrdesc extract|match|reconstruct``: the COLMAP pipeline of :mod:`cvmrdesc.sfm` from the shell.
+
+cvmrdesc reconstruct IMAGE_DIR --out DIR            # features, matches, COLMAP model in DIR/sparse/0
+cvmrdesc extract IMAGE_DIR --out features.h5        # hloc feature file, resumable
+cvmrdesc match features.h5 --out matches.h5 --pairs sequential:10
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from cvmrdesc import __version__
+
+STEP_ERRORS = (ValueError, KeyError, OSError)  # OSError covers missing inputs and refused outputs
+
+
+def _conf(args: argparse.Namespace) -> dict:
+    """The options given on the command line, as overrides of :data:`cvmrdesc.sfm.DEFAULT_CONF`."""
+    fields = {
+        "extract": ("num_keypoints", "detector", "precision", "batch_size"),
+        "match": ("pairs", "ratio"),
+        "reconstruct": ("camera_model", "camera_mode", "mapper", "seed"),
+    }
+    return {
+        step: {key: getattr(args, key) for key in keys if getattr(args, key, None) is not None}
+        for step, keys in fields.items()
+    }
+
+
+def _parser() -> argparse.ArgumentParser:
+    from cvmrdesc.sfm import CAMERA_MODES, DETECTORS, MAPPERS
+
+    engine = argparse.ArgumentParser(add_help=False)
+    engine.add_argument("--engine", choices=("local", "ray"), default="local", help="where the work runs")
+    engine.add_argument("--ray-address", help="with --engine ray: the cluster to join (default: start one here)")
+    engine.add_argument("--overwrite", action="store_true", help="replace an existing output instead of resuming")
+    engine.add_argument("--quiet", action="store_true", help="no progress bars")
+    extract = argparse.ArgumentParser(add_help=False)
+    extract.add_argument("--num-keypoints", type=int, help="keypoints per image (default 4000)")
+    extract.add_argument("--detector", choices=sorted(DETECTORS), help="keypoint detector (default sift)")
+    extract.add_argument("--precision", choices=("auto", "fp32", "fp16", "int8"), help="shipped model to run")
+    extract.add_argument("--batch-size", type=int, help="patches per inference call")
+    match = argparse.ArgumentParser(add_help=False)
+    match.add_argument("--pairs", help="exhaustive (default), sequential:N, or a file of 'name0 name1' lines")
+    match.add_argument("--ratio", type=float, help="also apply Lowe's ratio test at this ratio (e.g. 0.8)")
+
+    parser = argparse.ArgumentParser(
+        prog="cvmrdesc", description="Describe, match and reconstruct photo collections with MRDesc and COLMAP."
+    )
+    parser.add_argument("--version", action="version", version=f"cvmrdesc {__version__}")
+    steps = parser.add_subparsers(dest="step", required=True)
+    p = steps.add_parser("extract", parents=[extract, engine], help="describe a folder of images")
+    p.add_argument("images", help="folder of images (searched recursively)")
+    p.add_argument("--out", required=True, help="features file (.h5)")
+    p = steps.add_parser("match", parents=[match, engine], help="match the pairs of a features file")
+    p.add_argument("features", help="features file from extract")
+    p.add_argument("--out", required=True, help="matches file (.h5)")
+    p = steps.add_parser("reconstruct", parents=[extract, match, engine], help="extract, match and map with COLMAP")
+    p.add_argument("images", help="folder of images (searched recursively)")
+    p.add_argument("--out", required=True, help="output folder: features.h5, matches.h5, database.db, sparse/0")
+    p.add_argument("--camera-model", help="COLMAP camera model (default SIMPLE_RADIAL)")
+    p.add_argument("--camera-mode", choices=sorted(CAMERA_MODES), help="one camera per image (default) or one for all")
+    p.add_argument("--mapper", choices=MAPPERS, help="incremental (default) or global mapping")
+    p.add_argument("--seed", type=int, help="seed of COLMAP's RANSAC and mapper")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        parser = _parser()
+    except ImportError as error:
+        sys.exit(f"cvmrdesc: {error.name} is missing: the command needs the sfm extra (pip install 'cvmrdesc[sfm]')")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO, format="%(message)s")
+    from cvmrdesc import sfm
+
+    common = {"engine": args.engine, "ray_address": args.ray_address, "overwrite": args.overwrite}
+    try:
+        conf = sfm.merge_conf(_conf(args))
+        if args.step == "extract":
+            names, skipped = sfm.extract(args.images, args.out, conf, progress=not args.quiet, **common)
+            print(f"wrote {args.out}: {len(names)} images described, {len(skipped)} skipped")
+        elif args.step == "match":
+            pairs = sfm.match(args.features, args.out, conf, progress=not args.quiet, **common)
+            print(f"wrote {args.out}: {len(pairs)} image pairs matched")
+        else:
+            _, summary = sfm.reconstruct(args.images, args.out, conf, progress=not args.quiet, **common)
+            print(f"wrote {args.out}/sparse/0: {summary}")
+    except STEP_ERRORS as error:
+        parser.exit(2, f"cvmrdesc {args.step}: error: {error}\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,235 @@
+"""hloc-compatible feature and match files (HDF5), written resumably and never left half written.
+
+Layout (hloc's, so its matchers, localisation and COLMAP import read them as they are):
+
+- features file: one group per image name (a name with ``/`` makes nested groups), holding
+  ``keypoints`` (N, 2) float32 in pixels with the centre of the top-left pixel at (0, 0) (OpenCV's
+  and hloc's convention; COLMAP's is 0.5 more), ``descriptors`` (D, N) float32 (hloc stores them
+  transposed), ``scores`` (N,) float32 (the detector's response), ``image_size`` (2,) int (width,
+  height), and ours beside them: ``sizes`` (N,) and ``angles`` (N,) float32, OpenCV's ``kp.size``
+  (pixels) and ``kp.angle`` (degrees, clockwise on screen), so the keypoints can be rebuilt whole.
+- matches file: one group per pair, named by :func:`names_to_pair`, holding ``matches0`` (N0,) int32
+  (the index in image 1 of each keypoint of image 0's match, -1 for none) and ``matching_scores0``
+  (N0,) float32.
+
+Both files are written through :class:`ResumableH5`: new entries go to one small file each beside
+the HDF5 file, and the HDF5 file is only ever replaced whole, so a kill loses at most the entry in
+flight and never corrupts the file, and a new run skips what is done.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+
+from cvmrdesc.files import OutputExistsError, atomic_file
+
+CONFIG_ATTR = "cvmrdesc_config"
+
+
+def names_to_pair(name0: str, name1: str) -> str:
+    """hloc's key of an image pair in a matches file."""
+    return "/".join((name0.replace("/", "-"), name1.replace("/", "-")))
+
+
+@dataclass
+class Features:
+    """Local features of one image.
+
+    Attributes:
+        keypoints: (N, 2) float32 pixel positions, top-left pixel centre at (0, 0).
+        descriptors: (N, D) float32, row i for keypoint i (stored transposed, as hloc does).
+        scores: (N,) float32 detector responses.
+        image_size: (width, height) in pixels.
+        sizes: (N,) float32 keypoint diameters in pixels (``kp.size``).
+        angles: (N,) float32 keypoint orientations in degrees (``kp.angle``; -1 = none).
+    """
+
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+    scores: np.ndarray
+    image_size: tuple[int, int]
+    sizes: np.ndarray
+    angles: np.ndarray
+
+    @classmethod
+    def from_keypoints(cls, keypoints, descriptors: np.ndarray, image_shape: tuple[int, ...]) -> Features:
+        """From OpenCV keypoints, their (N, D) descriptors and the (H, W[, C]) image shape."""
+        keypoints = tuple(keypoints)
+        return cls(
+            np.array([k.pt for k in keypoints], np.float32).reshape(-1, 2),
+            np.ascontiguousarray(descriptors, np.float32).reshape(len(keypoints), -1),
+            np.array([k.response for k in keypoints], np.float32),
+            (int(image_shape[1]), int(image_shape[0])),
+            np.array([k.size for k in keypoints], np.float32),
+            np.array([k.angle for k in keypoints], np.float32),
+        )
+
+    def to_keypoints(self) -> list[cv2.KeyPoint]:
+        """The keypoints as ``cv2.KeyPoint`` (position, size, angle, response)."""
+        return [
+            cv2.KeyPoint(float(x), float(y), float(s), float(a), float(r))
+            for (x, y), s, a, r in zip(self.keypoints, self.sizes, self.angles, self.scores)
+        ]
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The datasets of the image's group in a features file."""
+        return {
+            "keypoints": self.keypoints,
+            "descriptors": np.ascontiguousarray(self.descriptors.T),
+            "scores": self.scores,
+            "image_size": np.array(self.image_size, np.int64),
+            "sizes": self.sizes,
+            "angles": self.angles,
+        }
+
+    @classmethod
+    def from_arrays(cls, group: h5py.Group | dict) -> Features:
+        return cls(
+            np.asarray(group["keypoints"], np.float32),
+            np.ascontiguousarray(np.asarray(group["descriptors"], np.float32).T),
+            np.asarray(group["scores"], np.float32),
+            tuple(int(v) for v in np.asarray(group["image_size"])),
+            np.asarray(group["sizes"], np.float32),
+            np.asarray(group["angles"], np.float32),
+        )
+
+
+def match_arrays(matches: np.ndarray, num_keypoints0: int, scores: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """(M, 2) index pairs -> hloc's ``matches0`` and ``matching_scores0`` for a pair's group."""
+    matches0 = np.full(num_keypoints0, -1, np.int32)
+    matching_scores0 = np.zeros(num_keypoints0, np.float32)
+    matches0[matches[:, 0]] = matches[:, 1]
+    matching_scores0[matches[:, 0]] = 1.0 if scores is None else scores
+    return {"matches0": matches0, "matching_scores0": matching_scores0}
+
+
+def entries(path: str | Path, dataset: str) -> list[str]:
+    """Names of the groups of an HDF5 file that hold ``dataset`` (``keypoints`` for images,
+    ``matches0`` for pairs), in the file's order."""
+    found = []
+    with h5py.File(path, "r") as f:
+        f.visititems(
+            lambda name, item: found.append(name) if isinstance(item, h5py.Group) and dataset in item else None
+        )
+    return found
+
+
+def read_features(path: str | Path, name: str) -> Features:
+    """The features of image ``name`` from a features file (KeyError naming it when absent)."""
+    with h5py.File(path, "r") as f:
+        if name not in f or "keypoints" not in f[name]:
+            raise KeyError(f"{path} holds no features of {name!r}")
+        return Features.from_arrays(f[name])
+
+
+def read_matches(path: str | Path, name0: str, name1: str) -> np.ndarray:
+    """(M, 2) index pairs (into image 0, image 1) of a pair from a matches file, in either order."""
+    with h5py.File(path, "r") as f:
+        for key, flip in ((names_to_pair(name0, name1), False), (names_to_pair(name1, name0), True)):
+            if key in f and "matches0" in f[key]:
+                matches0 = np.asarray(f[key]["matches0"])
+                i = np.flatnonzero(matches0 >= 0)
+                pairs = np.c_[i, matches0[i]].astype(np.int64)
+                return pairs[:, ::-1][np.argsort(pairs[:, 1], kind="stable")] if flip else pairs
+    raise KeyError(f"{path} holds no matches of {name0!r} and {name1!r}")
+
+
+class ResumableH5:
+    """An HDF5 file of named groups of arrays, added one group at a time, safe to kill at any moment.
+
+    Each added group is first written whole as ``<file>.parts/<hash>.npz`` (through a temporary name);
+    :meth:`close` copies the existing file, adds the parts, and moves the copy onto the file. A run
+    that was killed leaves its parts; the next run with the same configuration reads them as done.
+
+    Args:
+        path: the HDF5 file.
+        config: the settings that made the entries (JSON-serialisable), kept in the file; a file or
+            parts made with other settings are refused unless ``overwrite``, which starts afresh.
+        overwrite: start from nothing even if the file exists (it is replaced on :meth:`close`).
+
+    Raises:
+        OutputExistsError: the file or its parts were made with another configuration.
+    """
+
+    def __init__(self, path: str | Path, config: dict, overwrite: bool = False):
+        self.path = Path(path)
+        self.parts = self.path.with_name(self.path.name + ".parts")
+        self.config = json.dumps(config, sort_keys=True)
+        self._fresh = overwrite
+        if overwrite:
+            shutil.rmtree(self.parts, ignore_errors=True)
+        elif self.path.exists():
+            with h5py.File(self.path, "r") as f:
+                self._check_config(f.attrs.get(CONFIG_ATTR, "{}"), self.path)
+        config_file = self.parts / "config.json"
+        if config_file.exists():
+            self._check_config(config_file.read_text(), config_file)
+        self.parts.mkdir(parents=True, exist_ok=True)
+        config_file.write_text(self.config)
+        self.done = set() if overwrite or not self.path.exists() else set(self._file_keys())
+        self.done |= {key for key, _ in self._read_parts()}
+
+    def _check_config(self, stored: str, where: Path) -> None:
+        if json.loads(stored) != json.loads(self.config):
+            raise OutputExistsError(
+                f"{where} was made with other settings ({stored}, now {self.config}): pass --overwrite to start again"
+            )
+
+    def _file_keys(self) -> list[str]:
+        found = []
+        with h5py.File(self.path, "r") as f:
+            f.visititems(lambda name, item: found.append(name) if isinstance(item, h5py.Dataset) else None)
+        return sorted({name.rsplit("/", 1)[0] for name in found})
+
+    def _part_path(self, key: str) -> Path:
+        return self.parts / (hashlib.sha1(key.encode()).hexdigest() + ".npz")
+
+    def _read_parts(self) -> Iterator[tuple[str, dict[str, np.ndarray]]]:
+        for part in sorted(p for p in self.parts.glob("*.npz") if not p.name.startswith(".")):  # not temporaries
+            with np.load(part, allow_pickle=False) as data:
+                arrays = {name: data[name] for name in data.files}
+            yield str(arrays.pop("__key__")), arrays
+
+    def __contains__(self, key: str) -> bool:
+        return key in self.done
+
+    def add(self, key: str, arrays: dict[str, np.ndarray]) -> None:
+        """Store the group ``key`` (kept whole in its part file until :meth:`close`)."""
+        with atomic_file(self._part_path(key), overwrite=True) as partial:
+            with open(partial, "wb") as f:
+                np.savez(f, __key__=np.array(key), **arrays)
+                f.flush()
+                os.fsync(f.fileno())
+        self.done.add(key)
+
+    def close(self) -> None:
+        """Merge the parts into the file (replaced whole) and remove them."""
+        with atomic_file(self.path, overwrite=True) as partial:
+            if self.path.exists() and not self._fresh:
+                shutil.copyfile(self.path, partial)
+            with h5py.File(partial, "a") as f:
+                f.attrs[CONFIG_ATTR] = self.config
+                for key, arrays in self._read_parts():
+                    if key in f:
+                        del f[key]
+                    group = f.create_group(key)
+                    for name, array in arrays.items():
+                        group.create_dataset(name, data=array)
+        shutil.rmtree(self.parts)
+
+    def __enter__(self) -> ResumableH5:
+        return self
+
+    def __exit__(self, kind, error, trace) -> None:
+        if kind is None:
+            self.close()  # after an error the parts stay, for the next run to resume from

@@ -1,0 +1,197 @@
+"""The COLMAP pipeline of cvmrdesc.sfm: hloc files, resumable extraction, matching, mapping, CLI, Ray."""
+
+import shutil
+
+import cv2
+import h5py
+import numpy as np
+import pycolmap
+import pytest
+
+from cvmrdesc import sfm
+from cvmrdesc.cli import main
+from cvmrdesc.features_io import Features, ResumableH5, match_arrays, names_to_pair, read_features, read_matches
+from cvmrdesc.files import OutputExistsError
+from tests.test_reconstruct import render_corner_scene
+
+FEW = {"extract": {"num_keypoints": 800}}
+
+
+@pytest.fixture(scope="module")
+def corner(tmp_path_factory):
+    """Six rendered views of textured walls (known to reconstruct), in corner/images."""
+    folder = tmp_path_factory.mktemp("scene") / "corner"
+    render_corner_scene(folder)
+    return folder / "images"
+
+
+def test_features_round_trip_in_hlocs_layout(tmp_path, photo):
+    keypoints = cv2.SIFT_create(50).detect(photo, None)
+    descriptors = np.random.default_rng(0).random((len(keypoints), 128), np.float32)
+    features = Features.from_keypoints(keypoints, descriptors, photo.shape)
+    with ResumableH5(tmp_path / "f.h5", {"a": 1}) as store:
+        store.add("sub/img.png", features.to_arrays())
+    with h5py.File(tmp_path / "f.h5") as f:  # read as hloc reads it
+        group = f["sub"]["img.png"]
+        assert group["keypoints"].shape == (len(keypoints), 2) and group["descriptors"].shape == (128, len(keypoints))
+        assert group["scores"].shape == (len(keypoints),) and list(group["image_size"]) == [512, 512]
+    back = read_features(tmp_path / "f.h5", "sub/img.png")
+    assert np.array_equal(back.descriptors, descriptors) and np.array_equal(back.keypoints, features.keypoints)
+    rebuilt = back.to_keypoints()
+    assert [(k.pt, k.size, k.angle) for k in rebuilt] == [(k.pt, k.size, k.angle) for k in keypoints]
+    with pytest.raises(KeyError, match="no features of 'other.png'"):
+        read_features(tmp_path / "f.h5", "other.png")
+
+
+def test_matches_layout_and_either_order(tmp_path):
+    found = np.array([[0, 3], [2, 1], [4, 0]])
+    with ResumableH5(tmp_path / "m.h5", {}) as store:
+        store.add(names_to_pair("a/x.png", "b.png"), match_arrays(found, 6))
+    with h5py.File(tmp_path / "m.h5") as f:
+        assert list(f["a-x.png"]["b.png"]["matches0"]) == [3, -1, 1, -1, 0, -1]
+    assert np.array_equal(read_matches(tmp_path / "m.h5", "a/x.png", "b.png"), found)
+    assert np.array_equal(read_matches(tmp_path / "m.h5", "b.png", "a/x.png"), [[0, 4], [1, 2], [3, 0]])
+
+
+def test_store_resumes_after_a_crash_and_refuses_other_settings(tmp_path):
+    path = tmp_path / "f.h5"
+    store = ResumableH5(path, {"keypoints": 100})
+    store.add("one", {"x": np.arange(3)})
+    store.add("two", {"x": np.arange(4)})  # then the process dies: no close()
+    (store.parts / ".half.partial-x.npz").write_bytes(b"cut")  # a part that was being written
+    assert not path.exists()
+    resumed = ResumableH5(path, {"keypoints": 100})
+    assert "one" in resumed and "two" in resumed and "three" not in resumed
+    resumed.add("three", {"x": np.arange(5)})
+    resumed.close()
+    with h5py.File(path) as f:
+        assert sorted(f) == ["one", "three", "two"] and list(f["three"]["x"]) == list(range(5))
+    assert not store.parts.exists()
+    with pytest.raises(OutputExistsError, match="other settings"):
+        ResumableH5(path, {"keypoints": 200})
+    fresh = ResumableH5(path, {"keypoints": 200}, overwrite=True)
+    assert "one" not in fresh
+    fresh.add("four", {"x": np.arange(1)})
+    fresh.close()
+    with h5py.File(path) as f:
+        assert sorted(f) == ["four"]
+
+
+def test_extract_skips_truncated_images_and_resumes(tmp_path, corner, monkeypatch):
+    images = tmp_path / "images"
+    shutil.copytree(corner, images)
+    good = (images / "0000.png").read_bytes()
+    (images / "cut.png").write_bytes(good[: len(good) // 2])
+    described = []
+    original = sfm.ImageDescriber.__call__
+
+    def failing(self, path):
+        if len(described) == 3:
+            raise RuntimeError("killed")
+        described.append(path.name)
+        return original(self, path)
+
+    monkeypatch.setattr(sfm.ImageDescriber, "__call__", failing)
+    with pytest.raises(RuntimeError, match="killed"):
+        sfm.extract(images, tmp_path / "features.h5", FEW, progress=False)
+    monkeypatch.setattr(
+        sfm.ImageDescriber, "__call__", lambda self, path: (described.append(path.name), original(self, path))[1]
+    )
+    names, skipped = sfm.extract(images, tmp_path / "features.h5", FEW, progress=False)
+    assert len(described) == 7  # 3 before the crash, then the other 3 and the truncated one, once each
+    assert names == [f"{k:04d}.png" for k in range(6)] and [e.path.name for e in skipped] == ["cut.png"]
+    with h5py.File(tmp_path / "features.h5") as f:
+        assert sorted(f) == names
+
+
+def test_image_pairs():
+    names = ["a", "b", "c", "d"]
+    assert len(sfm.image_pairs(names, "exhaustive")) == 6
+    assert sfm.image_pairs(names, "sequential:1") == [("a", "b"), ("b", "c"), ("c", "d")]
+    with pytest.raises(ValueError, match="positive N"):
+        sfm.image_pairs(names, "sequential:0")
+    with pytest.raises(ValueError, match="none of them"):
+        sfm.image_pairs(names, "nearby")
+
+
+def test_pairs_file(tmp_path):
+    (tmp_path / "pairs.txt").write_text("a b\n# comment\n\nc d\n")
+    assert sfm.image_pairs(["a", "b", "c", "d"], tmp_path / "pairs.txt") == [("a", "b"), ("c", "d")]
+    (tmp_path / "pairs.txt").write_text("a b\na e\n")
+    with pytest.raises(ValueError, match="pairs.txt:2: 'a e'"):
+        sfm.image_pairs(["a", "b"], tmp_path / "pairs.txt")
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        ({"extract": {"num_keypoints": 0}}, "num_keypoints"),
+        ({"extract": {"colour": True}}, "unknown extract options"),
+        ({"reconstruct": {"camera_model": "FISHY"}}, "camera_model"),
+        ({"reconstruct": {"mapper": "magic"}}, "mapper"),
+        ({"match": {"ratio": 1.5}}, "ratio"),
+        ({"mapping": {}}, "unknown configuration step"),
+    ],
+)
+def test_bad_configuration_is_refused_before_work(overrides, message):
+    with pytest.raises(ValueError, match=message):
+        sfm.merge_conf(overrides)
+
+
+def test_reconstruct_rendered_scene(tmp_path, corner):
+    model, summary = sfm.reconstruct(corner, tmp_path / "out", FEW, progress=False)
+    assert summary.registered == summary.images == 6 and summary.verified_pairs == 15
+    assert summary.points > 300 and summary.mean_track_length > 2 and summary.mean_reprojection_error < 1.0
+    written = pycolmap.Reconstruction(tmp_path / "out" / "sparse" / "0")
+    assert written.num_reg_images() == 6 and written.num_points3D() == model.num_points3D()
+    assert len(written.cameras) == 6  # one camera per image
+    assert {c.model.name for c in written.cameras.values()} == {"SIMPLE_RADIAL"}
+    assert (tmp_path / "out" / "database.db").is_file()
+    with pytest.raises(OutputExistsError, match="--overwrite"):
+        sfm.reconstruct(corner, tmp_path / "out", FEW, progress=False)
+
+
+def test_reconstruct_global_single_camera(tmp_path, corner):
+    conf = {**FEW, "reconstruct": {"mapper": "global", "camera_mode": "single"}}
+    model, summary = sfm.reconstruct(corner, tmp_path / "out", conf, progress=False)
+    assert summary.registered == 6 and summary.points > 300 and len(model.cameras) == 1
+
+
+def test_cli(tmp_path, corner, capsys):
+    assert main(["reconstruct", str(corner), "--out", str(tmp_path / "out"), "--num-keypoints", "800", "--quiet"]) == 0
+    assert "registered 6/6 images" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as exit_info:
+        main(["reconstruct", str(corner), "--out", str(tmp_path / "out"), "--quiet"])
+    assert exit_info.value.code == 2 and "pass --overwrite" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["extract", str(tmp_path / "missing"), "--out", str(tmp_path / "f.h5"), "--quiet"])
+    assert "image folder not found" in capsys.readouterr().err
+    features = tmp_path / "out" / "features.h5"
+    assert main(["match", str(features), "--out", str(tmp_path / "seq.h5"), "--pairs", "sequential:2", "--quiet"]) == 0
+    assert "9 image pairs matched" in capsys.readouterr().out
+
+
+def _datasets(path):
+    out = {}
+    with h5py.File(path) as f:
+        f.visititems(
+            lambda name, item: out.update({name: np.asarray(item)}) if isinstance(item, h5py.Dataset) else None
+        )
+    return out
+
+
+def test_ray_engine_gives_the_local_engines_files(tmp_path, corner):
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    try:
+        for engine in ("local", "ray"):
+            sfm.extract(corner, tmp_path / engine / "features.h5", FEW, engine=engine, progress=False)
+            sfm.match(
+                tmp_path / engine / "features.h5", tmp_path / engine / "matches.h5", engine=engine, progress=False
+            )
+    finally:
+        ray.shutdown()
+    for name in ("features.h5", "matches.h5"):
+        local, remote = _datasets(tmp_path / "local" / name), _datasets(tmp_path / "ray" / name)
+        assert local.keys() == remote.keys() and len(local) > 0
+        assert all(np.array_equal(local[k], remote[k]) for k in local)
