@@ -132,6 +132,20 @@ def read_features(path: str | Path, name: str) -> Features:
         return Features.from_arrays(f[name])
 
 
+def keypoint_counts(path: str | Path) -> dict[str, int]:
+    """Keypoints per image of a features file, read without loading the descriptors."""
+    counts = {}
+    with h5py.File(path, "r") as f:
+        f.visititems(
+            lambda name, item: (
+                counts.update({name: item["keypoints"].shape[0]})
+                if isinstance(item, h5py.Group) and "keypoints" in item
+                else None
+            )
+        )
+    return counts
+
+
 def read_matches(path: str | Path, name0: str, name1: str) -> np.ndarray:
     """(M, 2) index pairs (into image 0, image 1) of a pair from a matches file, in either order."""
     with h5py.File(path, "r") as f:

@@ -28,7 +28,17 @@ import numpy as np
 import pycolmap
 
 from cvmrdesc.extractor import MRDescExtractor
-from cvmrdesc.features_io import Features, ResumableH5, entries, match_arrays, names_to_pair, read_features
+from cvmrdesc.features_io import (
+    CONFIG_ATTR,
+    Features,
+    ResumableH5,
+    entries,
+    keypoint_counts,
+    match_arrays,
+    names_to_pair,
+    read_features,
+    read_matches,
+)
 from cvmrdesc.files import ImageReadError, atomic_dir, check_output, list_images, read_image
 from cvmrdesc.matching import mutual_nearest
 
@@ -229,10 +239,9 @@ def match(
     features_path = Path(features_path)
     if not features_path.is_file():
         raise FileNotFoundError(f"features file not found: {features_path}")
-    names = entries(features_path, "keypoints")
-    pairs = image_pairs(names, conf["match"]["pairs"])
+    sizes = keypoint_counts(features_path)
+    pairs = image_pairs(list(sizes), conf["match"]["pairs"])
     check_output(matches_path, inputs=[features_path], overwrite=True)
-    sizes = {name: len(read_features(features_path, name).keypoints) for name in names}
     config = {"features": _fingerprint(features_path), **conf["match"], "pairs": str(conf["match"]["pairs"])}
     with ResumableH5(matches_path, config, overwrite) as store:
         todo = [pair for pair in pairs if names_to_pair(*pair) not in store]
@@ -247,7 +256,7 @@ def _fingerprint(path: Path) -> str:
     import h5py
 
     with h5py.File(path, "r") as f:
-        return str(f.attrs.get("cvmrdesc_config", "")) + ";" + ",".join(entries(path, "keypoints"))
+        return str(f.attrs.get(CONFIG_ATTR, "")) + ";" + ",".join(entries(path, "keypoints"))
 
 
 def write_database(
@@ -365,6 +374,8 @@ def reconstruct(
     start = time.perf_counter()
     names, _ = extract(image_dir, out_dir / "features.h5", conf, None, engine, ray_address, overwrite, progress)
     seconds["extract"] = time.perf_counter() - start
+    if len(names) < 2:
+        raise ValueError(f"{image_dir}: only {len(names)} readable image(s); a reconstruction needs two or more")
     start = time.perf_counter()
     pairs = match(out_dir / "features.h5", out_dir / "matches.h5", conf, engine, ray_address, overwrite, progress)
     seconds["match"] = time.perf_counter() - start
@@ -378,8 +389,6 @@ def map_from_files(
     image_dir: Path, out_dir: Path, names: list[str], pairs: list[tuple[str, str]], conf: dict, overwrite: bool
 ) -> tuple[pycolmap.Reconstruction, tuple[int, int], dict[str, float]]:
     """Database, verification and mapping from ``out_dir``'s features and matches files."""
-    from cvmrdesc.features_io import read_matches
-
     seconds = {}
     start = time.perf_counter()
     keypoints = {name: read_features(out_dir / "features.h5", name).keypoints for name in names}

@@ -1,0 +1,92 @@
+"""Reconstruction of image sets: ``cvmrdesc reconstruct`` at its defaults against COLMAP's own SIFT pipeline.
+
+    python -m benchmarks.bench_reconstruct SCENE_DIR... --out OUT_DIR [--markdown results.md]
+
+Each SCENE_DIR holds its images in ``images/``. Both pipelines map incrementally with one camera per
+image (SIMPLE_RADIAL); COLMAP's side is pycolmap's defaults otherwise: its SIFT (8,192 features),
+exhaustive matching with its verification. Prints registered images, 3D points, track length,
+reprojection error and the seconds of each stage, with the CPU named.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+from pathlib import Path
+
+import pycolmap
+
+from cvmrdesc import sfm
+from cvmrdesc.files import list_images
+
+
+def cpu_name() -> str:
+    for line in Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []:
+        if line.startswith("model name"):
+            flags = Path("/proc/cpuinfo").read_text().split("flags", 1)[1].split("\n", 1)[0]
+            extras = [f for f in ("avx512f", "avx512_vnni", "amx_tile", "avx512_bf16") if f in flags.split()]
+            return f"{line.split(':', 1)[1].strip()} ({', '.join(extras) or 'no AVX-512'})"
+    return platform.processor()
+
+
+def colmap_sift(image_dir: Path, out: Path) -> sfm.Summary:
+    """pycolmap's default SIFT extraction, exhaustive matching and incremental mapping."""
+    out.mkdir(parents=True)
+    database = out / "database.db"
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = "SIMPLE_RADIAL"
+    seconds = {}
+    start = time.perf_counter()
+    pycolmap.extract_features(database, image_dir, camera_mode=pycolmap.CameraMode.PER_IMAGE, reader_options=reader)
+    seconds["extract"] = time.perf_counter() - start
+    start = time.perf_counter()
+    pycolmap.match_exhaustive(database)
+    seconds["match+verify"] = time.perf_counter() - start
+    start = time.perf_counter()
+    (out / "sparse").mkdir()
+    model = sfm.map_images(database, image_dir, out / "sparse", "incremental", 0)
+    seconds["map"] = time.perf_counter() - start
+    unverified = (pycolmap.TwoViewGeometryConfiguration.UNDEFINED, pycolmap.TwoViewGeometryConfiguration.DEGENERATE)
+    with pycolmap.Database.open(database) as db:
+        geometries = [g for g in db.read_two_view_geometries()[1] if g.config not in unverified]
+    verified = (len(geometries), sum(len(g.inlier_matches) for g in geometries))
+    return sfm.Summary.of(model, len(list_images(image_dir, True)), verified, seconds)
+
+
+def row(scene: str, pipeline: str, s: sfm.Summary) -> str:
+    times = ", ".join(f"{k} {v:.0f}" for k, v in s.seconds.items())
+    return (
+        f"| {scene} | {pipeline} | {s.registered}/{s.images} | {s.points:,} | {s.mean_track_length:.2f} | "
+        f"{s.mean_reprojection_error:.3f} | {s.inlier_matches:,} | {sum(s.seconds.values()):.0f} ({times}) |"
+    )
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("scenes", nargs="+", type=Path)
+    parser.add_argument("--out", type=Path, required=True, help="work folder (one sub-folder per scene and pipeline)")
+    parser.add_argument("--markdown", type=Path, help="also append the table rows to this file")
+    args = parser.parse_args(argv)
+    for scene in args.scenes:
+        if not (scene / "images").is_dir():
+            parser.error(f"{scene} has no images/ folder")
+        for pipeline in ("mrdesc", "colmap-sift"):
+            if (args.out / scene.name / pipeline).exists():
+                parser.error(f"{args.out / scene.name / pipeline} exists: choose a new --out")
+    print(f"CPU: {cpu_name()}")
+    header = "| scene | pipeline | registered | 3D points | track length | reprojection (px) | inliers | seconds |"
+    print(header + "\n|---|---|---|---|---|---|---|---|", flush=True)
+    for scene in args.scenes:
+        _, ours = sfm.reconstruct(scene / "images", args.out / scene.name / "mrdesc", progress=False)
+        theirs = colmap_sift(scene / "images", args.out / scene.name / "colmap-sift")
+        rows = [row(scene.name, "MRDesc (cvmrdesc reconstruct)", ours), row(scene.name, "COLMAP SIFT", theirs)]
+        rows.append(f"| {scene.name} | ratio of 3D points | | {ours.points / max(theirs.points, 1):.2f}x | | | | |")
+        print("\n".join(rows), flush=True)
+        if args.markdown:
+            with open(args.markdown, "a") as f:
+                f.write("\n".join(rows) + "\n")
+
+
+if __name__ == "__main__":
+    main()

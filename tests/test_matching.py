@@ -1,0 +1,28 @@
+import cv2
+import numpy as np
+
+from cvmrdesc.matching import mutual_nearest
+
+
+def test_mutual_nearest_neighbours_of_known_points():
+    a = np.array([[0, 0], [10, 0], [0, 10], [50, 50]], np.float32)
+    b = np.array([[0.5, 0], [10, 0.4], [25, 25], [0, 9]], np.float32)
+    assert mutual_nearest(a, b).tolist() == [[0, 0], [1, 1], [2, 3]]  # (50, 50)'s nearest, (25, 25), prefers (10, 0)
+    assert mutual_nearest(a, b[:0]).shape == (0, 2)
+
+
+def test_ratio_test_drops_ambiguous_matches():
+    a = np.array([[0, 0], [10, 0]], np.float32)
+    b = np.array([[0, 0.1], [10, 0], [10, 0.5]], np.float32)  # a[1] has two candidates at 0 and 0.5
+    assert mutual_nearest(a, b, ratio=0.8).tolist() == [[0, 0], [1, 1]]
+    b[1:] = [[10, 0.1], [10, -0.1]]  # now two equally near candidates
+    assert mutual_nearest(a, b).tolist() == [[0, 0], [1, 1]]
+    assert mutual_nearest(a, b, ratio=0.8).tolist() == [[0, 0]]
+    assert mutual_nearest(a, b[:1], ratio=0.8).tolist() == [[0, 0]]  # one candidate: nothing to compare
+
+
+def test_binary_descriptors_use_hamming():
+    rng = np.random.default_rng(0)
+    a = rng.integers(0, 256, (20, 32), dtype=np.uint8)
+    found = mutual_nearest(a, a[::-1].copy(), cv2.NORM_HAMMING)
+    assert sorted(found.tolist()) == [[i, 19 - i] for i in range(20)]
