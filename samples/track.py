@@ -1,7 +1,7 @@
 """Planar object tracking by matching MRDesc descriptors against a reference, frame by frame.
 
     python samples/track.py [VIDEO] [--reference IMAGE | --roi X Y W H] [--descriptor mrdesc|sift]
-                            [--out tracked.avi] [--snapshot tracked.jpg]
+                            [--out tracked.avi] [--snapshot tracked.jpg] [--overwrite]
 
 Each frame is matched against the reference from scratch (no motion prior), so a target that was
 lost (occluded, out of view) is re-acquired as soon as it is matched again. Without VIDEO it tracks a
@@ -13,11 +13,13 @@ from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
 
 from cvmrdesc import MRDescExtractor
+from cvmrdesc.files import ImageReadError, atomic_file, check_output, read_image
 
 
 class PlanarTracker:
@@ -28,6 +30,9 @@ class PlanarTracker:
         descriptor: "mrdesc" or "sift".
         num_keypoints: SIFT keypoints per frame (the reference gets twice as many).
         min_inliers: fewer homography inliers than this count as "lost".
+
+    Raises:
+        ValueError: the reference has too few keypoints to be found (a featureless image).
     """
 
     def __init__(
@@ -41,12 +46,17 @@ class PlanarTracker:
         self.detector = cv2.SIFT_create(num_keypoints)
         self.describer = MRDescExtractor.create() if descriptor == "mrdesc" else self.detector
         self.matcher = cv2.BFMatcher(cv2.NORM_L2)
-        self.min_inliers, self.ratio = min_inliers, ratio
+        self.min_inliers, self.ratio = max(4, min_inliers), ratio  # a homography needs 4 matches
         h, w = reference.shape[:2]
         self.corners = np.float32([[[0, 0], [w, 0], [w, h], [0, h]]])
         self.ref_keypoints, self.ref_descriptors = self.describer.compute(
             reference, cv2.SIFT_create(2 * num_keypoints).detect(reference, None)
         )
+        if len(self.ref_keypoints) < self.min_inliers:
+            raise ValueError(
+                f"the reference has {len(self.ref_keypoints)} keypoints, fewer than the {self.min_inliers} "
+                "inliers a frame needs: too featureless to track"
+            )
 
     def __call__(self, frame: np.ndarray) -> tuple[np.ndarray | None, int]:
         """Homography reference -> frame (None when lost) and its number of inliers."""
@@ -77,7 +87,7 @@ class PlanarTracker:
 def read_frames(path: str, max_frames: int) -> tuple[list[np.ndarray], float]:
     capture = cv2.VideoCapture(path)
     if not capture.isOpened():
-        raise SystemExit(f"cannot open video {path}")
+        raise SystemExit(f"error: cannot open video {path}")
     fps = capture.get(cv2.CAP_PROP_FPS) or 25.0
     frames = []
     while len(frames) < max_frames:
@@ -88,9 +98,12 @@ def read_frames(path: str, max_frames: int) -> tuple[list[np.ndarray], float]:
     return frames, fps
 
 
-def track(frames: list[np.ndarray], reference: np.ndarray, descriptor: str = "mrdesc", num_keypoints: int = 1000):
-    """Per frame: the reference's corners in the frame ((4, 2), or None when lost) and the inlier count."""
-    tracker = PlanarTracker(reference, descriptor, num_keypoints)
+def track(frames, reference: np.ndarray, descriptor: str = "mrdesc", num_keypoints: int = 1000):
+    """Per frame: the reference's corners in the frame ((4, 2), or None when lost) and the inlier count.
+
+    ``reference`` is an image or a :class:`PlanarTracker` already built on one.
+    """
+    tracker = reference if isinstance(reference, PlanarTracker) else PlanarTracker(reference, descriptor, num_keypoints)
     return [(tracker.quad(H) if H is not None else None, n) for H, n in map(tracker, frames)]
 
 
@@ -103,11 +116,19 @@ def annotate(frame: np.ndarray, quad: np.ndarray | None, inliers: int, index: in
     return out
 
 
+def count(text: str) -> int:
+    """argparse type: a whole number above 0."""
+    if not text.isdigit() or int(text) < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number above 0, got {text!r}")
+    return int(text)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("video", nargs="?", help="a video file (default: a synthetic sequence)")
-    parser.add_argument("--reference", help="an image of the target (default: --roi of the first frame)")
-    parser.add_argument(
+    target = parser.add_mutually_exclusive_group()
+    target.add_argument("--reference", help="an image of the target (default: --roi of the first frame)")
+    target.add_argument(
         "--roi",
         type=int,
         nargs=4,
@@ -115,21 +136,49 @@ def main() -> None:
         help="target region in the first frame (default: the whole first frame)",
     )
     parser.add_argument("--descriptor", choices=["mrdesc", "sift"], default="mrdesc")
-    parser.add_argument("--keypoints", type=int, default=1000, help="SIFT keypoints per frame")
-    parser.add_argument("--max-frames", type=int, default=300)
+    parser.add_argument("--keypoints", type=count, default=1000, help="SIFT keypoints per frame")
+    parser.add_argument("--max-frames", type=count, default=300)
     parser.add_argument("--out", default="tracked.avi", help="annotated video (MJPG)")
     parser.add_argument("--snapshot", help="also write a strip of four annotated frames here")
+    parser.add_argument("--overwrite", action="store_true", help="replace --out and --snapshot if they exist")
     args = parser.parse_args()
+
+    # every input and output is checked before the long work
+    if (args.reference or args.roi) and not args.video:
+        parser.error("--reference and --roi need a VIDEO (the synthetic sequence has its own target)")
+    if args.roi and (min(args.roi[:2]) < 0 or min(args.roi[2:]) <= 0):
+        parser.error(f"--roi {' '.join(map(str, args.roi))}: X and Y must be >= 0, W and H > 0")
+    if args.video and not Path(args.video).is_file():
+        parser.error(f"{args.video}: no such file")
+    if not Path(args.out).suffix:
+        parser.error(f"--out {args.out}: give a video file name with an extension, such as tracked.avi")
+    if args.snapshot and not cv2.haveImageWriter(args.snapshot):
+        parser.error(f"--snapshot {args.snapshot}: OpenCV has no image writer for this extension (use .jpg, .png, ...)")
+    if args.snapshot and Path(args.snapshot).resolve() == Path(args.out).resolve():
+        parser.error("--snapshot and --out name the same file")
+    inputs = [path for path in (args.video, args.reference) if path]
+    for option, path in (("--out", args.out), ("--snapshot", args.snapshot)):
+        try:
+            if path:
+                check_output(path, inputs, args.overwrite)
+        except OSError as error:
+            parser.error(f"{option}: {error}")
 
     truth = None
     if args.video:
         frames, fps = read_frames(args.video, args.max_frames)
         if not frames:
-            raise SystemExit(f"no frames in {args.video}")
+            raise SystemExit(f"error: no frames in {args.video}")
         if args.reference:
-            reference = cv2.imread(args.reference)
+            try:
+                reference = read_image(args.reference)
+            except ImageReadError as error:
+                parser.error(f"--reference {error}")
         else:
-            x, y, w, h = args.roi or (0, 0, frames[0].shape[1], frames[0].shape[0])
+            height, width = frames[0].shape[:2]
+            x, y, w, h = args.roi or (0, 0, width, height)
+            if x + w > width or y + h > height:
+                parser.error(f"--roi {x} {y} {w} {h}: the region leaves the {width}x{height} first frame")
             reference = frames[0][y : y + h, x : x + w]
     else:
         from synthetic import bundled_photo, planar_target_video
@@ -137,12 +186,27 @@ def main() -> None:
         reference = bundled_photo("coffee")
         frames, truth = planar_target_video(reference, frames=min(args.max_frames, 48), hidden=(24, 30))
         fps = 25.0
-    if reference is None or reference.size == 0:
-        raise SystemExit("empty reference")
+    try:
+        tracker = PlanarTracker(reference, args.descriptor, args.keypoints)
+    except ValueError as error:
+        what = args.reference or ("the --roi region" if args.roi else "the first frame")
+        raise SystemExit(f"error: {what}: {error}") from None
 
-    start = time.perf_counter()
-    results = track(frames, reference, args.descriptor, args.keypoints)
-    seconds = time.perf_counter() - start
+    height, width = frames[0].shape[:2]
+    try:
+        with atomic_file(args.out, args.overwrite) as partial:
+            writer = cv2.VideoWriter(str(partial), cv2.VideoWriter_fourcc(*"MJPG"), fps, (width, height))
+            if not writer.isOpened():
+                raise OSError(f"OpenCV cannot write an MJPG video named {args.out} (try .avi)")
+            start = time.perf_counter()
+            results = track(frames, tracker)
+            seconds = time.perf_counter() - start
+            annotated = [annotate(f, quad, n, i) for i, (f, (quad, n)) in enumerate(zip(frames, results))]
+            for frame in annotated:
+                writer.write(frame)
+            writer.release()
+    except OSError as error:
+        raise SystemExit(f"error: {error}") from None
 
     lost = [quad is None for quad, _ in results]
     reacquired = sum(1 for a, b in zip(lost, lost[1:]) if a and not b)
@@ -165,20 +229,18 @@ def main() -> None:
             f"corner error against the true path: mean {np.mean(errors):.2f} px, max {np.max(errors):.2f} px; "
             f"{wrong} frames where tracked/lost disagrees with the truth"
         )
-
-    annotated = [annotate(f, quad, n, i) for i, (f, (quad, n)) in enumerate(zip(frames, results))]
-    height, width = frames[0].shape[:2]
-    writer = cv2.VideoWriter(args.out, cv2.VideoWriter_fourcc(*"MJPG"), fps, (width, height))
-    for frame in annotated:
-        writer.write(frame)
-    writer.release()
     print(f"wrote {args.out}")
     if args.snapshot:
         # First frame, first lost frame, first re-acquired frame, last frame (evenly spaced if never lost).
         first_lost = next((i for i, gone in enumerate(lost) if gone), None)
         back = next((i for i in range(first_lost or 0, len(lost)) if not lost[i]), None) if first_lost else None
         picks = [0, first_lost, back, len(annotated) - 1] if back else np.linspace(0, len(annotated) - 1, 4).astype(int)
-        cv2.imwrite(args.snapshot, np.concatenate([annotated[i] for i in picks], axis=1))
+        try:
+            with atomic_file(args.snapshot, args.overwrite) as partial:
+                if not cv2.imwrite(str(partial), np.concatenate([annotated[i] for i in picks], axis=1)):
+                    raise OSError(f"OpenCV could not write {args.snapshot}")
+        except OSError as error:
+            raise SystemExit(f"error: {error}") from None
         print(f"wrote {args.snapshot}")
 
 
