@@ -194,9 +194,7 @@ def stitch(
         dropped = [
             f"{names[i]} ({len(features[i].keypoints)} keypoints)" for i in range(len(images)) if i not in connected
         ]
-        raise StitchError(
-            f"not stitched: {', '.join(dropped)} overlap(s) the others too little or not confidently enough"
-        )
+        raise StitchError(f"too little confident overlap with the other images: {', '.join(dropped)}")
     with stage("cameras", timings):
         cameras = estimate_cameras(features, pairwise)
         check_geometry(features, pairwise, cameras, names)
