@@ -14,7 +14,6 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
-import warnings
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -98,7 +97,8 @@ def list_images(folder: str | Path, recursive: bool = False) -> list[Path]:
 
 
 def read_images(paths: Iterable[str | Path], flags: int = cv2.IMREAD_COLOR) -> tuple[list, list[ImageReadError]]:
-    """Read every image that is whole; skip the others with a warning that names each one.
+    """Read every image that is whole and collect the errors of the others, for the caller to report
+    (each names its file).
 
     Returns:
         ``(read, skipped)``: ``(path, image)`` pairs in input order, and the errors of the skipped files.
@@ -108,7 +108,6 @@ def read_images(paths: Iterable[str | Path], flags: int = cv2.IMREAD_COLOR) -> t
         try:
             read.append((Path(path), read_image(path, flags)))
         except ImageReadError as error:
-            warnings.warn(f"skipping {error}", stacklevel=2)
             skipped.append(error)
     return read, skipped
 

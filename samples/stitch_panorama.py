@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-import warnings
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -246,9 +245,7 @@ def main() -> None:
 
     truth = None
     if args.images:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # the skipped files are reported just below
-            read, skipped = read_images(paths)
+        read, skipped = read_images(paths)
         for error in skipped:
             print(f"warning: skipping {error}", file=sys.stderr)
         if len(read) < 2:

@@ -57,12 +57,12 @@ def test_truncated_png_and_junk_refused(tmp_path):
         read_image(tmp_path)
 
 
-def test_read_images_skips_with_warning(jpeg, tmp_path):
+def test_read_images_skips_and_names_what_it_skipped(jpeg, tmp_path):
     cut = tmp_path / "cut.jpg"
     cut.write_bytes(jpeg.read_bytes()[:1000])
-    with pytest.warns(UserWarning, match="skipping .*cut.jpg"):
-        read, skipped = read_images([cut, jpeg])
+    read, skipped = read_images([cut, jpeg])
     assert [p for p, _ in read] == [jpeg] and [e.path for e in skipped] == [cut]
+    assert "cut.jpg: truncated JPEG" in str(skipped[0])
 
 
 def test_list_images(jpeg, tmp_path):
