@@ -47,11 +47,7 @@ def colmap_sift(image_dir: Path, out: Path) -> sfm.Summary:
     (out / "sparse").mkdir()
     model = sfm.map_images(database, image_dir, out / "sparse", "incremental", 0)
     seconds["map"] = time.perf_counter() - start
-    unverified = (pycolmap.TwoViewGeometryConfiguration.UNDEFINED, pycolmap.TwoViewGeometryConfiguration.DEGENERATE)
-    with pycolmap.Database.open(database) as db:
-        geometries = [g for g in db.read_two_view_geometries()[1] if g.config not in unverified]
-    verified = (len(geometries), sum(len(g.inlier_matches) for g in geometries))
-    return sfm.Summary.of(model, len(list_images(image_dir, True)), verified, seconds)
+    return sfm.Summary.of(model, len(list_images(image_dir, True)), sfm.verified_pairs(database), seconds)
 
 
 def row(scene: str, pipeline: str, s: sfm.Summary) -> str:

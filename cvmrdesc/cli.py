@@ -13,7 +13,8 @@ import sys
 
 from cvmrdesc import __version__
 
-STEP_ERRORS = (ValueError, KeyError, OSError)  # OSError covers missing inputs and refused outputs
+# OSError covers missing inputs and refused outputs; RuntimeError a failed Ray worker
+STEP_ERRORS = (ValueError, TypeError, KeyError, OSError, RuntimeError)
 
 
 def _conf(args: argparse.Namespace) -> dict:
@@ -30,8 +31,8 @@ def _conf(args: argparse.Namespace) -> dict:
 
 
 def _parser() -> argparse.ArgumentParser:
-    from cvmrdesc.sfm import CAMERA_MODES, DETECTORS, MAPPERS
-
+    """The command line; values are checked by :func:`cvmrdesc.sfm.merge_conf`, so that ``--help``
+    and ``--version`` work without the sfm extra."""
     engine = argparse.ArgumentParser(add_help=False)
     engine.add_argument("--engine", choices=("local", "ray"), default="local", help="where the work runs")
     engine.add_argument("--ray-address", help="with --engine ray: the cluster to join (default: start one here)")
@@ -39,7 +40,7 @@ def _parser() -> argparse.ArgumentParser:
     engine.add_argument("--quiet", action="store_true", help="no progress bars")
     extract = argparse.ArgumentParser(add_help=False)
     extract.add_argument("--num-keypoints", type=int, help="keypoints per image (default 4000)")
-    extract.add_argument("--detector", choices=sorted(DETECTORS), help="keypoint detector (default sift)")
+    extract.add_argument("--detector", help="keypoint detector: sift (default) or orb")
     extract.add_argument("--precision", choices=("auto", "fp32", "fp16", "int8"), help="shipped model to run")
     extract.add_argument("--batch-size", type=int, help="patches per inference call")
     match = argparse.ArgumentParser(add_help=False)
@@ -61,35 +62,36 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("images", help="folder of images (searched recursively)")
     p.add_argument("--out", required=True, help="output folder: features.h5, matches.h5, database.db, sparse/0")
     p.add_argument("--camera-model", help="COLMAP camera model (default SIMPLE_RADIAL)")
-    p.add_argument("--camera-mode", choices=sorted(CAMERA_MODES), help="one camera per image (default) or one for all")
-    p.add_argument("--mapper", choices=MAPPERS, help="incremental (default) or global mapping")
+    p.add_argument("--camera-mode", help="per_image (default: one camera per image) or single (one for all)")
+    p.add_argument("--mapper", help="incremental (default) or global mapping")
     p.add_argument("--seed", type=int, help="seed of COLMAP's RANSAC and mapper")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    try:
-        parser = _parser()
-    except ImportError as error:
-        sys.exit(f"cvmrdesc: {error.name} is missing: the command needs the sfm extra (pip install 'cvmrdesc[sfm]')")
+    parser = _parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO, format="%(message)s")
-    from cvmrdesc import sfm
-
+    try:
+        from cvmrdesc import sfm
+    except ImportError as error:
+        parser.exit(2, f"cvmrdesc: {error.name} is missing: this command needs pip install 'cvmrdesc[sfm]'\n")
     common = {"engine": args.engine, "ray_address": args.ray_address, "overwrite": args.overwrite}
     try:
         conf = sfm.merge_conf(_conf(args))
         if args.step == "extract":
             names, skipped = sfm.extract(args.images, args.out, conf, progress=not args.quiet, **common)
-            print(f"wrote {args.out}: {len(names)} images described, {len(skipped)} skipped")
+            print(f"wrote {args.out}: {len(names)} images in the file, {len(skipped)} unreadable ones skipped")
         elif args.step == "match":
             pairs = sfm.match(args.features, args.out, conf, progress=not args.quiet, **common)
-            print(f"wrote {args.out}: {len(pairs)} image pairs matched")
+            print(f"wrote {args.out}: {len(pairs)} image pairs in the file")
         else:
             _, summary = sfm.reconstruct(args.images, args.out, conf, progress=not args.quiet, **common)
             print(f"wrote {args.out}/sparse/0: {summary}")
     except STEP_ERRORS as error:
         parser.exit(2, f"cvmrdesc {args.step}: error: {error}\n")
+    except KeyboardInterrupt:
+        parser.exit(130, f"cvmrdesc {args.step}: interrupted; the same command resumes where it stopped\n")
     return 0
 
 

@@ -6,8 +6,11 @@
   mapped by an actor pool in which each actor holds one extractor (one model load per worker, one
   CPU each); matching is one Ray task per chunk of pairs. ``ray_address`` joins an existing
   cluster (``ray start --head`` on one machine, ``ray start --address=HEAD:6379`` on the others;
-  every node must see the images and the features file at the same paths); without it a local
-  instance is started on this machine's cores.
+  every node must see the images and the features file at the same absolute paths, e.g. on NFS,
+  and have the same cvmrdesc installed: a worker with another model version stops the run).
+  ``auto`` joins the cluster already running on this machine (``ray start``). Without an address a
+  new local instance is started on this machine's cores, whatever ``RAY_ADDRESS`` says. Results reach the driver, which alone writes
+  the files; a kill loses what the workers held in flight.
 
 Both engines run the same :class:`cvmrdesc.sfm.ImageDescriber` and :class:`cvmrdesc.sfm.PairMatcher`,
 and the files do not depend on the order results arrive in, so their outputs are identical.
@@ -97,7 +100,7 @@ class RayEngine:
         import ray
 
         if not ray.is_initialized():
-            ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
+            ray.init(address=address or "local", include_dashboard=False, log_to_driver=False, configure_logging=False)
         self.ray = ray
         self.workers = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
 
@@ -108,26 +111,35 @@ class RayEngine:
             _DescribeActor,
             fn_constructor_kwargs={"describer": describer, "image_dir": str(image_dir)},
             batch_size=1,
-            concurrency=min(self.workers, len(names)),
+            compute=self.ray.data.ActorPoolStrategy(size=min(self.workers, len(names))),
             num_cpus=1,
         )
         rows = _progress(dataset.iter_rows(), len(names), "describing images", progress)
-        for row in rows:
-            name = row["name"]
-            yield name, ImageReadError(image_dir / name, row["error"]) if row["error"] else _unpack(row["payload"])
+        try:
+            for row in rows:
+                name = row["name"]
+                yield name, ImageReadError(image_dir / name, row["error"]) if row["error"] else _unpack(row["payload"])
+        except self.ray.exceptions.RayError as error:
+            raise RuntimeError(f"a Ray worker failed while describing images: {error}") from error
 
     def match(self, matcher, pairs: Sequence[tuple[str, str]], progress: bool) -> Iterator[tuple]:
         task = self.ray.remote(num_cpus=1)(lambda m, chunk: m(chunk))
         pending = [task.remote(matcher, chunk) for chunk in _chunks(pairs)]
         bar = _progress(None, len(pairs), "matching pairs", progress)
-        while pending:
-            done, pending = self.ray.wait(pending, num_returns=1)
-            results = self.ray.get(done[0])
-            yield from results
+        try:
+            while pending:
+                done, pending = self.ray.wait(pending, num_returns=1)
+                results = self.ray.get(done[0])
+                yield from results
+                if bar is not None:
+                    bar.update(len(results))
+        except self.ray.exceptions.RayError as error:
+            raise RuntimeError(f"a Ray task failed while matching pairs: {error}") from error
+        finally:
+            for ref in pending:  # after a failure or an interruption, stop what has not run
+                self.ray.cancel(ref)
             if bar is not None:
-                bar.update(len(results))
-        if bar is not None:
-            bar.close()
+                bar.close()
 
 
 def make_engine(engine: str, ray_address: str | None = None, workers: int | None = None):

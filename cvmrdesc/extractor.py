@@ -132,7 +132,8 @@ class MRDescExtractor:
         """Describe ``keypoints`` on ``image``.
 
         Args:
-            image: (H, W), (H, W, 1), (H, W, 3) BGR or (H, W, 4) BGRA; uint8, uint16 or float32 in [0, 1].
+            image: (H, W), (H, W, 1), (H, W, 3) BGR or (H, W, 4) BGRA; uint8, uint16 or float32 (any
+                intensity scale, see :func:`cvmrdesc.patches.to_gray_float`).
             keypoints: sequence of ``cv2.KeyPoint`` (pt and size in pixels, angle in degrees, -1 = none).
             descriptors: optional output buffer, used when it is a C-contiguous float32 (N, 128) array.
 

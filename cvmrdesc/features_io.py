@@ -12,9 +12,12 @@ Layout (hloc's, so its matchers, localisation and COLMAP import read them as the
   (the index in image 1 of each keypoint of image 0's match, -1 for none) and ``matching_scores0``
   (N0,) float32.
 
-Both files are written through :class:`ResumableH5`: new entries go to one small file each beside
-the HDF5 file, and the HDF5 file is only ever replaced whole, so a kill loses at most the entry in
-flight and never corrupts the file, and a new run skips what is done.
+Both files are written through :class:`ResumableH5`: new entries go to small part files beside the
+HDF5 file (one per image, one per chunk of pairs), and the HDF5 file is only ever replaced whole, so
+a kill loses at most the work in flight and never corrupts the file, and a new run skips what is
+done. Each entry carries a stamp of what it was made from (the image file's size and modification
+time; for a pair, both images' stamps), so a changed image is described again and its pairs matched
+again.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ import numpy as np
 from cvmrdesc.files import OutputExistsError, atomic_file
 
 CONFIG_ATTR = "cvmrdesc_config"
+STAMP_ATTR = "cvmrdesc_stamp"
 
 
 def names_to_pair(name0: str, name1: str) -> str:
@@ -67,7 +71,7 @@ class Features:
         keypoints = tuple(keypoints)
         return cls(
             np.array([k.pt for k in keypoints], np.float32).reshape(-1, 2),
-            np.ascontiguousarray(descriptors, np.float32).reshape(len(keypoints), -1),
+            np.ascontiguousarray(descriptors, np.float32).reshape(len(keypoints), np.shape(descriptors)[-1]),
             np.array([k.response for k in keypoints], np.float32),
             (int(image_shape[1]), int(image_shape[0])),
             np.array([k.size for k in keypoints], np.float32),
@@ -113,15 +117,35 @@ def match_arrays(matches: np.ndarray, num_keypoints0: int, scores: np.ndarray | 
     return {"matches0": matches0, "matching_scores0": matching_scores0}
 
 
-def entries(path: str | Path, dataset: str) -> list[str]:
-    """Names of the groups of an HDF5 file that hold ``dataset`` (``keypoints`` for images,
-    ``matches0`` for pairs), in the file's order."""
+def _groups_with(f: h5py.File, dataset: str) -> list[str]:
+    """Names of the groups of an open HDF5 file that hold ``dataset``, in the file's order."""
     found = []
-    with h5py.File(path, "r") as f:
-        f.visititems(
-            lambda name, item: found.append(name) if isinstance(item, h5py.Group) and dataset in item else None
-        )
+    f.visititems(lambda name, item: found.append(name) if isinstance(item, h5py.Group) and dataset in item else None)
     return found
+
+
+def _stamps_in(f: h5py.File) -> dict[str, str]:
+    """The stamp of every group of an open file that holds datasets ('' for groups without one)."""
+    stamps = {}
+
+    def visit(name: str, item) -> None:
+        if isinstance(item, h5py.Group) and any(isinstance(v, h5py.Dataset) for v in item.values()):
+            stamps[name] = str(item.attrs.get(STAMP_ATTR, ""))
+
+    f.visititems(visit)
+    return stamps
+
+
+def read_stamps(path: str | Path) -> dict[str, str]:
+    """Entry name -> stamp (what it was made from) of a features or matches file."""
+    with h5py.File(path, "r") as f:
+        return _stamps_in(f)
+
+
+def keypoint_counts(path: str | Path) -> dict[str, int]:
+    """Keypoints per image of a features file, read without loading the descriptors."""
+    with h5py.File(path, "r") as f:
+        return {name: f[name]["keypoints"].shape[0] for name in _groups_with(f, "keypoints")}
 
 
 def read_features(path: str | Path, name: str) -> Features:
@@ -130,20 +154,6 @@ def read_features(path: str | Path, name: str) -> Features:
         if name not in f or "keypoints" not in f[name]:
             raise KeyError(f"{path} holds no features of {name!r}")
         return Features.from_arrays(f[name])
-
-
-def keypoint_counts(path: str | Path) -> dict[str, int]:
-    """Keypoints per image of a features file, read without loading the descriptors."""
-    counts = {}
-    with h5py.File(path, "r") as f:
-        f.visititems(
-            lambda name, item: (
-                counts.update({name: item["keypoints"].shape[0]})
-                if isinstance(item, h5py.Group) and "keypoints" in item
-                else None
-            )
-        )
-    return counts
 
 
 def read_matches(path: str | Path, name0: str, name1: str) -> np.ndarray:
@@ -159,17 +169,20 @@ def read_matches(path: str | Path, name0: str, name1: str) -> np.ndarray:
 
 
 class ResumableH5:
-    """An HDF5 file of named groups of arrays, added one group at a time, safe to kill at any moment.
+    """An HDF5 file of named groups of arrays, added a few groups at a time, safe to kill at any moment.
 
-    Each added group is first written whole as ``<file>.parts/<hash>.npz`` (through a temporary name);
+    Added groups are first written whole as ``<file>.parts/<hash>.npz`` (through a temporary name);
     :meth:`close` copies the existing file, adds the parts, and moves the copy onto the file. A run
-    that was killed leaves its parts; the next run with the same configuration reads them as done.
+    that was killed leaves its parts; the next run with the same configuration takes them as done.
+    Each group may carry a stamp (a string saying what it was made from, e.g. an image's size and
+    modification time), so a caller can tell a stale group from a current one.
 
     Args:
         path: the HDF5 file.
-        config: the settings that made the entries (JSON-serialisable), kept in the file; a file or
+        config: the settings that made the groups (JSON-serialisable), kept in the file; a file or
             parts made with other settings are refused unless ``overwrite``, which starts afresh.
-        overwrite: start from nothing even if the file exists (it is replaced on :meth:`close`).
+        overwrite: start from nothing even if the file exists (it is replaced on :meth:`close`; a
+            killed run of that kind resumes when run again, with or without ``overwrite``).
 
     Raises:
         OutputExistsError: the file or its parts were made with another configuration.
@@ -179,66 +192,82 @@ class ResumableH5:
         self.path = Path(path)
         self.parts = self.path.with_name(self.path.name + ".parts")
         self.config = json.dumps(config, sort_keys=True)
-        self._fresh = overwrite
-        if overwrite:
-            shutil.rmtree(self.parts, ignore_errors=True)
-        elif self.path.exists():
+        recorded = self._parts_record()
+        if recorded is not None and json.loads(recorded["config"]) != config:
+            if not overwrite:
+                self._refuse(recorded["config"], self.parts / "config.json")
+            shutil.rmtree(self.parts)
+            recorded = None
+        # a fresh run replaces the file; a killed fresh run's parts still say so
+        self.fresh = overwrite or bool(recorded and recorded["fresh"]) or not self.path.exists()
+        self.stamps: dict[str, str] = {}
+        if not self.fresh:
             with h5py.File(self.path, "r") as f:
-                self._check_config(f.attrs.get(CONFIG_ATTR, "{}"), self.path)
-        config_file = self.parts / "config.json"
-        if config_file.exists():
-            self._check_config(config_file.read_text(), config_file)
-        self.parts.mkdir(parents=True, exist_ok=True)
-        config_file.write_text(self.config)
-        self.done = set() if overwrite or not self.path.exists() else set(self._file_keys())
-        self.done |= {key for key, _ in self._read_parts()}
+                if json.loads(f.attrs.get(CONFIG_ATTR, "{}")) != config:
+                    self._refuse(f.attrs.get(CONFIG_ATTR, "{}"), self.path)
+                self.stamps.update(_stamps_in(f))
+        for keys, stamps, _ in self._read_parts():
+            self.stamps.update(zip(keys, stamps))
 
-    def _check_config(self, stored: str, where: Path) -> None:
-        if json.loads(stored) != json.loads(self.config):
-            raise OutputExistsError(
-                f"{where} was made with other settings ({stored}, now {self.config}): pass --overwrite to start again"
-            )
+    def _refuse(self, stored: str, where: Path) -> None:
+        raise OutputExistsError(
+            f"{where} was made with other settings ({stored}, now {self.config}): pass --overwrite to start again"
+        )
 
-    def _file_keys(self) -> list[str]:
-        found = []
-        with h5py.File(self.path, "r") as f:
-            f.visititems(lambda name, item: found.append(name) if isinstance(item, h5py.Dataset) else None)
-        return sorted({name.rsplit("/", 1)[0] for name in found})
+    def _parts_record(self) -> dict | None:
+        record = self.parts / "config.json"
+        return json.loads(record.read_text()) if record.is_file() else None
 
-    def _part_path(self, key: str) -> Path:
-        return self.parts / (hashlib.sha1(key.encode()).hexdigest() + ".npz")
-
-    def _read_parts(self) -> Iterator[tuple[str, dict[str, np.ndarray]]]:
-        for part in sorted(p for p in self.parts.glob("*.npz") if not p.name.startswith(".")):  # not temporaries
+    def _read_parts(self) -> Iterator[tuple[list[str], list[str], list[dict[str, np.ndarray]]]]:
+        parts = sorted(p for p in self.parts.glob("*.npz") if not p.name.startswith("."))  # not temporaries
+        for part in parts:
             with np.load(part, allow_pickle=False) as data:
-                arrays = {name: data[name] for name in data.files}
-            yield str(arrays.pop("__key__")), arrays
+                keys, stamps = [str(k) for k in data["__keys__"]], [str(v) for v in data["__stamps__"]]
+                groups = [{} for _ in keys]
+                for member in data.files:
+                    if not member.startswith("__"):
+                        index, name = member.split("/", 1)
+                        groups[int(index)][name] = data[member]
+            yield keys, stamps, groups
 
     def __contains__(self, key: str) -> bool:
-        return key in self.done
+        return key in self.stamps
 
-    def add(self, key: str, arrays: dict[str, np.ndarray]) -> None:
-        """Store the group ``key`` (kept whole in its part file until :meth:`close`)."""
-        with atomic_file(self._part_path(key), overwrite=True) as partial:
+    def add(self, groups: list[tuple[str, dict[str, np.ndarray], str]]) -> None:
+        """Store ``(key, arrays, stamp)`` groups as one part (whole, until :meth:`close` merges it)."""
+        if not groups:
+            return
+        if not (self.parts / "config.json").is_file():
+            self.parts.mkdir(parents=True, exist_ok=True)
+            with atomic_file(self.parts / "config.json", overwrite=True) as partial:
+                partial.write_text(json.dumps({"config": self.config, "fresh": self.fresh}))
+        arrays = {f"{i}/{name}": array for i, (_, group, _) in enumerate(groups) for name, array in group.items()}
+        keys = [key for key, _, _ in groups]
+        name = hashlib.sha1("\n".join(keys).encode()).hexdigest() + ".npz"
+        with atomic_file(self.parts / name, overwrite=True) as partial:
             with open(partial, "wb") as f:
-                np.savez(f, __key__=np.array(key), **arrays)
+                np.savez(f, __keys__=np.array(keys), __stamps__=np.array([s for _, _, s in groups]), **arrays)
                 f.flush()
                 os.fsync(f.fileno())
-        self.done.add(key)
+        self.stamps.update((key, stamp) for key, _, stamp in groups)
 
     def close(self) -> None:
-        """Merge the parts into the file (replaced whole) and remove them."""
+        """Merge the parts into the file (replaced whole) and remove them; nothing to do without parts."""
+        if not self.parts.exists():
+            return
         with atomic_file(self.path, overwrite=True) as partial:
-            if self.path.exists() and not self._fresh:
+            if not self.fresh:
                 shutil.copyfile(self.path, partial)
             with h5py.File(partial, "a") as f:
                 f.attrs[CONFIG_ATTR] = self.config
-                for key, arrays in self._read_parts():
-                    if key in f:
-                        del f[key]
-                    group = f.create_group(key)
-                    for name, array in arrays.items():
-                        group.create_dataset(name, data=array)
+                for keys, stamps, groups in self._read_parts():
+                    for key, stamp, arrays in zip(keys, stamps, groups):
+                        if key in f:
+                            del f[key]
+                        group = f.create_group(key)
+                        group.attrs[STAMP_ATTR] = stamp
+                        for name, array in arrays.items():
+                            group.create_dataset(name, data=array)
         shutil.rmtree(self.parts)
 
     def __enter__(self) -> ResumableH5:

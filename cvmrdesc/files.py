@@ -36,14 +36,44 @@ class OutputExistsError(FileExistsError):
     """An output already exists (pass ``overwrite``), or would replace an input (never allowed)."""
 
 
+def _jpeg_is_whole(data: bytes) -> bool | None:
+    """Walk a JPEG's segments from its start-of-image marker: True at its end-of-image marker, False
+    when the data ends first, None when the structure is not one this walk understands (then the
+    decoder judges). Data appended after the end marker (phone "motion photo" trailers) is ignored."""
+    position, size = 2, len(data)
+    while position + 1 < size:
+        if data[position] != 0xFF:
+            return None
+        marker = data[position + 1]
+        if marker == 0xFF:  # fill byte before a marker
+            position += 1
+        elif marker == 0xD9:
+            return True
+        elif 0xD0 <= marker <= 0xD7 or marker == 0x01:  # restart markers and TEM stand alone
+            position += 2
+        elif position + 4 > size:
+            return False
+        else:
+            position += 2 + int.from_bytes(data[position + 2 : position + 4], "big")
+            if marker == 0xDA:
+                # entropy-coded data: 0xFF in it is followed by 0x00 (stuffing) or a restart marker
+                while True:
+                    position = data.find(b"\xff", position)
+                    if position < 0 or position + 1 >= size:
+                        return False
+                    following = data[position + 1]
+                    if following == 0x00 or 0xD0 <= following <= 0xD7:
+                        position += 2
+                    else:
+                        break
+    return False
+
+
 def _truncation(data: bytes) -> str | None:
     """Why an encoded image is cut short, or None when its format's end marker is where it must be."""
     if data[:2] == b"\xff\xd8":
-        # in entropy-coded data 0xFF is always followed by 0x00 or a restart marker, so the last
-        # start-of-scan marker is real, and a complete file has an end-of-image marker after it
-        start_of_scan = data.rfind(b"\xff\xda")
-        if start_of_scan < 0 or data.find(b"\xff\xd9", start_of_scan) < 0:
-            return "truncated JPEG (no end-of-image marker after the last scan)"
+        if _jpeg_is_whole(data) is False:
+            return "truncated JPEG (the data ends before its end-of-image marker)"
     elif data[:8] == b"\x89PNG\r\n\x1a\n" and data.rfind(b"IEND") < 0:
         return "truncated PNG (no IEND chunk)"
     return None
@@ -136,6 +166,8 @@ def check_output(path: str | Path, inputs: Iterable[str | Path] = (), overwrite:
         source = Path(item).expanduser().resolve()
         if _holds(target, source) or (target.exists() and source.exists() and os.path.samefile(target, source)):
             raise OutputExistsError(f"output {path} is, or holds, the input {item}: choose another output")
+        if source.is_dir() and target.exists() and _holds(source, target) and target.suffix.lower() in IMAGE_SUFFIXES:
+            raise OutputExistsError(f"output {path} is an image inside the input folder {item}: choose another output")
     exists = target.is_file() or (target.is_dir() and any(target.iterdir()))
     if exists and not overwrite:
         raise OutputExistsError(f"output {path} already exists: pass --overwrite to replace it")
@@ -183,6 +215,9 @@ def atomic_dir(path: str | Path, overwrite: bool = False) -> Iterator[Path]:
     """
     target = check_output(path, overwrite=overwrite)
     partial = Path(tempfile.mkdtemp(prefix=f".{target.name}.partial-", dir=target.parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    partial.chmod(0o777 & ~umask)  # mkdtemp's 0700 would outlive the rename
     try:
         yield partial
         check_output(target, overwrite=overwrite)

@@ -1,7 +1,7 @@
 """Descriptor matching: mutual nearest neighbours and Lowe's ratio test, by one matrix product.
 
-Used by the samples, the COLMAP pipeline (:mod:`cvmrdesc.sfm`), scene building and evaluation, so
-every part of the project matches the same way.
+Used by the COLMAP pipeline (:mod:`cvmrdesc.sfm`), scene building and evaluation, so they all match
+the same way; for L2 descriptors the same pairs as ``cv2.BFMatcher(cv2.NORM_L2, crossCheck=True)``.
 """
 
 from __future__ import annotations

@@ -77,7 +77,7 @@ def to_gray_float(image: np.ndarray) -> np.ndarray:
     image = np.ascontiguousarray(image)
     if image.dtype == np.float32:
         # scaled before the colour conversion, whose weighted sum could overflow near float32's limit
-        peak = np.abs(image).max()
+        peak = np.abs(image[..., :3] if channels == 4 else image).max()  # alpha is no intensity
         image = image / peak if peak > 0 else image
     if channels == 3:
         image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)

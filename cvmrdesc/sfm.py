@@ -32,15 +32,16 @@ from cvmrdesc.features_io import (
     CONFIG_ATTR,
     Features,
     ResumableH5,
-    entries,
     keypoint_counts,
     match_arrays,
     names_to_pair,
     read_features,
     read_matches,
+    read_stamps,
 )
 from cvmrdesc.files import ImageReadError, atomic_dir, check_output, list_images, read_image
 from cvmrdesc.matching import mutual_nearest
+from cvmrdesc.runtime import PRECISIONS, check_integer
 
 LOG = logging.getLogger("cvmrdesc.sfm")
 
@@ -69,16 +70,19 @@ def merge_conf(overrides: dict | None = None) -> dict:
 
 
 def check_conf(conf: dict) -> None:
-    """Every option in range, before any work (ValueError naming the option)."""
+    """Every option in range, before any work (TypeError / ValueError naming the option)."""
     extract, match, rec = conf["extract"], conf["match"], conf["reconstruct"]
-    if not isinstance(extract["num_keypoints"], int) or extract["num_keypoints"] < 1:
-        raise ValueError(f"num_keypoints must be a positive integer, got {extract['num_keypoints']!r}")
+    check_integer("num_keypoints", extract["num_keypoints"], minimum=1)
+    check_integer("batch_size", extract["batch_size"], minimum=1)
+    check_integer("seed", rec["seed"], minimum=0)
     if extract["detector"] not in DETECTORS:
         raise ValueError(f"detector must be one of {sorted(DETECTORS)}, got {extract['detector']!r}")
+    if extract["precision"] not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {extract['precision']!r}")
     parse_pairs(match["pairs"])
     if match["ratio"] is not None and not 0 < match["ratio"] <= 1:
         raise ValueError(f"ratio must be in (0, 1], got {match['ratio']}")
-    if not hasattr(pycolmap.CameraModelId, rec["camera_model"]):
+    if rec["camera_model"] not in pycolmap.CameraModelId.__members__ or rec["camera_model"] == "INVALID":
         raise ValueError(f"camera_model {rec['camera_model']!r} is not a COLMAP camera model")
     if rec["camera_mode"] not in CAMERA_MODES:
         raise ValueError(f"camera_mode must be one of {sorted(CAMERA_MODES)}, got {rec['camera_mode']!r}")
@@ -115,20 +119,36 @@ def image_pairs(names: Sequence[str], pairs: str | Path) -> list[tuple[str, str]
         return [
             (names[i], names[j]) for i in range(len(names)) for j in range(i + 1, min(i + 1 + argument, len(names)))
         ]
-    known, found = set(names), []
+    known, found, seen = set(names), [], set()
     for number, line in enumerate(argument.read_text().splitlines(), 1):
         if not line.strip() or line.startswith("#"):
             continue
         parts = line.split()
-        if len(parts) != 2 or parts[0] not in known or parts[1] not in known:
-            raise ValueError(f"{argument}:{number}: {line!r} is not two names of described images")
-        found.append((parts[0], parts[1]))
+        if len(parts) != 2 or parts[0] not in known or parts[1] not in known or parts[0] == parts[1]:
+            raise ValueError(f"{argument}:{number}: {line!r} is not two names of different described images")
+        if frozenset(parts) not in seen:  # retrieval lists name many pairs in both orders
+            seen.add(frozenset(parts))
+            found.append((parts[0], parts[1]))
     return found
+
+
+GRAY_FILE = cv2.IMREAD_GRAYSCALE | cv2.IMREAD_ANYDEPTH | cv2.IMREAD_IGNORE_ORIENTATION  # as COLMAP reads it
+
+
+def image_stamp(path: Path) -> str:
+    """What a features entry was made from: the image file's size and modification time."""
+    status = path.stat()
+    return f"{status.st_size}:{status.st_mtime_ns}"
 
 
 @dataclass
 class ImageDescriber:
-    """Detects and describes one image file: what every extraction engine runs per image."""
+    """Detects and describes one image file: what every extraction engine runs per image.
+
+    ``conf`` is the ``extract`` configuration with the precision resolved (``fp32``, ``fp16`` or
+    ``int8``) and the model version it must find, so every worker of an engine runs the same model.
+    Pixels are read as COLMAP reads them: EXIF orientation ignored, 16-bit depth kept.
+    """
 
     conf: dict
     num_threads: int = 0
@@ -136,19 +156,31 @@ class ImageDescriber:
 
     def __call__(self, path: Path) -> Features:
         if self._extractor is None:
+            detector = DETECTORS[self.conf["detector"]](self.conf["num_keypoints"])
             self._extractor = MRDescExtractor(
-                precision=self.conf["precision"], batch_size=self.conf["batch_size"], num_threads=self.num_threads
+                precision=self.conf["precision"],
+                batch_size=self.conf["batch_size"],
+                num_threads=self.num_threads,
+                detector=detector,
             )
-        gray = read_image(path, cv2.IMREAD_GRAYSCALE)
-        keypoints = DETECTORS[self.conf["detector"]](self.conf["num_keypoints"]).detect(gray, None)
-        keypoints, descriptors = self._extractor.compute(gray, keypoints)
+            if self._extractor.model_info.version != self.conf["model"]:
+                raise RuntimeError(
+                    f"this worker has MRDesc {self._extractor.model_info.version}, the run {self.conf['model']}: "
+                    "install the same cvmrdesc on every node"
+                )
+        gray = read_image(path, GRAY_FILE)
+        keypoints, descriptors = self._extractor.detectAndCompute(gray)
         return Features.from_keypoints(keypoints, descriptors, gray.shape)
 
 
-def extraction_config(conf: dict) -> dict:
-    """What makes a features file: the extract options and the model (its version and precision)."""
-    describer = MRDescExtractor(precision=conf["extract"]["precision"])
-    return {**conf["extract"], "model": describer.model_info.version, "model_file": describer.session.path.name}
+def extraction_config(extract_conf: dict) -> dict:
+    """What makes a features file: the extract options with the precision resolved here, and the model."""
+    extractor = MRDescExtractor(precision=extract_conf["precision"])
+    return {
+        **{key: value for key, value in extract_conf.items() if key != "batch_size"},  # rows do not depend on it
+        "precision": extractor.session.precision,
+        "model": extractor.model_info.version,
+    }
 
 
 def extract(
@@ -165,40 +197,49 @@ def extract(
 
     Args:
         image_dir: folder of images (searched recursively); names are paths relative to it.
-        features_path: the features file; images already in it (or in its unmerged parts) are skipped.
+        features_path: the features file; images already in it (or in its unmerged parts) and
+            unchanged since (same size and modification time) are skipped.
         conf: overrides of :data:`DEFAULT_CONF`.
         names: only these images (relative names); all under ``image_dir`` when None.
         engine: ``local`` or ``ray`` (:mod:`cvmrdesc.distributed`).
-        ray_address: with ``ray``, the cluster to join; a local instance when None.
+        ray_address: with ``ray``, the cluster to join.
         overwrite: start a new file even if one exists (made with other settings, say).
         progress: show a progress bar.
 
     Returns:
-        ``(names, skipped)``: the names in the file, and the errors of images that could not be read.
+        ``(names, skipped)``: the names now in the file, and the errors of the images that could not
+        be read (each names its file).
+
+    Raises:
+        ValueError: no images, or none of them could be described.
+        OutputExistsError: the file was made with other settings and ``overwrite`` is False.
     """
     from cvmrdesc.distributed import make_engine
 
     conf = merge_conf(conf)
-    image_dir = Path(image_dir)
-    names = (
-        list(names)
-        if names is not None
-        else [p.relative_to(image_dir).as_posix() for p in list_images(image_dir, True)]
-    )
+    image_dir = Path(image_dir).resolve()  # workers of a cluster start elsewhere
+    if names is None:
+        names = [p.relative_to(image_dir).as_posix() for p in list_images(image_dir, True)]
     if not names:
         raise ValueError(f"no images found in {image_dir}")
-    check_output(features_path, inputs=[image_dir], overwrite=True)
+    check_output(features_path, inputs=[image_dir, *(image_dir / n for n in names)], overwrite=True)
+    runner = make_engine(engine, ray_address)
+    config = extraction_config(conf["extract"])
+    stamps = {name: image_stamp(image_dir / name) for name in names}
     skipped = []
-    with ResumableH5(features_path, extraction_config(conf), overwrite) as store:
-        todo = [name for name in names if name not in store]
-        runner = make_engine(engine, ray_address)
-        for name, result in runner.describe(ImageDescriber(conf["extract"]), image_dir, todo, progress):
+    with ResumableH5(features_path, config, overwrite) as store:
+        todo = [name for name in names if store.stamps.get(name) != stamps[name]]
+        for name, result in runner.describe(ImageDescriber({**conf["extract"], **config}), image_dir, todo, progress):
             if isinstance(result, ImageReadError):
                 LOG.warning("skipping %s", result)
                 skipped.append(result)
             else:
-                store.add(name, result.to_arrays())
-    return [name for name in names if name in store.done], skipped
+                store.add([(name, result.to_arrays(), stamps[name])])
+        LOG.info("described %d of %d images, %d skipped", len(todo) - len(skipped), len(names), len(skipped))
+    done = [name for name in names if name in store]
+    if not done:
+        raise ValueError(f"none of the {len(names)} images in {image_dir} could be described")
+    return done, skipped
 
 
 @dataclass
@@ -223,40 +264,77 @@ def match(
     features_path: str | Path,
     matches_path: str | Path,
     conf: dict | None = None,
+    names: Sequence[str] | None = None,
     engine: str = "local",
     ray_address: str | None = None,
     overwrite: bool = False,
     progress: bool = True,
 ) -> list[tuple[str, str]]:
-    """Match the image pairs of ``conf['match']['pairs']`` into an hloc matches file (resumable).
+    """Match the image pairs of ``conf['match']['pairs']`` into an hloc matches file (resumable: a
+    pair already matched from the same features of both images is skipped).
+
+    Args:
+        names: only pairs among these images; every image of the features file when None.
 
     Returns:
-        The pairs in the file.
+        The pairs asked for, all now in the file.
     """
     from cvmrdesc.distributed import make_engine
 
     conf = merge_conf(conf)
-    features_path = Path(features_path)
+    features_path = Path(features_path).resolve()
     if not features_path.is_file():
         raise FileNotFoundError(f"features file not found: {features_path}")
     sizes = keypoint_counts(features_path)
+    if names is not None:
+        sizes = {name: sizes[name] for name in names}
     pairs = image_pairs(list(sizes), conf["match"]["pairs"])
-    check_output(matches_path, inputs=[features_path], overwrite=True)
-    config = {"features": _fingerprint(features_path), **conf["match"], "pairs": str(conf["match"]["pairs"])}
+    keys = _pair_keys(pairs)
+    spec = parse_pairs(conf["match"]["pairs"])
+    check_output(matches_path, inputs=[features_path, *([spec[1]] if spec[0] == "file" else [])], overwrite=True)
+    runner = make_engine(engine, ray_address)
+    image_stamps = read_stamps(features_path)
+    config = {"features": _features_config(features_path), "ratio": conf["match"]["ratio"]}
+    wanted = {keys[pair]: f"{image_stamps[pair[0]]}|{image_stamps[pair[1]]}" for pair in pairs}
     with ResumableH5(matches_path, config, overwrite) as store:
-        todo = [pair for pair in pairs if names_to_pair(*pair) not in store]
-        runner = make_engine(engine, ray_address)
-        for a, b, found in runner.match(PairMatcher(features_path, conf["match"]["ratio"]), todo, progress):
-            store.add(names_to_pair(a, b), match_arrays(found, sizes[a]))
+        todo = [pair for pair in pairs if store.stamps.get(keys[pair]) != wanted[keys[pair]]]
+        found = runner.match(PairMatcher(features_path, conf["match"]["ratio"]), todo, progress)
+        for chunk in _batched(found, PAIRS_PER_PART):
+            store.add([(keys[(a, b)], match_arrays(m, sizes[a]), wanted[keys[(a, b)]]) for a, b, m in chunk])
     return pairs
 
 
-def _fingerprint(path: Path) -> str:
-    """The features file's identity for its matches: its configuration and image names."""
+PAIRS_PER_PART = 256
+
+
+def _batched(items: Iterable, size: int) -> Iterable[list]:
+    batch = []
+    for item in items:
+        batch.append(item)
+        if len(batch) == size:
+            yield batch
+            batch = []
+    if batch:
+        yield batch
+
+
+def _pair_keys(pairs: list[tuple[str, str]]) -> dict[tuple[str, str], str]:
+    """hloc keys of the pairs; two pairs that would share one key (``a/b`` and ``a-b``) are refused."""
+    keys, owners = {}, {}
+    for pair in pairs:
+        key = names_to_pair(*pair)
+        if key in owners:
+            raise ValueError(f"pairs {owners[key]} and {pair} have the same hloc key {key!r}: rename one image")
+        keys[pair], owners[key] = key, pair
+    return keys
+
+
+def _features_config(path: Path) -> str:
+    """The extraction settings recorded in a features file."""
     import h5py
 
     with h5py.File(path, "r") as f:
-        return str(f.attrs.get(CONFIG_ATTR, "")) + ";" + ",".join(entries(path, "keypoints"))
+        return str(f.attrs.get(CONFIG_ATTR, ""))
 
 
 def write_database(
@@ -289,6 +367,11 @@ def verify(database_path: Path, pairs: Iterable[tuple[str, str]], seed: int = 0)
     options = pycolmap.TwoViewGeometryOptions()
     options.ransac.random_seed = seed
     pycolmap.verify_matches(database_path, pairs_path, options)
+    return verified_pairs(database_path)
+
+
+def verified_pairs(database_path: Path) -> tuple[int, int]:
+    """(image pairs with a two-view geometry, their inlier matches) in a COLMAP database."""
     unverified = (pycolmap.TwoViewGeometryConfiguration.UNDEFINED, pycolmap.TwoViewGeometryConfiguration.DEGENERATE)
     with pycolmap.Database.open(database_path) as database:
         _, geometries = database.read_two_view_geometries()
@@ -369,15 +452,21 @@ def reconstruct(
     """
     conf = merge_conf(conf)
     image_dir, out_dir = Path(image_dir), Path(out_dir)
+    names = [p.relative_to(image_dir).as_posix() for p in list_images(image_dir, True)]
+    spaced = [name for name in names if any(c.isspace() for c in name)]
+    if spaced:  # COLMAP's pairs file splits names at white space
+        raise ValueError(f"image names with white space cannot go through COLMAP's pairs file: {spaced[:3]}")
     check_output(out_dir / "sparse", inputs=[image_dir], overwrite=overwrite)
+    check_output(out_dir / "database.db", inputs=[image_dir], overwrite=overwrite)
     seconds = {}
     start = time.perf_counter()
-    names, _ = extract(image_dir, out_dir / "features.h5", conf, None, engine, ray_address, overwrite, progress)
+    names, _ = extract(image_dir, out_dir / "features.h5", conf, names, engine, ray_address, overwrite, progress)
     seconds["extract"] = time.perf_counter() - start
     if len(names) < 2:
         raise ValueError(f"{image_dir}: only {len(names)} readable image(s); a reconstruction needs two or more")
     start = time.perf_counter()
-    pairs = match(out_dir / "features.h5", out_dir / "matches.h5", conf, engine, ray_address, overwrite, progress)
+    features, matches = out_dir / "features.h5", out_dir / "matches.h5"
+    pairs = match(features, matches, conf, names, engine, ray_address, overwrite, progress)
     seconds["match"] = time.perf_counter() - start
     model, verified, times = map_from_files(image_dir, out_dir, names, pairs, conf["reconstruct"], overwrite)
     summary = Summary.of(model, len(names), verified, {**seconds, **times})
@@ -404,6 +493,11 @@ def map_from_files(
         (Path(work) / "models").mkdir()
         model = map_images(database, image_dir, Path(work) / "models", conf["mapper"], conf["seed"])
         seconds["map"] = time.perf_counter() - start
+        if model.num_reg_images() < 2:
+            raise ValueError(
+                f"COLMAP registered {model.num_reg_images()} of {len(names)} images of {image_dir} "
+                f"({verified[0]} verified pairs): no model written"
+            )
         with atomic_dir(out_dir / "sparse", overwrite=overwrite) as sparse:
             (sparse / "0").mkdir()
             model.write(sparse / "0")

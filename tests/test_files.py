@@ -31,6 +31,13 @@ def test_whole_images_read(jpeg, tmp_path):
     assert np.array_equal(read_image(png, cv2.IMREAD_GRAYSCALE), data.camera())
 
 
+def test_jpeg_with_data_after_its_end_is_whole(jpeg, tmp_path):
+    trailer = np.random.default_rng(0).integers(0, 256, 300_000, dtype=np.uint8).tobytes()
+    assert b"\xff\xda" in trailer  # the bytes of a start-of-scan marker, outside the image
+    (tmp_path / "motion.jpg").write_bytes(jpeg.read_bytes() + trailer)
+    assert read_image(tmp_path / "motion.jpg").shape == (512, 512, 3)
+
+
 @pytest.mark.parametrize("keep", [0.3, 0.9, 0.999])
 def test_truncated_jpeg_refused(jpeg, tmp_path, keep):
     raw = jpeg.read_bytes()
@@ -83,6 +90,8 @@ def test_output_never_replaces_an_input(jpeg, tmp_path):
     link.symlink_to(jpeg)
     with pytest.raises(OutputExistsError, match="is, or holds, the input"):
         check_output(link, inputs=[jpeg], overwrite=True)
+    with pytest.raises(OutputExistsError, match="image inside the input folder"):
+        check_output(jpeg, inputs=[tmp_path], overwrite=True)
     with pytest.raises(OutputExistsError, match="--overwrite"):
         check_output(jpeg)
     assert check_output(tmp_path / "new" / "deep" / "out.jpg").parent.is_dir()

@@ -1,8 +1,8 @@
 """Property-based checks of the Feature2D contract on arbitrary images and keypoints.
 
-Every call either keeps SIFT's contract (the same keypoints back, in order; an (N, 128) float32
-C-contiguous matrix of finite rows, identical whatever the batch size or thread count) or raises a
-TypeError or ValueError. Nothing else: no other exception, no crash.
+Every valid call keeps SIFT's contract (the same keypoints back, in order; an (N, 128) float32
+C-contiguous matrix of finite rows, identical whatever the batch size or thread count), and every
+invalid one raises a TypeError or ValueError. Nothing else: no other exception, no crash.
 """
 
 import functools
@@ -77,11 +77,7 @@ def check_contract(given_keypoints, result) -> np.ndarray:
 @given(image=images(), keypoints=keypoints)
 def test_compute_keeps_the_contract_on_any_input(image, keypoints):
     first, second = extractors()
-    try:
-        result = first.compute(image, keypoints)
-    except (TypeError, ValueError):
-        return
-    descriptors = check_contract(keypoints, result)
+    descriptors = check_contract(keypoints, first.compute(image, keypoints))  # every input here is valid
     assert np.array_equal(descriptors, second.compute(image, keypoints)[1])
 
 
@@ -90,10 +86,7 @@ def test_compute_keeps_the_contract_on_any_input(image, keypoints):
 def test_detect_and_compute_keeps_the_contract_on_any_input(image, with_mask):
     first, second = extractors()
     mask = np.full(image.shape[:2], 255, np.uint8) if with_mask else None
-    try:
-        found, descriptors = first.detectAndCompute(image, mask)
-    except (TypeError, ValueError):
-        return
+    found, descriptors = first.detectAndCompute(image, mask)
     check_contract(found, (found, descriptors))
     assert np.array_equal(descriptors, second.compute(image, found)[1])
 

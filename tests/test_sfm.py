@@ -12,6 +12,7 @@ from cvmrdesc import sfm
 from cvmrdesc.cli import main
 from cvmrdesc.features_io import Features, ResumableH5, match_arrays, names_to_pair, read_features, read_matches
 from cvmrdesc.files import OutputExistsError
+from cvmrdesc.matching import mutual_nearest
 from tests.test_reconstruct import render_corner_scene
 
 FEW = {"extract": {"num_keypoints": 800}}
@@ -30,7 +31,7 @@ def test_features_round_trip_in_hlocs_layout(tmp_path, photo):
     descriptors = np.random.default_rng(0).random((len(keypoints), 128), np.float32)
     features = Features.from_keypoints(keypoints, descriptors, photo.shape)
     with ResumableH5(tmp_path / "f.h5", {"a": 1}) as store:
-        store.add("sub/img.png", features.to_arrays())
+        store.add([("sub/img.png", features.to_arrays(), "stamp")])
     with h5py.File(tmp_path / "f.h5") as f:  # read as hloc reads it
         group = f["sub"]["img.png"]
         assert group["keypoints"].shape == (len(keypoints), 2) and group["descriptors"].shape == (128, len(keypoints))
@@ -46,7 +47,7 @@ def test_features_round_trip_in_hlocs_layout(tmp_path, photo):
 def test_matches_layout_and_either_order(tmp_path):
     found = np.array([[0, 3], [2, 1], [4, 0]])
     with ResumableH5(tmp_path / "m.h5", {}) as store:
-        store.add(names_to_pair("a/x.png", "b.png"), match_arrays(found, 6))
+        store.add([(names_to_pair("a/x.png", "b.png"), match_arrays(found, 6), "")])
     with h5py.File(tmp_path / "m.h5") as f:
         assert list(f["a-x.png"]["b.png"]["matches0"]) == [3, -1, 1, -1, 0, -1]
     assert np.array_equal(read_matches(tmp_path / "m.h5", "a/x.png", "b.png"), found)
@@ -56,25 +57,34 @@ def test_matches_layout_and_either_order(tmp_path):
 def test_store_resumes_after_a_crash_and_refuses_other_settings(tmp_path):
     path = tmp_path / "f.h5"
     store = ResumableH5(path, {"keypoints": 100})
-    store.add("one", {"x": np.arange(3)})
-    store.add("two", {"x": np.arange(4)})  # then the process dies: no close()
+    store.add([("one", {"x": np.arange(3)}, "s1")])
+    store.add([("two", {"x": np.arange(4)}, "s2"), ("2b", {"x": np.arange(2)}, "s2b")])  # then the process dies
     (store.parts / ".half.partial-x.npz").write_bytes(b"cut")  # a part that was being written
     assert not path.exists()
     resumed = ResumableH5(path, {"keypoints": 100})
-    assert "one" in resumed and "two" in resumed and "three" not in resumed
-    resumed.add("three", {"x": np.arange(5)})
+    assert resumed.stamps == {"one": "s1", "two": "s2", "2b": "s2b"}
+    resumed.add([("three", {"x": np.arange(5)}, "s3")])
     resumed.close()
     with h5py.File(path) as f:
-        assert sorted(f) == ["one", "three", "two"] and list(f["three"]["x"]) == list(range(5))
+        assert sorted(f) == ["2b", "one", "three", "two"] and list(f["three"]["x"]) == list(range(5))
     assert not store.parts.exists()
+    assert ResumableH5(path, {"keypoints": 100}).stamps["three"] == "s3"
     with pytest.raises(OutputExistsError, match="other settings"):
         ResumableH5(path, {"keypoints": 200})
     fresh = ResumableH5(path, {"keypoints": 200}, overwrite=True)
     assert "one" not in fresh
-    fresh.add("four", {"x": np.arange(1)})
-    fresh.close()
+    fresh.add([("four", {"x": np.arange(1)}, "")])  # then this fresh run dies too
+    again = ResumableH5(path, {"keypoints": 200})  # and is resumed without --overwrite
+    assert set(again.stamps) == {"four"}
+    again.close()
     with h5py.File(path) as f:
         assert sorted(f) == ["four"]
+
+
+def test_a_failed_start_leaves_nothing_that_blocks_other_settings(tmp_path):
+    ResumableH5(tmp_path / "f.h5", {"keypoints": 100})  # opened, nothing added: the run failed early
+    assert not (tmp_path / "f.h5.parts").exists()
+    ResumableH5(tmp_path / "f.h5", {"keypoints": 200})
 
 
 def test_extract_skips_truncated_images_and_resumes(tmp_path, corner, monkeypatch):
@@ -168,7 +178,7 @@ def test_cli(tmp_path, corner, capsys):
     assert "image folder not found" in capsys.readouterr().err
     features = tmp_path / "out" / "features.h5"
     assert main(["match", str(features), "--out", str(tmp_path / "seq.h5"), "--pairs", "sequential:2", "--quiet"]) == 0
-    assert "9 image pairs matched" in capsys.readouterr().out
+    assert "9 image pairs in the file" in capsys.readouterr().out
 
 
 def _datasets(path):
@@ -182,7 +192,7 @@ def _datasets(path):
 
 def test_ray_engine_gives_the_local_engines_files(tmp_path, corner):
     ray = pytest.importorskip("ray")
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
     try:
         for engine in ("local", "ray"):
             sfm.extract(corner, tmp_path / engine / "features.h5", FEW, engine=engine, progress=False)
@@ -195,3 +205,83 @@ def test_ray_engine_gives_the_local_engines_files(tmp_path, corner):
         local, remote = _datasets(tmp_path / "local" / name), _datasets(tmp_path / "ray" / name)
         assert local.keys() == remote.keys() and len(local) > 0
         assert all(np.array_equal(local[k], remote[k]) for k in local)
+
+
+def test_flat_16_bit_and_rotated_images(tmp_path, photo):
+    images = tmp_path / "images"
+    images.mkdir()
+    assert cv2.imwrite(str(images / "flat.png"), np.full((64, 64), 90, np.uint8))
+    assert cv2.imwrite(str(images / "deep.png"), photo.astype(np.uint16) * 16)  # 12-bit data
+    jpeg = cv2.imencode(".jpg", photo[:, :400])[1].tobytes()
+    (images / "turned.jpg").write_bytes(jpeg[:2] + exif_orientation(6) + jpeg[2:])
+    assert cv2.imread(str(images / "turned.jpg")).shape[:2] == (400, 512)  # OpenCV turns it by default
+    sfm.extract(images, tmp_path / "f.h5", FEW, progress=False)
+    assert len(read_features(tmp_path / "f.h5", "flat.png").keypoints) == 0
+    assert len(read_features(tmp_path / "f.h5", "deep.png").keypoints) > 500
+    assert read_features(tmp_path / "f.h5", "turned.jpg").image_size == (400, 512)  # as COLMAP reads it
+
+
+def exif_orientation(value: int) -> bytes:
+    """An APP1 segment with an EXIF block holding only the Orientation tag."""
+    tiff = b"II*\x00" + (8).to_bytes(4, "little") + (1).to_bytes(2, "little")
+    tiff += (0x0112).to_bytes(2, "little") + (3).to_bytes(2, "little") + (1).to_bytes(4, "little")
+    tiff += value.to_bytes(2, "little") + b"\x00\x00" + (0).to_bytes(4, "little")
+    body = b"Exif\x00\x00" + tiff
+    return b"\xff\xe1" + (len(body) + 2).to_bytes(2, "big") + body
+
+
+def test_a_changed_image_is_described_and_matched_again(tmp_path, corner):
+    images = tmp_path / "images"
+    shutil.copytree(corner, images)
+    features, matches = tmp_path / "f.h5", tmp_path / "m.h5"
+    sfm.extract(images, features, FEW, progress=False)
+    sfm.match(features, matches, progress=False)
+    before = read_matches(matches, "0000.png", "0001.png")
+    turned = cv2.rotate(cv2.imread(str(images / "0001.png")), cv2.ROTATE_180)
+    assert cv2.imwrite(str(images / "0001.png"), turned)
+    sfm.extract(images, features, FEW, progress=False)
+    sfm.match(features, matches, progress=False)
+    after = read_matches(matches, "0000.png", "0001.png")
+    fresh = mutual_nearest(
+        read_features(features, "0000.png").descriptors, read_features(features, "0001.png").descriptors
+    )
+    assert not np.array_equal(before, after) and np.array_equal(after, fresh)
+
+
+def test_pairs_file_in_both_orders_and_names_with_spaces(tmp_path, corner):
+    assert sfm.image_pairs(["a", "b"], write(tmp_path / "p.txt", "a b\nb a\n")) == [("a", "b")]
+    with pytest.raises(ValueError, match="different"):
+        sfm.image_pairs(["a", "b"], write(tmp_path / "p.txt", "a a\n"))
+    images = tmp_path / "images"
+    shutil.copytree(corner, images)
+    (images / "0000.png").rename(images / "my photo.png")
+    with pytest.raises(ValueError, match="white space"):
+        sfm.reconstruct(images, tmp_path / "out", FEW, progress=False)
+
+
+def write(path, text):
+    path.write_text(text)
+    return path
+
+
+def test_no_model_is_an_error_and_leaves_the_output_as_it_was(tmp_path, photo):
+    images = tmp_path / "images"
+    images.mkdir()
+    for name, image in (("a.png", photo), ("b.png", cv2.rotate(photo, cv2.ROTATE_90_CLOCKWISE)[::-1])):
+        assert cv2.imwrite(str(images / name), image)
+    with pytest.raises(ValueError, match="no model written"):
+        sfm.reconstruct(images, tmp_path / "out", FEW, progress=False)
+    assert not (tmp_path / "out" / "sparse").exists() and not (tmp_path / "out" / "database.db").exists()
+
+
+def test_outputs_are_readable_by_others(tmp_path, corner):
+    sfm.reconstruct(corner, tmp_path / "out", FEW, progress=False)
+    assert (tmp_path / "out" / "sparse").stat().st_mode & 0o055 == 0o055 & ~_umask()
+
+
+def _umask() -> int:
+    import os
+
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
