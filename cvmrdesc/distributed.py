@@ -9,8 +9,8 @@
   every node must see the images and the features file at the same absolute paths, e.g. on NFS,
   and have the same cvmrdesc installed: a worker with another model version stops the run).
   ``auto`` joins the cluster already running on this machine (``ray start``). Without an address a
-  new local instance is started on this machine's cores, whatever ``RAY_ADDRESS`` says. Results reach the driver, which alone writes
-  the files; a kill loses what the workers held in flight.
+  new local instance is started on this machine's cores, whatever ``RAY_ADDRESS`` says. Results
+  reach the driver, which alone writes the files; a kill loses what the workers held in flight.
 
 Both engines run the same :class:`cvmrdesc.sfm.ImageDescriber` and :class:`cvmrdesc.sfm.PairMatcher`,
 and the files do not depend on the order results arrive in, so their outputs are identical.
