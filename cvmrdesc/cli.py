@@ -20,7 +20,7 @@ STEP_ERRORS = (ValueError, TypeError, KeyError, OSError, RuntimeError)
 def _conf(args: argparse.Namespace) -> dict:
     """The options given on the command line, as overrides of :data:`cvmrdesc.sfm.DEFAULT_CONF`."""
     fields = {
-        "extract": ("num_keypoints", "detector", "precision", "batch_size"),
+        "extract": ("num_keypoints", "detector", "contrast_threshold", "precision", "batch_size"),
         "match": ("pairs", "ratio"),
         "reconstruct": ("camera_model", "camera_mode", "mapper", "seed"),
     }
@@ -39,7 +39,8 @@ def _parser() -> argparse.ArgumentParser:
     engine.add_argument("--overwrite", action="store_true", help="replace an existing output instead of resuming")
     engine.add_argument("--quiet", action="store_true", help="no progress bars")
     extract = argparse.ArgumentParser(add_help=False)
-    extract.add_argument("--num-keypoints", type=int, help="keypoints per image (default 4000)")
+    extract.add_argument("--num-keypoints", type=int, help="keypoints per image, at most (default 8192)")
+    extract.add_argument("--contrast-threshold", type=float, help="SIFT's contrast threshold (default 0.02, COLMAP's)")
     extract.add_argument("--detector", help="keypoint detector: sift (default) or orb")
     extract.add_argument("--precision", choices=("auto", "fp32", "fp16", "int8"), help="shipped model to run")
     extract.add_argument("--batch-size", type=int, help="patches per inference call")

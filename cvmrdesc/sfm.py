@@ -46,11 +46,22 @@ from cvmrdesc.runtime import PRECISIONS, check_integer
 LOG = logging.getLogger("cvmrdesc.sfm")
 
 DEFAULT_CONF = {
-    "extract": {"num_keypoints": 4000, "detector": "sift", "precision": "auto", "batch_size": 32},
+    # SIFT's contrast threshold 0.02 is COLMAP's peak threshold (0.02 / 3 per octave layer): OpenCV's 0.04
+    # keeps a third of COLMAP's keypoints on sceaux-castle (3,662 against 11,403)
+    "extract": {
+        "num_keypoints": 8192,
+        "detector": "sift",
+        "contrast_threshold": 0.02,
+        "precision": "auto",
+        "batch_size": 32,
+    },
     "match": {"pairs": "exhaustive", "ratio": None},
     "reconstruct": {"camera_model": "SIMPLE_RADIAL", "camera_mode": "per_image", "mapper": "incremental", "seed": 0},
 }
-DETECTORS = {"sift": lambda n: cv2.SIFT_create(n), "orb": lambda n: cv2.ORB_create(n)}
+DETECTORS = {
+    "sift": lambda n, contrast: cv2.SIFT_create(n, contrastThreshold=contrast),
+    "orb": lambda n, contrast: cv2.ORB_create(n),
+}
 CAMERA_MODES = {"per_image": pycolmap.CameraMode.PER_IMAGE, "single": pycolmap.CameraMode.SINGLE}
 MAPPERS = ("incremental", "global")
 
@@ -75,6 +86,8 @@ def check_conf(conf: dict) -> None:
     check_integer("num_keypoints", extract["num_keypoints"], minimum=1)
     check_integer("batch_size", extract["batch_size"], minimum=1)
     check_integer("seed", rec["seed"], minimum=0)
+    if not (isinstance(extract["contrast_threshold"], (int, float)) and 0 < extract["contrast_threshold"] < 1):
+        raise ValueError(f"contrast_threshold must be in (0, 1), got {extract['contrast_threshold']!r}")
     if extract["detector"] not in DETECTORS:
         raise ValueError(f"detector must be one of {sorted(DETECTORS)}, got {extract['detector']!r}")
     if extract["precision"] not in PRECISIONS:
@@ -156,7 +169,7 @@ class ImageDescriber:
 
     def __call__(self, path: Path) -> Features:
         if self._extractor is None:
-            detector = DETECTORS[self.conf["detector"]](self.conf["num_keypoints"])
+            detector = DETECTORS[self.conf["detector"]](self.conf["num_keypoints"], self.conf["contrast_threshold"])
             self._extractor = MRDescExtractor(
                 precision=self.conf["precision"],
                 batch_size=self.conf["batch_size"],
