@@ -1,3 +1,5 @@
+"""Fixtures shared by the tests; helpers are in tests/helpers.py."""
+
 import cv2
 import numpy as np
 import pytest
@@ -15,14 +17,3 @@ def extractor():
     from cvmrdesc import MRDescExtractor
 
     return MRDescExtractor.create(num_threads=2)
-
-
-def warp_about_centre(shape: tuple[int, int], angle_deg: float, scale: float = 1.0, tilt: float = 0.0) -> np.ndarray:
-    """3x3 homography: rotation (degrees, clockwise on screen), scale and a perspective tilt about the centre."""
-    h, w = shape
-    A = np.eye(3)
-    A[:2] = cv2.getRotationMatrix2D((w / 2, h / 2), -angle_deg, scale)
-    T = np.array([[1, 0, -w / 2], [0, 1, -h / 2], [0, 0, 1.0]])
-    P = np.eye(3)
-    P[2, 0] = tilt / w
-    return A @ np.linalg.inv(T) @ P @ T

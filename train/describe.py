@@ -52,12 +52,15 @@ class TorchDescriber:
 
 @torch.no_grad()
 def describe_patches(model: nn.Module, patches: np.ndarray, batch_size: int = 256, device: str = "cpu") -> np.ndarray:
-    """(N, P, P) float32 patches -> (N, 128) float32 descriptors, ``model`` in eval mode (then restored)."""
+    """(N, P, P) float32 patches -> (N, D) float32 descriptors in batches of ``batch_size``, ``model`` in eval
+    mode (then restored); D is the model's output size (128 for an empty input)."""
     was_training = model.training
     model.eval()
-    out = np.zeros((len(patches), DESCRIPTOR_SIZE), np.float32)
-    for start in range(0, len(patches), batch_size):
-        chunk = torch.from_numpy(np.ascontiguousarray(patches[start : start + batch_size]))[:, None].to(device)
-        out[start : start + len(chunk)] = model(chunk).cpu().numpy()
+    chunks = [
+        model(torch.from_numpy(np.ascontiguousarray(patches[start : start + batch_size]))[:, None].to(device))
+        .cpu()
+        .numpy()
+        for start in range(0, len(patches), batch_size)
+    ]
     model.train(was_training)
-    return out
+    return np.concatenate(chunks) if chunks else np.zeros((0, DESCRIPTOR_SIZE), np.float32)

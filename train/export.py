@@ -1,9 +1,13 @@
 """Export a trained MRDescNet to ONNX for the runtime, with its metadata, and check parity.
 
-``python -m train.export --checkpoint runs/NAME/best.pt --out cvmrdesc/models/mrdesc.onnx
-[--calibration SCENE] [--overwrite]`` writes the fp32 model and, beside it, ``mrdesc-fp16.onnx`` (fp16 weights and
+``python -m train export --checkpoint runs/NAME/best.pt --out models/mrdesc.onnx [--calibration SCENE]
+[--recipe NAME] [--overwrite]`` writes the fp32 model and, beside it, ``mrdesc-fp16.onnx`` (fp16 weights and
 arithmetic behind float32 input and output, for GPUs) and ``mrdesc-int8.onnx`` (static QDQ
-quantization, per-channel int8 weights and uint8 activations, calibrated on real patches).
+quantization, per-channel int8 weights and uint8 activations, calibrated on real patches). All three
+are written under temporary names and moved into place only after every parity check passed.
+
+The metadata's version is ``cvmrdesc.__version__``, or the recipe's with ``--recipe`` (:mod:`train.recipes`),
+whose name and stages it then records too.
 """
 
 from __future__ import annotations
@@ -25,15 +29,33 @@ from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantTy
 from onnxruntime.quantization.shape_inference import quant_pre_process
 from torch import nn
 
+import cvmrdesc
 from cvmrdesc.files import atomic_file, check_output
 from cvmrdesc.patches import PATCH_SIZE, PatchSampler, keypoint_geometry, to_gray_float
 from cvmrdesc.runtime import META_PREFIX
-from train.checkpoint import load_weights
+from train.checkpoint import CheckpointError, load_weights
+from train.data.ps import read_ps
 from train.losses import MARGIN
-from train.model import MRDescNet
-from train.scenes.ps import read_ps
+from train.model import DESCRIPTOR_SIZE, MRDescNet, from_architecture
+from train.recipes import RECIPES, Recipe
+from train.sampling import SAMPLINGS
 
-MODEL_VERSION = "0.4.0"
+# checkpoints written before the architecture was one entry of the config held its fields flat
+_FLAT_ARCHITECTURE = ("bank_channels", "pool_after", "head_kernels")
+
+
+def checkpoint_architecture(config: dict) -> dict:
+    """The architecture a checkpoint's config records (``config["architecture"]``, or the flat fields of
+    checkpoints from before it).
+
+    Raises:
+        CheckpointError: the config records none.
+    """
+    if "architecture" in config:
+        return config["architecture"]
+    if all(key in config for key in _FLAT_ARCHITECTURE):
+        return {key: config[key] for key in _FLAT_ARCHITECTURE}
+    raise CheckpointError("the checkpoint's config records no architecture")
 
 
 def load_checkpoint(path: str | Path) -> tuple[MRDescNet, dict]:
@@ -42,14 +64,13 @@ def load_checkpoint(path: str | Path) -> tuple[MRDescNet, dict]:
     Raises:
         CheckpointError: the file is missing, unsafe (read weights-only: nothing in it is run) or not a
             training checkpoint; the message names it.
+        RuntimeError: the weights do not fit the recorded architecture.
     """
     ckpt = load_weights(path, keys=("model", "config"))
-    config = ckpt["config"]
-    model = MRDescNet(
-        tuple(config["bank_channels"]),
-        tuple(config.get("pool_after", (2, 3))),
-        head_kernels=tuple(config.get("head_kernels", (3, 3))),
-    )
+    try:
+        model = from_architecture(checkpoint_architecture(ckpt["config"]))
+    except (CheckpointError, ValueError) as error:
+        raise CheckpointError(f"{path}: {error}") from None
     model.load_state_dict(ckpt["model"])
     return model.eval(), ckpt
 
@@ -156,26 +177,22 @@ def calibration_patches(
     return patches[pick].astype(np.float32) / 255
 
 
-RECIPES = {
-    "mined": "Mitra et al.: per-epoch distance-stratified matching pairs (4:4:6:2) and bucketed non-matching ones",
-    "hardest": "hardest non-matching partners in each batch of random matching pairs",
-}
-
-
-def model_metadata(ckpt: dict, model: MRDescNet, support: float | None = None) -> dict:
+def model_metadata(ckpt: dict, model: MRDescNet, support: float | None = None, recipe: Recipe | None = None) -> dict:
     """What the runtime and the model card need; ``support`` overrides the training one (the support the
-    scenes were cut at), when chosen by measurement on validation data."""
+    scenes were cut at), when chosen by measurement on validation data. Scene names only, no paths."""
     config = ckpt["config"]
     training_support = ckpt.get("support", config.get("support"))
+    sampling = config.get("sampling", config.get("recipe", ""))  # "recipe" in checkpoints from before
     return {
-        "version": MODEL_VERSION,
+        "version": recipe.version if recipe else cvmrdesc.__version__,
         "patch_size": PATCH_SIZE,
         "support": support or training_support,
         "training_support": training_support,
         "max_anisotropy": ckpt.get("max_anisotropy", 1.0),
-        "descriptor_size": 128,
+        "descriptor_size": DESCRIPTOR_SIZE,
         "architecture": model.architecture(),
-        "training_command": " ".join(config.get("command", [])),
+        "recipe": recipe.name if recipe else None,
+        "stages": recipe.commands() if recipe else None,
         "training_scenes": [Path(s).name for s in config.get("scenes", [])],
         "training_steps": ckpt.get("step"),
         "training_epochs": ckpt.get("epoch"),
@@ -183,7 +200,7 @@ def model_metadata(ckpt: dict, model: MRDescNet, support: float | None = None) -
         "validation_scene": Path(config["val_scene"]).name if config.get("val_scene") else None,
         "validation_fpr95": ckpt.get("val_fpr95"),
         "validation_matching_score": ckpt.get("val_matching_score"),
-        "recipe": RECIPES.get(config.get("recipe", ""), config.get("recipe")),
+        "sampling": SAMPLINGS.get(sampling, sampling),
         "margin": MARGIN,
     }
 
@@ -197,15 +214,33 @@ def sibling_paths(out: Path) -> dict[str, Path]:
     }
 
 
-def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--checkpoint", required=True)
-    p.add_argument("--out", default="cvmrdesc/models/mrdesc.onnx")
-    p.add_argument("--support", type=float, help="support factor for the runtime (default: the training one)")
+# fp16 rounds every activation; int8 quantizes them: looser, but still a check of the graphs
+TOLERANCES = {"fp16": 1e-2, "int8": 0.1}
+
+
+def write_models(
+    model: MRDescNet, partial: dict[str, Path], metadata: dict, calibration: str | None
+) -> dict[str, float]:
+    """Write the three precisions of ``model`` to the ``partial`` paths; their relative parity errors."""
+    export(model, partial["fp32"], {**metadata, "precision": "fp32"})
+    export(model, partial["fp16"], {**metadata, "precision": "fp16"}, half=True)
+    patches = calibration_patches(calibration, metadata["support"], metadata["max_anisotropy"])
+    quantize_int8(partial["fp32"], partial["int8"], patches, {**metadata, "precision": "int8"})
+    check = real_patches(metadata["support"], max_anisotropy=metadata["max_anisotropy"])
+    return {k: parity(model, path, check) for k, path in partial.items()}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """``python -m train export``'s own options (--support and --overwrite come from :mod:`train.cli`)."""
+    p.add_argument("--checkpoint", required=True, help="best.pt (or last.pt) of a training run")
+    p.add_argument("--out", required=True, help="the fp32 model; the fp16 and int8 ones are written beside it")
     p.add_argument("--tolerance", type=float, default=1e-4, help="largest relative parity error of fp32")
     p.add_argument("--calibration", help="PS scene whose patches calibrate int8 (default: a scikit-image photo)")
-    p.add_argument("--overwrite", action="store_true", help="replace existing models (the shipped ones on re-export)")
-    args = p.parse_args(argv)
+    p.add_argument("--recipe", choices=sorted(RECIPES), help="the recipe the checkpoint was made by (metadata)")
+
+
+def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
+    """Export as ``args`` say: every input and output checked first, the models moved in after the checks."""
     out = Path(args.out)
     targets = sibling_paths(out)
     inputs = [args.checkpoint] + ([args.calibration] if args.calibration else [])
@@ -219,26 +254,16 @@ def main(argv: list[str] | None = None) -> None:
         p.error(str(error))
     except RuntimeError as error:  # load_state_dict: weights of another architecture
         p.error(f"{args.checkpoint}: weights do not fit the architecture of its config ({error})")
-    metadata = model_metadata(ckpt, model, args.support)
+    metadata = model_metadata(ckpt, model, args.support, RECIPES.get(args.recipe))
+    tolerances = {"fp32": args.tolerance, **TOLERANCES}
     # all three are written beside their targets under temporary names and moved in only when every check passed
     with contextlib.ExitStack() as stack:
         partial = {k: stack.enter_context(atomic_file(t, args.overwrite)) for k, t in targets.items()}
-        export(model, partial["fp32"], {**metadata, "precision": "fp32"})
-        export(model, partial["fp16"], {**metadata, "precision": "fp16"}, half=True)
-        calibration = calibration_patches(args.calibration, metadata["support"], metadata["max_anisotropy"])
-        quantize_int8(partial["fp32"], partial["int8"], calibration, {**metadata, "precision": "int8"})
-        check = real_patches(metadata["support"], max_anisotropy=metadata["max_anisotropy"])
-        errors = {k: parity(model, path, check) for k, path in partial.items()}
+        errors = write_models(model, partial, metadata, args.calibration)
         print(json.dumps({"out": str(out), "relative_error": errors, **metadata}, indent=1))
-        # fp16 rounds every activation; int8 quantizes them: looser, but still a check of the graphs
-        tolerances = {"fp32": args.tolerance, "fp16": 1e-2, "int8": 0.1}
         for precision, error in errors.items():
             if error > tolerances[precision]:
                 raise SystemExit(
                     f"{precision}: onnxruntime and torch disagree, relative error {error:.2e}; "
                     f"{', '.join(str(t) for t in targets.values())} left as they were"
                 )
-
-
-if __name__ == "__main__":
-    main()

@@ -1,11 +1,15 @@
 """The multi-resolution descriptor network (Mitra et al., "Improved Descriptors for Patch Matching
-and Reconstruction"): the one definition of the architecture, used by training, export and evaluation.
+and Reconstruction"): the one definition of the architecture and its defaults, used by training,
+export and evaluation.
 
 Everything from raw patch to descriptor happens inside ``forward``, so the exported ONNX graph holds
 the intensity normalisation and the three views too and training and inference cannot drift apart.
 """
 
 from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 import torch
@@ -43,61 +47,83 @@ def _conv(cin: int, cout: int, kernel: int, stride: int = 1) -> list[nn.Module]:
     ]
 
 
-class MRDescNet(nn.Module):
-    """Multi-resolution Siamese branch: 96x96 patch -> 128-D descriptor.
+@dataclass(frozen=True)
+class Architecture:
+    """The constructor arguments of :class:`MRDescNet`; the defaults are the shipped network's, the "lean"
+    bank of 0.2.0 and later (0.1.0 pooled after conv 2 and 3 and had a 3x3 first head convolution).
 
-    Three 64x64 views of the patch (whole patch downsampled, centre 64 crop, centre 32 crop upsampled)
-    go through one convolutional bank with shared weights: three conv layers, the first with stride 2
-    (64 -> 32; striding instead of pooling after it keeps the receptive field for a quarter of its
-    memory traffic, measured 1.3x faster in onnxruntime on 2 cores), and two 2x2 max poolings down to
-    8x8. The three 8x8 maps are concatenated along channels and passed through two conv layers (128 and
-    64 features), flattened (64 x 8 x 8 = 4096) and a fully connected layer.
-
-    Args:
+    Attributes:
         bank_channels: output channels of the three bank convolutions.
         pool_after: the two bank convolutions (1-based) followed by max pooling. ``(2, 3)`` runs the
             second conv at 32x32 and the third at 16x16; ``(1, 2)`` runs them at 16x16 and 8x8, a
             third of the multiply-adds.
         head_channels: output channels of the two convolutions after concatenation.
         head_kernels: kernel sizes of those two convolutions.
-        descriptor_size: length of the output descriptor.
     """
 
-    def __init__(
-        self,
-        bank_channels: tuple[int, int, int] = (16, 32, 32),
-        pool_after: tuple[int, int] = (2, 3),
-        head_channels: tuple[int, int] = (128, 64),
-        head_kernels: tuple[int, int] = (3, 3),
-        descriptor_size: int = DESCRIPTOR_SIZE,
-    ):
+    bank_channels: tuple[int, int, int] = (16, 32, 32)
+    pool_after: tuple[int, int] = (1, 2)
+    head_channels: tuple[int, int] = (128, 64)
+    head_kernels: tuple[int, int] = (1, 3)
+
+    def __post_init__(self):
+        for f in fields(self):  # tuples whatever was given (lists from JSON and checkpoints)
+            object.__setattr__(self, f.name, tuple(int(v) for v in getattr(self, f.name)))
+        if len(set(self.pool_after)) != 2 or not set(self.pool_after) <= {1, 2, 3}:
+            raise ValueError(f"pool_after must name two of the bank convolutions 1, 2, 3; got {self.pool_after}")
+
+    def to_dict(self) -> dict:
+        """Lists of ints, as stored in checkpoints and the ONNX metadata ``cvmrdesc.architecture``."""
+        return {key: list(value) for key, value in asdict(self).items()}
+
+
+def from_architecture(architecture: Mapping) -> MRDescNet:
+    """The network an architecture dictionary (checkpoint, ONNX metadata) describes, freshly initialised.
+
+    Raises:
+        ValueError: unknown keys or invalid values (the message names them).
+    """
+    known = {f.name for f in fields(Architecture)}
+    unknown = set(architecture) - known
+    if unknown:
+        raise ValueError(f"unknown architecture keys {sorted(unknown)}; known: {sorted(known)}")
+    return MRDescNet(Architecture(**architecture))
+
+
+class MRDescNet(nn.Module):
+    """Multi-resolution Siamese branch: 96x96 patch -> 128-D descriptor. ``MRDescNet()`` is the shipped network.
+
+    Three 64x64 views of the patch (whole patch downsampled, centre 64 crop, centre 32 crop upsampled)
+    go through one convolutional bank with shared weights: three conv layers, the first with stride 2
+    (64 -> 32; striding instead of pooling after it keeps the receptive field for a quarter of its
+    memory traffic, measured 1.3x faster in onnxruntime on 2 cores), and two 2x2 max poolings down to
+    8x8. The three 8x8 maps are concatenated along channels and passed through two conv layers (128 and
+    64 features), flattened (64 x 8 x 8 = 4096) and a fully connected layer to ``DESCRIPTOR_SIZE``.
+
+    Args:
+        architecture: layer sizes and pooling positions (:class:`Architecture`).
+    """
+
+    def __init__(self, architecture: Architecture = Architecture()):
         super().__init__()
-        if len(set(pool_after)) != 2 or not set(pool_after) <= {1, 2, 3}:
-            raise ValueError(f"pool_after must name two of the bank convolutions 1, 2, 3; got {pool_after}")
-        self.bank_channels, self.pool_after = tuple(bank_channels), tuple(pool_after)
-        self.head_channels, self.head_kernels = tuple(head_channels), tuple(head_kernels)
-        c1, c2, c3 = bank_channels
-        h1, h2 = head_channels
+        self.spec = architecture
+        c1, c2, c3 = architecture.bank_channels
+        h1, h2 = architecture.head_channels
         layers: list[nn.Module] = []
         for index, (cin, cout, kernel, stride) in enumerate(((1, c1, 5, 2), (c1, c2, 3, 1), (c2, c3, 3, 1)), start=1):
             layers += _conv(cin, cout, kernel, stride)
-            if index in pool_after:
+            if index in architecture.pool_after:
                 layers.append(nn.MaxPool2d(2))
         self.bank = nn.Sequential(*layers)
-        k1, k2 = head_kernels
+        k1, k2 = architecture.head_kernels
         self.head = nn.Sequential(*_conv(3 * c3, h1, k1), *_conv(h1, h2, k2), nn.Flatten())
-        self.fc = nn.Linear(h2 * (VIEW_SIZE // 8) ** 2, descriptor_size)
+        self.fc = nn.Linear(h2 * (VIEW_SIZE // 8) ** 2, DESCRIPTOR_SIZE)
         self.register_buffer("down", torch.from_numpy(resample_matrix(PATCH_SIZE, VIEW_SIZE)), persistent=False)
         self.register_buffer("up", torch.from_numpy(resample_matrix(VIEW_SIZE // 2, VIEW_SIZE)), persistent=False)
 
     def architecture(self) -> dict:
-        """The constructor arguments, as stored in checkpoints and ONNX metadata."""
-        return {
-            "bank_channels": list(self.bank_channels),
-            "pool_after": list(self.pool_after),
-            "head_channels": list(self.head_channels),
-            "head_kernels": list(self.head_kernels),
-        }
+        """The architecture as stored in checkpoints and ONNX metadata (:meth:`Architecture.to_dict`)."""
+        return self.spec.to_dict()
 
     @staticmethod
     def normalize(patches: torch.Tensor) -> torch.Tensor:

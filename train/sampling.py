@@ -19,7 +19,6 @@ partners are the hardest ones in the batch, found by the loss (:func:`train.loss
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,8 +27,14 @@ import cv2
 import numpy as np
 
 from cvmrdesc.matching import squared_distances
+from train.data.ps import SceneInfo, read_ps
 from train.losses import MARGIN
-from train.scenes.ps import read_ps
+
+# the batch compositions of ``python -m train train --sampling``, described as the ONNX metadata records them
+SAMPLINGS = {
+    "hardest": "hardest non-matching partners in each batch of random matching pairs",
+    "mined": "Mitra et al.: per-epoch distance-stratified matching pairs (4:4:6:2) and bucketed non-matching ones",
+}
 
 STRATA = (0.0, 0.4, 0.8, 1.2, 1.6)  # in units of the margin
 STRATA_RATIO = (4, 4, 6, 2)
@@ -62,7 +67,7 @@ class PatchStore:
         self.scenes = [read_ps(f) for f in folders]
         if not self.scenes:
             raise ValueError("no training scenes given")
-        kinds = [json.loads((Path(f) / "scene.json").read_text()).get("kind", "multi-view") for f in folders]
+        kinds = [SceneInfo.read(f).kind for f in folders]
         sizes = [len(s.patches) for s in self.scenes]
         self.offsets = np.r_[0, np.cumsum(sizes)]
         point_ids, groups, image_ids, matches, weights = [], [], [], [], []

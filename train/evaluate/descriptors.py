@@ -1,20 +1,33 @@
-"""Descriptor registry for evaluation: name -> factory of ``describe(image, keypoints) -> (N, D)``.
+"""Descriptor registries for evaluation, by name: keypoint describers ``describe(image, keypoints) -> (N, D)``
+(:func:`make`, homography and reconstruction evaluation) and patch describers ``describe(patches) -> (N, D)``
+(:func:`make_patches`, patch-pair evaluation).
 
-Adding a descriptor is one function decorated with :func:`register`.
+Adding a descriptor is one factory decorated with :func:`register` (and :func:`register_patches`); each
+factory takes the options it needs from ``model_path``, ``support``, ``max_anisotropy``, ``weights_dir``
+and ignores the others. torch and onnxruntime are imported by the factories that need them, so that
+the registry itself loads without the ``train`` extra.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from train.evaluate.homography import Describe
+from train.features import rootsift as root_of
+
+# grey uint8 (H, W) image and N keypoints -> (N, D) descriptors, row i for keypoint i
+Describe = Callable[[np.ndarray, Sequence[cv2.KeyPoint]], np.ndarray]
+# (N, S, S) uint8 patches, each one whole support region -> (N, D) float32 descriptors
+DescribePatches = Callable[[np.ndarray], np.ndarray]
 
 REGISTRY: dict[str, Callable[..., Describe]] = {}
-NORMS: dict[str, int] = {}  # descriptors matched with another norm than L2
+PATCH_REGISTRY: dict[str, Callable[..., DescribePatches]] = {}
+NORMS: dict[str, int] = {"teblid": cv2.NORM_HAMMING}  # descriptors matched with another norm than L2
+WEIGHTS = {"tfeat": "tfeat-liberty.params", "hardtfeat": "hardtfeat.pth"}  # file names in --weights-dir
+TFEAT_SUPPORT = 12.0  # TFeat's support factor (the best measured for it)
 
 
 def norm_of(name: str) -> int:
@@ -22,19 +35,45 @@ def norm_of(name: str) -> int:
     return NORMS.get(name, cv2.NORM_L2)
 
 
-def register(name: str):
-    def wrap(factory: Callable[..., Describe]) -> Callable[..., Describe]:
-        REGISTRY[name] = factory
+def register(name: str, registry: dict = REGISTRY) -> Callable:
+    """Decorator: the factory becomes ``make(name, ...)``'s (or ``registry``'s)."""
+
+    def wrap(factory: Callable) -> Callable:
+        registry[name] = factory
         return factory
 
     return wrap
 
 
+def register_patches(name: str) -> Callable:
+    """Decorator: the factory becomes ``make_patches(name, ...)``'s."""
+    return register(name, PATCH_REGISTRY)
+
+
 def make(name: str, **options) -> Describe:
-    """The describe function registered as ``name``; options go to its factory."""
+    """The keypoint describer registered as ``name``; options go to its factory.
+
+    Raises:
+        KeyError: unknown name. FileNotFoundError: its weights are missing. ValueError: unloadable weights.
+    """
     if name not in REGISTRY:
         raise KeyError(f"unknown descriptor {name!r}; known: {sorted(REGISTRY)}")
     return REGISTRY[name](**options)
+
+
+def make_patches(name: str, **options) -> DescribePatches:
+    """The patch describer registered as ``name``; options go to its factory (errors as :func:`make`)."""
+    if name not in PATCH_REGISTRY:
+        raise KeyError(f"unknown patch descriptor {name!r}; known: {sorted(PATCH_REGISTRY)}")
+    return PATCH_REGISTRY[name](**options)
+
+
+def weights_path(weights_dir: str | None, name: str) -> str:
+    """``weights_dir/WEIGHTS[name]``, or a FileNotFoundError naming what is missing."""
+    file = WEIGHTS[name]
+    if not weights_dir or not (Path(weights_dir) / file).is_file():
+        raise FileNotFoundError(f"{file} not found in --weights-dir {weights_dir!r}")
+    return str(Path(weights_dir) / file)
 
 
 def _compute(feature: cv2.Feature2D) -> Describe:
@@ -75,37 +114,33 @@ def sift(**_) -> Describe:
 
 @register("rootsift")
 def rootsift(**_) -> Describe:
-    """Arandjelovic and Zisserman's RootSIFT: L1-normalise SIFT, then take the square root."""
+    """Arandjelovic and Zisserman's RootSIFT (:func:`train.features.rootsift`)."""
     compute = _compute(cv2.SIFT_create())
-
-    def describe(image: np.ndarray, keypoints) -> np.ndarray:
-        desc = compute(image, keypoints)
-        return np.sqrt(desc / np.maximum(desc.sum(axis=1, keepdims=True), 1e-12)).astype(np.float32)
-
-    return describe
+    return lambda image, keypoints: root_of(compute(image, keypoints))
 
 
-def weights_path(weights_dir: str | None, name: str) -> str:
-    if not weights_dir or not (Path(weights_dir) / name).is_file():
-        raise FileNotFoundError(f"{name} not found in --weights-dir {weights_dir!r}")
-    return str(Path(weights_dir) / name)
+def _tfeat(name: str, weights_dir: str | None):
+    from train.evaluate.tfeat import TFeat
+
+    return TFeat.load(weights_path(weights_dir, name))
 
 
 @register("tfeat")
 def tfeat(weights_dir: str | None = None, **_) -> Describe:
-    """TFeat trained on Liberty, 32x32 patches of side 12 x kp.size (the best factor measured for it)."""
+    """TFeat trained on Liberty, 32x32 patches of side 12 x kp.size."""
     from train.describe import TorchDescriber
-    from train.evaluate.tfeat import PATCH_SIZE, TFeat
+    from train.evaluate.tfeat import PATCH_SIZE
 
-    return TorchDescriber(TFeat.load(weights_path(weights_dir, "tfeat-liberty.params")), 12.0, patch_size=PATCH_SIZE)
+    return TorchDescriber(_tfeat("tfeat", weights_dir), TFEAT_SUPPORT, patch_size=PATCH_SIZE)
 
 
 @register("hardtfeat")
 def hardtfeat(weights_dir: str | None = None, **_) -> Describe:
+    """HardTFeat (ducha-aiki/affnet), 32x32 patches of side 12 x kp.size."""
     from train.describe import TorchDescriber
-    from train.evaluate.tfeat import PATCH_SIZE, TFeat
+    from train.evaluate.tfeat import PATCH_SIZE
 
-    return TorchDescriber(TFeat.load(weights_path(weights_dir, "hardtfeat.pth")), 12.0, patch_size=PATCH_SIZE)
+    return TorchDescriber(_tfeat("hardtfeat", weights_dir), TFEAT_SUPPORT, patch_size=PATCH_SIZE)
 
 
 @register("vgg")
@@ -119,4 +154,59 @@ def teblid(**_) -> Describe:
     return _compute(cv2.xfeatures2d.TEBLID_create(6.75))
 
 
-NORMS["teblid"] = cv2.NORM_HAMMING
+def _resized(patches: np.ndarray, size: int, interpolation: int) -> np.ndarray:
+    """(N, S, S) uint8 -> (N, size, size) float32 in [0, 1]."""
+    small = np.stack([cv2.resize(p, (size, size), interpolation=interpolation) for p in patches])
+    return small.astype(np.float32) / 255
+
+
+def _session_patches(precision: str, model_path: str | None) -> DescribePatches:
+    from cvmrdesc.runtime import DescriptorSession
+
+    session = DescriptorSession(model_path, precision=precision)
+    return lambda patches: session.run_batched(_resized(patches, session.info.patch_size, cv2.INTER_LINEAR), 256)
+
+
+@register_patches("mrdesc")
+def mrdesc_patches(model_path: str | None = None, **_) -> DescribePatches:
+    """The fp32 model on patches resampled to its 96 x 96 input."""
+    return _session_patches("fp32", model_path)
+
+
+@register_patches("mrdesc-int8")
+def mrdesc_int8_patches(model_path: str | None = None, **_) -> DescribePatches:
+    """The int8 sibling of the (shipped or ``model_path``) model on patches resampled to 96 x 96."""
+    return _session_patches("int8", model_path)
+
+
+def _tfeat_patches(name: str, weights_dir: str | None) -> DescribePatches:
+    from train.describe import describe_patches
+    from train.evaluate.tfeat import PATCH_SIZE
+
+    model = _tfeat(name, weights_dir)
+    return lambda patches: describe_patches(model, _resized(patches, PATCH_SIZE, cv2.INTER_AREA))
+
+
+@register_patches("tfeat")
+def tfeat_patches(weights_dir: str | None = None, **_) -> DescribePatches:
+    """TFeat on patches shrunk to 32 x 32."""
+    return _tfeat_patches("tfeat", weights_dir)
+
+
+@register_patches("hardtfeat")
+def hardtfeat_patches(weights_dir: str | None = None, **_) -> DescribePatches:
+    """HardTFeat on patches shrunk to 32 x 32."""
+    return _tfeat_patches("hardtfeat", weights_dir)
+
+
+@register_patches("sift")
+def sift_patches(**_) -> DescribePatches:
+    """SIFT of a keypoint at the patch centre whose 4 x 4 histogram grid (6 x kp.size wide) spans the patch."""
+    detector = cv2.SIFT_create()
+
+    def describe(patches: np.ndarray) -> np.ndarray:
+        side = patches.shape[1]
+        centre = [cv2.KeyPoint((side - 1) / 2, (side - 1) / 2, side / 6.0, 0)]
+        return np.concatenate([detector.compute(p, centre)[1] for p in patches])
+
+    return describe

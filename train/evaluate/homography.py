@@ -1,9 +1,8 @@
-"""Keypoint matching on image pairs related by a known homography.
+"""Keypoint matching on image pairs related by a known homography: ``python -m train evaluate homography
+SEQUENCE... [--descriptors ...] [--out DIR]``, Oxford or HPatches layout.
 
-Matching score of a pair (1 -> 2): mutual nearest neighbours in descriptor space (L2) whose
-keypoint in image 1, mapped by H, lands within ``threshold`` pixels of its match in image 2, divided
-by the number of keypoints in image 1 that have any keypoint of image 2 within ``threshold`` after
-the mapping (the ground-truth correspondences). With 2,000 OpenCV SIFT keypoints and 3 px this gives
+The figures are :mod:`train.metrics`' matching score and AP, and the share of pairs whose RANSAC
+homography is within 1, 3 and 5 px (corner error). With 2,000 OpenCV SIFT keypoints and 3 px this gives
 0.289 for SIFT and 0.317 for RootSIFT averaged over Oxford graf 1-2 .. 1-6.
 """
 
@@ -11,101 +10,16 @@ from __future__ import annotations
 
 import argparse
 import json
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from collections.abc import Sequence
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from cvmrdesc.files import IMAGE_SUFFIXES, read_image
-from cvmrdesc.matching import mutual_nearest
-
-Describe = Callable[[np.ndarray, Sequence[cv2.KeyPoint]], np.ndarray]
-
-
-def project(H: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Map (N, 2) points by a 3x3 homography."""
-    q = np.c_[points, np.ones(len(points))] @ H.T
-    return q[:, :2] / q[:, 2:]
-
-
-@dataclass
-class PairResult:
-    """Matching figures of one image pair.
-
-    Attributes:
-        matches: mutual nearest neighbours.
-        correct: of those, within the threshold under the true homography.
-        correspondences: keypoints of image 1 with a keypoint of image 2 within the threshold.
-        average_precision: AP of the nearest-neighbour matches ranked by descriptor distance, recall taken
-            over ``correspondences``.
-        corner_error: mean distance (px) between the image-1 corners mapped by the RANSAC homography of
-            the mutual matches and by the true one; inf when no homography was found.
-    """
-
-    matches: int
-    correct: int
-    correspondences: int
-    average_precision: float
-    corner_error: float
-
-    @property
-    def matching_score(self) -> float:
-        return self.correct / max(self.correspondences, 1)
-
-
-def average_precision(distances: np.ndarray, correct: np.ndarray, positives: int) -> float:
-    """AP of matches ranked by ascending distance, with ``positives`` relevant items in all."""
-    if positives == 0:
-        return 0.0
-    hits = np.asarray(correct, bool)[np.argsort(distances, kind="stable")]
-    precision = np.cumsum(hits) / np.arange(1, len(hits) + 1)
-    return float(precision[hits].sum() / positives)
-
-
-def corner_error(H_est: np.ndarray | None, H_true: np.ndarray, shape: tuple[int, int]) -> float:
-    """Mean distance (px) between the corners of an (h, w) image mapped by two homographies."""
-    if H_est is None:
-        return float("inf")
-    h, w = shape[:2]
-    corners = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float64)
-    return float(np.linalg.norm(project(H_est, corners) - project(H_true, corners), axis=1).mean())
-
-
-def match_pair(
-    kp1: Sequence[cv2.KeyPoint],
-    desc1: np.ndarray,
-    kp2: Sequence[cv2.KeyPoint],
-    desc2: np.ndarray,
-    H: np.ndarray,
-    threshold: float = 3.0,
-    norm: int = cv2.NORM_L2,
-    shape: tuple[int, int] | None = None,
-) -> PairResult:
-    """Score one pair against the homography ``H`` (image 1 -> image 2); ``shape`` (h, w) of image 1
-    enables the homography estimate."""
-    p1 = np.array([k.pt for k in kp1], np.float64).reshape(-1, 2)
-    p2 = np.array([k.pt for k in kp2], np.float64).reshape(-1, 2)
-    if len(p1) == 0 or len(p2) == 0:
-        return PairResult(0, 0, 0, 0.0, float("inf"))
-    mapped = project(H, p1)
-    nearest = np.full(len(p1), np.inf)
-    for start in range(0, len(p1), 1024):  # bounded memory for large keypoint sets
-        d = np.linalg.norm(mapped[start : start + 1024, None] - p2[None], axis=2)
-        nearest[start : start + 1024] = d.min(axis=1)
-    correspondences = int((nearest < threshold).sum())
-    pairs = mutual_nearest(desc1, desc2, norm)
-    err = np.linalg.norm(mapped[pairs[:, 0]] - p2[pairs[:, 1]], axis=1)
-    nn = cv2.BFMatcher(norm).match(*(np.ascontiguousarray(d) for d in (desc1, desc2)))
-    nn_err = np.linalg.norm(mapped[[m.queryIdx for m in nn]] - p2[[m.trainIdx for m in nn]], axis=1)
-    ap = average_precision(np.array([m.distance for m in nn]), nn_err < threshold, correspondences)
-    H_est = None
-    if shape is not None and len(pairs) >= 4:
-        H_est, _ = cv2.findHomography(p1[pairs[:, 0]], p2[pairs[:, 1]], cv2.RANSAC, threshold)
-    return PairResult(
-        len(pairs), int((err < threshold).sum()), correspondences, ap, corner_error(H_est, H, shape or (0, 0))
-    )
+from cvmrdesc.files import IMAGE_SUFFIXES, atomic_dir, check_output, read_image
+from train.evaluate.descriptors import REGISTRY, Describe, make, norm_of
+from train.geometry import corner_error  # noqa: F401  (tests/test_samples.py imports it from here)
+from train.metrics import PairResult, match_pair
 
 
 def read_homography(path: Path) -> np.ndarray:
@@ -214,13 +128,59 @@ def plot_scores(results: dict, path: Path) -> None:
     fig.savefig(path, dpi=120, bbox_inches="tight")
 
 
-def main(argv: list[str] | None = None) -> None:
-    """``python -m train.evaluate homography SEQUENCE... [--descriptors ...] [--out DIR]``"""
+def describers(p: argparse.ArgumentParser, args: argparse.Namespace) -> dict[str, Describe]:
+    """The requested describers that can be made; missing weights skip one, unloadable ones stop the run."""
+    found = {}
+    options = {"model_path": args.model, "support": args.support, "max_anisotropy": args.max_anisotropy}
+    for name in args.descriptors:
+        try:
+            found[name] = make(name, weights_dir=args.weights_dir, **options)
+        except FileNotFoundError as error:
+            print(f"{name}: skipped ({error})")
+        except ValueError as error:  # a weights file that is corrupt or unsafe, a model that does not load
+            p.error(f"{name}: {error}")
+    return found
+
+
+def evaluate(args: argparse.Namespace, sequences: dict, found: dict[str, Describe]) -> dict[str, dict]:
+    """Per descriptor (and patch mode): the figures of every pair of every sequence, and their summary."""
     from tqdm import tqdm
 
-    from train.evaluate.descriptors import REGISTRY, make, norm_of
+    results: dict[str, dict] = {}
+    for name, describe in tqdm(found.items(), desc="descriptors", disable=len(found) < 2):
+        for mode in args.patches:
+            fixed = args.fixed_size if mode == "unnormalized" else None
+            pairs = []
+            for images, homographies in sequences.values():
+                pairs += sequence_scores(
+                    images, homographies, describe, args.keypoints, args.threshold, norm_of(name), args.detector, fixed
+                )
+            label = name if args.patches == ["normalized"] else f"{name} ({mode})"
+            results[label] = {
+                "matching_score": [r.matching_score for r in pairs],
+                "average_precision": [r.average_precision for r in pairs],
+                "corner_error": [r.corner_error for r in pairs],
+                **summary(pairs),
+            }
+    return results
 
-    p = argparse.ArgumentParser(description="Keypoint matching on homography sequences (Oxford or HPatches layout)")
+
+def markdown_table(results: dict[str, dict], pair_names: list[str]) -> str:
+    """A row per descriptor: the matching score of every pair, the mean, mAP and H accuracy."""
+    lines = [
+        f"| descriptor | {' | '.join(pair_names)} | mean MS | mAP | H@1/3/5 px |",
+        f"|---|{'---|' * (len(pair_names) + 3)}",
+    ]
+    for label, entry in results.items():
+        accuracy = "/".join(f"{entry[f'H_accuracy@{t}px']:.2f}" for t in (1, 3, 5))
+        scores = " | ".join(f"{v:.3f}" for v in entry["matching_score"])
+        lines.append(f"| {label} | {scores} | {entry['mean_matching_score']:.3f} | {entry['mAP']:.3f} | {accuracy} |")
+    return "\n".join(lines)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Own options (the describers' --model, --support, --max-anisotropy, --weights-dir and --overwrite come
+    from :mod:`train.cli`)."""
     p.add_argument("sequences", nargs="+", help="folders with img1..imgK + H1to2p.. or 1..K.ppm + H_1_2..")
     p.add_argument("--descriptors", nargs="+", default=["mrdesc", "sift", "rootsift"], choices=sorted(REGISTRY))
     p.add_argument("--keypoints", type=int, default=2000)
@@ -234,67 +194,26 @@ def main(argv: list[str] | None = None) -> None:
     )
     p.add_argument("--fixed-size", type=float, default=8.0, help="keypoint size (px) for unnormalized patches")
     p.add_argument("--threshold", type=float, default=3.0, help="pixel distance of a correct match")
-    p.add_argument("--model", help="ONNX model for mrdesc (default: the shipped one)")
-    p.add_argument("--support", type=float, help="support factor for mrdesc (default: the model's)")
-    p.add_argument("--max-anisotropy", type=float, help="affine shape cap for mrdesc (default: the model's)")
-    p.add_argument("--weights-dir", help="folder with tfeat-liberty.params and hardtfeat.pth")
-    p.add_argument("--out", help="folder for results.json, table.md and matching_score.png")
-    args = p.parse_args(argv)
+    p.add_argument("--out", help="folder for results.json, table.md and matching_score.png (a new one)")
+
+
+def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
+    """Evaluate as ``args`` say; every input and the output checked before any description."""
     try:  # every image and homography read before any description, so a bad file stops the run at once
         sequences = {Path(folder).name: load_sequence(folder) for folder in args.sequences}
+        if args.out:
+            check_output(args.out, args.sequences, args.overwrite)
     except (ValueError, OSError) as error:
         p.error(str(error))
-    describers = {}
-    for name in args.descriptors:
-        try:
-            options = {"model_path": args.model, "support": args.support, "max_anisotropy": args.max_anisotropy}
-            describers[name] = make(name, weights_dir=args.weights_dir, **options)
-        except FileNotFoundError as error:
-            print(f"{name}: skipped ({error})")
-        except ValueError as error:  # a weights file that is corrupt or unsafe, a model that does not load
-            p.error(f"{name}: {error}")
-    results: dict[str, dict] = {}
-    for name, describe in tqdm(describers.items(), desc="descriptors", disable=len(describers) < 2):
-        for mode in args.patches:
-            pairs = []
-            for images, homographies in sequences.values():
-                pairs += sequence_scores(
-                    images,
-                    homographies,
-                    describe,
-                    args.keypoints,
-                    args.threshold,
-                    norm_of(name),
-                    args.detector,
-                    args.fixed_size if mode == "unnormalized" else None,
-                )
-            label = name if args.patches == ["normalized"] else f"{name} ({mode})"
-            results[label] = {
-                "matching_score": [r.matching_score for r in pairs],
-                "average_precision": [r.average_precision for r in pairs],
-                "corner_error": [r.corner_error for r in pairs],
-                **summary(pairs),
-            }
+    results = evaluate(args, sequences, describers(p, args))
     pair_names = [f"{seq} 1-{k + 2}" for seq, (_, hs) in sequences.items() for k in range(len(hs))]
-    lines = [
-        f"| descriptor | {' | '.join(pair_names)} | mean MS | mAP | H@1/3/5 px |",
-        f"|---|{'---|' * (len(pair_names) + 3)}",
-    ]
-    for label, entry in results.items():
-        accuracy = "/".join(f"{entry[f'H_accuracy@{t}px']:.2f}" for t in (1, 3, 5))
-        scores = " | ".join(f"{v:.3f}" for v in entry["matching_score"])
-        lines.append(f"| {label} | {scores} | {entry['mean_matching_score']:.3f} | {entry['mAP']:.3f} | {accuracy} |")
-    table = "\n".join(lines)
+    table = markdown_table(results, pair_names)
     print(table)
-    if args.out:
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        keys = ("keypoints", "detector", "fixed_size", "threshold", "support", "max_anisotropy")
-        settings = {k: getattr(args, k) for k in keys}
-        (out / "results.json").write_text(
-            json.dumps(
-                {"sequences": args.sequences, "pairs": pair_names, "settings": settings, "results": results}, indent=1
-            )
-        )
-        (out / "table.md").write_text(table + "\n")
-        plot_scores(results, out / "matching_score.png")
+    if not args.out:
+        return
+    keys = ("keypoints", "detector", "fixed_size", "threshold", "support", "max_anisotropy")
+    report = {"sequences": args.sequences, "pairs": pair_names, "settings": {k: getattr(args, k) for k in keys}}
+    with atomic_dir(args.out, args.overwrite) as partial:
+        (partial / "results.json").write_text(json.dumps({**report, "results": results}, indent=1))
+        (partial / "table.md").write_text(table + "\n")
+        plot_scores(results, partial / "matching_score.png")

@@ -1,7 +1,7 @@
 """3D reconstruction with a descriptor on the Strecha scenes, as in Mitra et al.'s evaluation:
 
-python -m train.evaluate.reconstruct SCENE_DIR [SCENE_DIR...] --descriptors sift rootsift mrdesc
-    [--keypoints 4000] [--weights-dir DIR] [--out OUTDIR]
+python -m train evaluate reconstruct SCENE_DIR [SCENE_DIR...] --descriptors sift rootsift mrdesc
+    [--keypoints 4000] [--weights-dir DIR] [--out OUTDIR] [--overwrite]
 
 Per image: OpenCV SIFT keypoints, the descriptor under test; per image pair (exhaustive): mutual nearest
 neighbours under L2; then COLMAP (pycolmap) geometric verification and incremental mapping with one shared
@@ -30,10 +30,9 @@ import cv2
 import numpy as np
 import pycolmap
 
-from cvmrdesc.files import list_images, read_image
-from train.evaluate.descriptors import REGISTRY, make
-from train.evaluate.homography import Describe
-from train.scenes.sfm import sparse_reconstruction
+from cvmrdesc.files import atomic_dir, check_output, list_images, read_image
+from train.data.sfm import sparse_reconstruction
+from train.evaluate.descriptors import REGISTRY, Describe, make
 
 
 @dataclass
@@ -229,8 +228,8 @@ def reconstruct(
 
     ``describe(image, keypoints)`` gets a grey uint8 image (H, W) and returns an (N, D) float32 array, row i
     for keypoint i. Ground-truth cameras are read from ``scene_dir/cameras/NAME.camera`` where present.
-    COLMAP's database and sparse model go into ``work_dir/descriptor`` (a temporary folder if None; an existing
-    database there is replaced). ``seed`` fixes COLMAP's RANSAC and mapper sampling.
+    COLMAP's database and sparse model go into ``work_dir/descriptor`` (a temporary folder if None), which must
+    be new or empty. ``seed`` fixes COLMAP's RANSAC and mapper sampling.
     """
     image_dir, names, images, ground_truth = read_scene(scene_dir)
     with tempfile.TemporaryDirectory() if work_dir is None else contextlib.nullcontext(work_dir) as root:
@@ -305,42 +304,38 @@ def markdown_table(reports: list[ReconstructionReport]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Own options (--model, --support, --max-anisotropy, --weights-dir and --overwrite come from :mod:`train.cli`)."""
     p.add_argument("scenes", nargs="+", help="Strecha-layout scene folders (images/*.jpg, cameras/*.camera)")
     p.add_argument("--descriptors", nargs="+", default=["sift", "rootsift", "mrdesc"], choices=sorted(REGISTRY))
     p.add_argument("--keypoints", type=int, default=4000)
-    p.add_argument("--model", help="ONNX model for mrdesc (default: the shipped one)")
-    p.add_argument("--support", type=float, help="support factor for mrdesc (default: the model's)")
-    p.add_argument("--weights-dir", help="folder with tfeat-liberty.params and hardtfeat.pth")
-    p.add_argument("--out", default="runs/reconstruct", help="folder for reconstruct.json and work/ (COLMAP files)")
-    args = p.parse_args(argv)
-    for scene in args.scenes:  # every image and camera read before any description
-        try:
+    p.add_argument("--out", default="runs/reconstruct", help="new folder for reconstruct.json and work/ (COLMAP files)")
+
+
+def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
+    """Reconstruct every scene with every descriptor; ``OUT`` (its COLMAP work folders too) is built afresh
+    and moved into place at the end."""
+    try:  # every image and camera, and the output, checked before any description
+        for scene in args.scenes:
             read_scene(scene)
-        except (ValueError, OSError) as error:
-            p.error(str(error))
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+        check_output(args.out, args.scenes, args.overwrite)
+    except (ValueError, OSError) as error:
+        p.error(str(error))
     describers = {}
+    options = {"model_path": args.model, "support": args.support, "max_anisotropy": args.max_anisotropy}
     for name in args.descriptors:
         try:
-            describers[name] = make(name, model_path=args.model, support=args.support, weights_dir=args.weights_dir)
+            describers[name] = make(name, weights_dir=args.weights_dir, **options)
         except FileNotFoundError as error:
             print(f"skipping {name}: {error}")
         except ValueError as error:  # a weights file that is corrupt or unsafe, a model that does not load
             p.error(f"{name}: {error}")
     results = []
-    for scene in args.scenes:
-        reports = [
-            reconstruct(scene, name, describe, args.keypoints, out / "work" / Path(scene).name)
-            for name, describe in describers.items()
-        ]
-        print(f"\n### {Path(scene).name} ({args.keypoints} SIFT keypoints)\n\n{markdown_table(reports)}")
-        results += [dataclasses.asdict(r) for r in reports]
-    with open(out / "reconstruct.json", "w") as f:
-        json.dump({"scenes": args.scenes, "keypoints": args.keypoints, "results": results}, f, indent=1)
-
-
-if __name__ == "__main__":
-    main()
+    with atomic_dir(args.out, args.overwrite) as out:
+        for scene in args.scenes:
+            work = out / "work" / Path(scene).name
+            reports = [reconstruct(scene, name, d, args.keypoints, work) for name, d in describers.items()]
+            print(f"\n### {Path(scene).name} ({args.keypoints} SIFT keypoints)\n\n{markdown_table(reports)}")
+            results += [dataclasses.asdict(r) for r in reports]
+        report = {"scenes": args.scenes, "keypoints": args.keypoints, "results": results}
+        (out / "reconstruct.json").write_text(json.dumps(report, indent=1))

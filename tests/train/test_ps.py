@@ -5,9 +5,9 @@ import pytest
 from skimage import data as skdata
 
 from cvmrdesc.patches import PatchSampler, to_gray_float
-from train.evaluate.pairs import main as pairs_main
+from tests.helpers import train_command
+from train.data.ps import PSScene, read_ps, write_ps
 from train.evaluate.pairs import read_ps_pairs
-from train.scenes.ps import PSScene, read_ps, write_ps
 
 
 def small_scene(n_points: int = 30) -> PSScene:
@@ -51,7 +51,9 @@ def test_ps_rejects_inconsistent_scene(tmp_path):
 
 def test_pairs_cli_on_a_ps_scene(tmp_path):
     write_ps(tmp_path / "s", small_scene())
-    pairs_main([str(tmp_path / "s"), "--descriptors", "mrdesc", "sift", "--out", str(tmp_path / "o")])
+    train_command(
+        ["evaluate", "pairs", str(tmp_path / "s"), "--descriptors", "mrdesc", "sift", "--out", str(tmp_path / "o")]
+    )
     fpr95 = json.loads((tmp_path / "o" / "results.json").read_text())["fpr95"]
     assert fpr95["mrdesc"] < 0.5 and fpr95["sift"] < 0.5
 
@@ -80,8 +82,8 @@ def test_pairs_cli_refuses_a_scene_with_stale_test_pairs(tmp_path, capsys):
     # test pairs left from an earlier, larger scene in the same folder
     np.savetxt(tmp_path / "s" / "test_pairs.txt", np.c_[np.arange(40), np.arange(40) + 100, np.ones(40, int)], fmt="%d")
     with pytest.raises(SystemExit) as exit_info:
-        pairs_main([str(tmp_path / "s"), "--descriptors", "sift"])
+        train_command(["evaluate", "pairs", str(tmp_path / "s"), "--descriptors", "sift"])
     assert exit_info.value.code == 2 and "test_pairs.txt" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exit_info:
-        pairs_main([str(tmp_path / "missing"), "--descriptors", "sift"])
+        train_command(["evaluate", "pairs", str(tmp_path / "missing"), "--descriptors", "sift"])
     assert exit_info.value.code == 2 and "missing" in capsys.readouterr().err

@@ -4,7 +4,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from train.evaluate.pairs import fpr_at_recall, pair_distances, read_brown, roc_curve
+from train.evaluate.pairs import read_brown
+from train.metrics import fpr_at_recall, pair_distances, roc_curve
 
 
 def test_fpr95_of_a_hand_made_score_list():
@@ -52,7 +53,7 @@ def test_read_brown_layout(tmp_path):
 def test_pairs_cli_on_generated_phototour(tmp_path, capsys):
     from skimage import data as skdata
 
-    from train.evaluate.pairs import main
+    from tests.helpers import train_command
 
     gray = cv2.cvtColor(skdata.astronaut(), cv2.COLOR_RGB2GRAY)
     rng = np.random.default_rng(1)
@@ -73,7 +74,20 @@ def test_pairs_cli_on_generated_phototour(tmp_path, capsys):
         (2 * i, i, 0, 2 * ((i + 7) % 40) + 1, (i + 7) % 40, 0, 0) for i in range(40)
     ]
     np.savetxt(tmp_path / "m50_80_80_0.txt", rows, fmt="%d")
-    main([str(tmp_path), "--pairs", "m50_80_80_0.txt", "--descriptors", "mrdesc", "sift", "--out", str(tmp_path / "o")])
+    train_command(
+        [
+            "evaluate",
+            "pairs",
+            str(tmp_path),
+            "--pairs",
+            "m50_80_80_0.txt",
+            "--descriptors",
+            "mrdesc",
+            "sift",
+            "--out",
+            str(tmp_path / "o"),
+        ]
+    )
     import json
 
     fpr95 = json.loads((tmp_path / "o" / "results.json").read_text())["fpr95"]

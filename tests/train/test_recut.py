@@ -6,8 +6,8 @@ import pytest
 from skimage import data
 
 from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
-from train.scenes.ps import PSScene, read_ps, to_uint8, write_ps
-from train.scenes.recut import recut_scene
+from train.data.ps import PSScene, read_ps, to_uint8, write_ps
+from train.data.recut import recut_scene
 
 
 @pytest.fixture()
@@ -40,7 +40,7 @@ def test_recut_keeps_the_scene_and_cuts_with_the_new_geometry(multiview_scene, t
     recut_scene(scene_dir, tmp_path / "same")
     np.testing.assert_array_equal(read_ps(tmp_path / "same").patches, original.patches)
 
-    stats = recut_scene(scene_dir, tmp_path / "affine", max_anisotropy=3)
+    stats = recut_scene(scene_dir, tmp_path / "affine", max_anisotropy=3).to_dict()
     affine = read_ps(tmp_path / "affine")
     assert stats["max_anisotropy"] == 3 and stats["support"] == 9.0 and stats["recut_from"] == str(scene_dir)
     np.testing.assert_array_equal(affine.info, original.info)
@@ -78,8 +78,8 @@ def test_recut_refuses_an_existing_output_and_rebuilds_it_afresh(multiview_scene
 
 
 def test_recut_cli_names_a_missing_scene(tmp_path, capsys):
-    from train.scenes.recut import main
+    from tests.helpers import train_command
 
     with pytest.raises(SystemExit) as exit_info:
-        main([str(tmp_path / "missing"), "--out", str(tmp_path / "out")])
+        train_command(["recut", str(tmp_path / "missing"), "--out", str(tmp_path / "out")])
     assert exit_info.value.code == 2 and "missing" in capsys.readouterr().err

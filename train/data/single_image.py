@@ -4,7 +4,7 @@ independently in each view and matched through the known warp.
 Detecting in both views (instead of mapping the keypoint exactly) gives training pairs the position,
 scale and orientation noise of a real detector, which is what test-time matching faces.
 
-``python -m train.scenes.single_image PHOTOS --out SCENE`` writes the scenes of a photo folder as one PS
+``python -m train scene photos PHOTOS --out SCENE`` writes the scenes of a photo folder as one PS
 scene: a 3D point is a source keypoint, its patches are cut in the photo and in each warp where it has
 a detected counterpart; the image id of every patch is the photo's index, so non-matching partners
 are drawn within one photograph. Every ``--holdout-every``-th photo (sorted by path) is left out for
@@ -27,10 +27,9 @@ from tqdm import tqdm
 
 from cvmrdesc import files
 from cvmrdesc.files import ImageReadError, atomic_dir, check_output, read_image
-from cvmrdesc.patches import PatchSampler, rotation_matrices, to_gray_float
-from train.evaluate.homography import project
-from train.scenes.ps import PSScene, to_uint8, write_ps
-from train.scenes.sfm import split_tracks, track_pairs
+from cvmrdesc.patches import PatchSampler, to_gray_float
+from train.data.ps import PSScene, SceneInfo, split_tracks, to_uint8, track_pairs, write_ps
+from train.geometry import local_similarity, project, random_homography
 
 LOG = logging.getLogger(__name__)
 
@@ -84,46 +83,6 @@ def load_gray(path: str | Path, max_side: int) -> np.ndarray | None:
     return image
 
 
-def random_homography(
-    rng: np.random.Generator,
-    width: int,
-    height: int,
-    max_angle: float = np.pi / 8,
-    log_scale: float = 0.5,
-    anisotropy: float = 0.2,
-    perspective: float = 0.15,
-    shift: float = 0.1,
-    max_tilt: float = 1.0,
-) -> np.ndarray:
-    """A random viewpoint change about the image centre (source pixel -> warped pixel, same image size).
-
-    Rotation in [-max_angle, max_angle], scale exp(U(-log_scale, log_scale)), aspect change
-    exp(U(-anisotropy, anisotropy)), a tilt t = exp(U(0, log max_tilt)) along a random direction (the
-    foreshortening of a plane seen at arccos(1/t) from its normal, area kept), a perspective term that
-    changes the projective depth at the image border by up to ``perspective``, and a shift of up to
-    ``shift`` times the image size.
-    """
-    cx, cy = width / 2.0, height / 2.0
-    angle = rng.uniform(-max_angle, max_angle)
-    scale = np.exp(rng.uniform(-log_scale, log_scale))
-    aspect = np.exp(rng.uniform(-anisotropy, anisotropy))
-    foreshortening = np.eye(2)
-    if max_tilt > 1:  # drawn only then, so warps without tilt stay those of earlier builds
-        tilt = np.exp(rng.uniform(0.0, np.log(max_tilt)))
-        turn = rotation_matrices(rng.uniform(0.0, np.pi))
-        foreshortening = turn @ np.diag([tilt**-0.5, tilt**0.5]) @ turn.T
-    linear = rotation_matrices(angle) @ np.diag([scale * aspect, scale / aspect]) @ foreshortening
-    A = np.eye(3)
-    A[:2, :2] = linear
-    P = np.eye(3)
-    P[2, :2] = rng.uniform(-perspective, perspective, 2) / np.array([cx, cy])
-    T = np.array([[1, 0, -cx], [0, 1, -cy], [0, 0, 1.0]])
-    back = np.array(
-        [[1, 0, cx + rng.uniform(-shift, shift) * width], [0, 1, cy + rng.uniform(-shift, shift) * height], [0, 0, 1.0]]
-    )
-    return back @ A @ P @ T
-
-
 def photometric_noise(rng: np.random.Generator, image: np.ndarray) -> np.ndarray:
     """Random gamma, gain, bias, blur and sensor noise on a uint8 image."""
     x = (image.astype(np.float32) / 255.0) ** np.exp(rng.uniform(-0.3, 0.3))
@@ -138,17 +97,6 @@ def detect(detector: cv2.Feature2D, image: np.ndarray) -> np.ndarray:
     """(N, 4) float32 x, y, size, angle of the detector's keypoints."""
     keypoints = detector.detect(image, None)
     return np.array([(k.pt[0], k.pt[1], k.size, k.angle) for k in keypoints], np.float32).reshape(-1, 4)
-
-
-def local_similarity(H: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Scale factor and rotation (degrees, clockwise on screen) of H's local Jacobian at (N, 2) points."""
-    eps = 0.5
-    p = project(H, points)
-    jx = (project(H, points + [eps, 0]) - p) / eps
-    jy = (project(H, points + [0, eps]) - p) / eps
-    det = jx[:, 0] * jy[:, 1] - jx[:, 1] * jy[:, 0]
-    rotation = np.degrees(np.arctan2(jx[:, 1] - jy[:, 0], jx[:, 0] + jy[:, 1]))
-    return np.sqrt(np.abs(det)), rotation
 
 
 def correspondences(
@@ -276,6 +224,32 @@ def _scene_job(job: tuple) -> tuple | None:
     return index, *scene_patches(scene, args["support"], args["max_pairs"], rng, args["max_anisotropy"])
 
 
+def collect_scenes(jobs: list[tuple], processes: int) -> tuple[PSScene, int]:
+    """Run :func:`_scene_job` over ``jobs`` (in ``processes`` spawned workers when more than one) and join the
+    scenes into one PS scene, point ids made unique over photos; also the number of usable scenes.
+
+    Raises:
+        RuntimeError: no photo gave a usable scene.
+    """
+    patches, infos, matches, count = [], [], [], 0
+    # spawned workers: forking a process whose torch/onnxruntime thread pools are running can deadlock
+    pool = get_context("spawn").Pool(processes) if processes > 1 else None
+    results = pool.imap(_scene_job, jobs, chunksize=4) if pool else map(_scene_job, jobs)
+    with pool or contextlib.nullcontext():
+        for result in tqdm(results, total=len(jobs), desc="scenes", mininterval=10):
+            if result is None:
+                continue
+            index, scene_patches_, info, scene_matches = result
+            info[:, 0] += 1_000_000 * index  # point ids unique over photos
+            patches.append(scene_patches_)
+            infos.append(np.c_[info[:, :1], np.full(len(info), index), info[:, 1:]])
+            matches.append(scene_matches + count)
+            count += len(info)
+    if not patches:
+        raise RuntimeError("no photo gave a usable scene")
+    return PSScene(np.concatenate(patches), np.concatenate(infos), np.concatenate(matches)), len(patches)
+
+
 def build_scene(
     photos: str | Path,
     out: str | Path,
@@ -290,7 +264,7 @@ def build_scene(
     max_tilt: float = 1.0,
     max_anisotropy: float = 1.0,
     overwrite: bool = False,
-) -> dict:
+) -> SceneInfo:
     """Write the single-image scenes of the training photos under ``photos`` as one PS scene in ``out``.
 
     The scene is built in a fresh temporary folder beside ``out`` and moved into place when complete, so
@@ -299,7 +273,8 @@ def build_scene(
     Args:
         support: support factor of the patches, in units of ``kp.size``.
         views: warps per photo. max_side: photos are shrunk to this longer side first.
-        max_pairs: correspondences kept per warp. perspective, max_tilt: see :func:`random_homography`.
+        max_pairs: correspondences kept per warp. perspective, max_tilt: see
+            :func:`train.geometry.random_homography`.
         holdout_every: every n-th photo is held out (not written). seed: fixes warps and subsets.
         processes: worker processes. max_anisotropy: affine shape normalisation of the patches (see
             :class:`cvmrdesc.patches.PatchSampler`; 1 = none).
@@ -316,90 +291,59 @@ def build_scene(
         raise FileNotFoundError(f"no training photos under {photos}")
     args = {"max_side": max_side, "seed": seed, "views": views, "perspective": perspective, "support": support}
     args |= {"max_pairs": max_pairs, "max_tilt": max_tilt, "max_anisotropy": max_anisotropy}
-    jobs = [(str(p), i, args) for i, p in enumerate(train_photos)]
-    patches, infos, matches, count = [], [], [], 0
-    # spawned workers: forking a process whose torch/onnxruntime thread pools are running can deadlock
-    pool = get_context("spawn").Pool(processes) if processes > 1 else None
-    results = pool.imap(_scene_job, jobs, chunksize=4) if pool else map(_scene_job, jobs)
-    with pool or contextlib.nullcontext():
-        for result in tqdm(results, total=len(jobs), desc="scenes", mininterval=10):
-            if result is None:
-                continue
-            index, scene_patches_, info, scene_matches = result
-            info[:, 0] += 1_000_000 * index  # point ids unique over photos
-            patches.append(scene_patches_)
-            infos.append(np.c_[info[:, :1], np.full(len(info), index), info[:, 1:]])
-            matches.append(scene_matches + count)
-            count += len(info)
-    if not patches:
-        raise RuntimeError(f"no photo under {photos} gave a usable scene")
-    info_array = np.concatenate(infos)
-    all_matches = np.concatenate(matches)
-    scene = PSScene(np.concatenate(patches), info_array, all_matches)
-    stats = {
-        "kind": "single-image",
-        "source": str(photos),
-        "num_photos": len(train_photos),
-        "num_scenes": len(patches),
-        "num_points": int(len(np.unique(info_array[:, 0]))),
-        "num_patches": len(info_array),
-        "num_matches": len(all_matches),
-        "support": support,
-        "max_anisotropy": max_anisotropy,
-        "views": views,
-        "max_side": max_side,
-        "max_pairs": max_pairs,
-        "perspective": perspective,
-        "max_tilt": max_tilt,
-        "holdout_every": holdout_every,
-        "seed": seed,
-    }
+    try:
+        scene, num_scenes = collect_scenes([(str(p), i, args) for i, p in enumerate(train_photos)], processes)
+    except RuntimeError as error:
+        raise RuntimeError(f"{error} under {photos}") from None
+    stats = {"num_photos": len(train_photos), "num_scenes": num_scenes}
+    stats |= {"num_points": int(len(np.unique(scene.info[:, 0]))), "num_patches": len(scene.info)}
+    stats |= {"num_matches": len(scene.matches), "views": views, "max_pairs": max_pairs}
+    stats |= {"perspective": perspective, "max_tilt": max_tilt, "seed": seed}
+    info = SceneInfo(
+        "single-image",
+        support,
+        max_anisotropy,
+        str(photos),
+        holdout_every=holdout_every,
+        max_side=max_side,
+        stats=stats,
+    )
     with atomic_dir(out, overwrite) as partial:
-        write_ps(partial, scene)
-        (partial / "scene.json").write_text(json.dumps(stats, indent=1))
-    return stats
+        write_ps(partial, scene, info)
+    return info
 
 
-def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """``python -m train scene photos``'s own options (patch geometry, --seed and --overwrite come from
+    :mod:`train.cli`)."""
     p.add_argument("photos", help="folder of photographs (searched recursively)")
     p.add_argument("--out", required=True, help="PS scene folder to write")
-    p.add_argument("--support", type=float, default=9.0, help="patch side in units of kp.size")
-    p.add_argument("--max-anisotropy", type=float, default=1.0, help="affine shape normalisation cap (1 = none)")
     p.add_argument("--views", type=int, default=2, help="warps per photo")
     p.add_argument("--max-side", type=int, default=640)
     p.add_argument("--max-pairs", type=int, default=48, help="correspondences kept per warp")
     p.add_argument("--perspective", type=float, default=0.3)
     p.add_argument("--max-tilt", type=float, default=1.0, help="largest foreshortening factor of a warp")
     p.add_argument("--holdout-every", type=int, default=20)
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--processes", type=int, default=1)
-    p.add_argument("--overwrite", action="store_true", help="replace an existing --out scene")
-    args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+
+
+def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
+    """Build the scene of ``args``; a bad input or output is an argparse error before any work."""
     try:
         check_output(args.out, [args.photos], args.overwrite)
         if not holdout_split(list_images(args.photos), args.holdout_every)[0]:
             raise FileNotFoundError(f"no training photos under {args.photos}")
     except (ValueError, OSError) as error:
         p.error(str(error))
-    stats = build_scene(
+    options = (args.views, args.max_side, args.max_pairs, args.perspective, args.holdout_every, args.seed)
+    info = build_scene(
         args.photos,
         args.out,
         args.support,
-        args.views,
-        args.max_side,
-        args.max_pairs,
-        args.perspective,
-        args.holdout_every,
-        args.seed,
+        *options,
         args.processes,
         args.max_tilt,
         args.max_anisotropy,
         args.overwrite,
     )
-    print(json.dumps(stats, indent=1))
-
-
-if __name__ == "__main__":
-    main()
+    print(json.dumps(info.to_dict(), indent=1))

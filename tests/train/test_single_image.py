@@ -2,9 +2,8 @@ import cv2
 import numpy as np
 import pytest
 
-from tests.conftest import warp_about_centre
-from train.evaluate.homography import project
-from train.scenes.single_image import (
+from tests.helpers import warp_about_centre
+from train.data.single_image import (
     build_scene,
     correspondences,
     holdout_split,
@@ -12,6 +11,7 @@ from train.scenes.single_image import (
     make_scene,
     random_homography,
 )
+from train.geometry import project
 
 
 def test_local_similarity_of_rotation_and_scale():
@@ -87,14 +87,14 @@ def test_build_scene_writes_a_ps_scene_of_the_training_photos(tmp_path):
 
     from skimage import data
 
-    from train.scenes.ps import read_ps
+    from train.data.ps import read_ps
 
     photos = tmp_path / "photos"
     photos.mkdir()
     for name in ("astronaut", "coffee", "chelsea", "rocket"):
         cv2.imwrite(str(photos / f"{name}.png"), cv2.cvtColor(getattr(data, name)(), cv2.COLOR_RGB2BGR))
     (photos / "broken.png").write_text("not an image")
-    stats = build_scene(photos, tmp_path / "scene", support=9.0, max_pairs=20, holdout_every=5)
+    stats = build_scene(photos, tmp_path / "scene", support=9.0, max_pairs=20, holdout_every=5).to_dict()
     # sorted: astronaut (held out), broken (skipped, unreadable), chelsea, coffee, rocket
     assert stats["num_photos"] == 4 and stats["num_scenes"] == 3 and stats["kind"] == "single-image"
     scene = read_ps(tmp_path / "scene")
@@ -112,8 +112,8 @@ def test_rebuild_refuses_an_existing_scene_and_starts_afresh_with_overwrite(tmp_
 
     from skimage import data
 
-    from tests.test_scenes_sfm import truncated_jpeg
-    from train.scenes.ps import read_ps
+    from tests.helpers import truncated_jpeg
+    from train.data.ps import read_ps
 
     photos = tmp_path / "photos"
     photos.mkdir()
@@ -127,7 +127,7 @@ def test_rebuild_refuses_an_existing_scene_and_starts_afresh_with_overwrite(tmp_
     with pytest.raises(FileExistsError, match="--overwrite"):
         build_scene(photos, scene, **options)
     assert (scene / "test_pairs.txt").read_text() == "0 99999 1\n"
-    stats = build_scene(photos, scene, overwrite=True, **options)
+    stats = build_scene(photos, scene, overwrite=True, **options).to_dict()
     # sorted: astronaut (held out), broken (truncated: skipped, named), chelsea, coffee
     assert stats["num_photos"] == 3 and stats["num_scenes"] == 2
     assert "broken.jpg" in caplog.text and "truncated" in caplog.text
@@ -136,9 +136,9 @@ def test_rebuild_refuses_an_existing_scene_and_starts_afresh_with_overwrite(tmp_
 
 
 def test_cli_names_a_missing_photo_folder(tmp_path, capsys):
-    from train.scenes.single_image import main
+    from tests.helpers import train_command
 
     with pytest.raises(SystemExit) as exit_info:
-        main([str(tmp_path / "missing"), "--out", str(tmp_path / "scene")])
+        train_command(["scene", "photos", str(tmp_path / "missing"), "--out", str(tmp_path / "scene")])
     assert exit_info.value.code == 2 and "missing" in capsys.readouterr().err
     assert not (tmp_path / "scene").exists()

@@ -10,11 +10,11 @@ import torch
 from skimage import data
 
 from cvmrdesc.patches import PatchSampler, to_gray_float
-from train.scenes.ps import PSScene, to_uint8, write_ps
-from train.scenes.sfm import labelled_test_pairs, track_pairs
-from train.train import TrainConfig, train
+from tests.helpers import REPO
+from train.data.ps import PSScene, to_uint8, track_pairs, write_ps
+from train.data.sfm import labelled_test_pairs
+from train.training import TrainConfig, train
 
-REPO = Path(__file__).resolve().parents[1]
 SUPPORT = 9.0
 
 
@@ -64,7 +64,7 @@ def config(out, scenes, **kw) -> TrainConfig:
 
 @pytest.mark.slow
 def test_mined_training_learns_validates_each_epoch_and_resumes(tmp_path, scenes):
-    state = train(config(tmp_path, scenes, recipe="mined", epoch_batches=20, max_steps=80))
+    state = train(config(tmp_path, scenes, sampling="mined", epoch_batches=20, max_steps=80))
     losses = [loss for _, loss in state["loss"]]
     assert state["step"] == 80 and state["epoch"] == 4 and len(losses) == 8
     assert np.mean(losses[-2:]) < 0.8 * np.mean(losses[:2])
@@ -76,7 +76,7 @@ def test_mined_training_learns_validates_each_epoch_and_resumes(tmp_path, scenes
     best = torch.load(tmp_path / "best.pt", weights_only=True)
     assert best["val_fpr95"] == min(h["val_fpr95"] for h in history) and best["support"] == SUPPORT
     # Resume: step, epoch, optimiser and history continue from last.pt
-    resumed = train(config(tmp_path, scenes, recipe="mined", epoch_batches=20, max_steps=90))
+    resumed = train(config(tmp_path, scenes, sampling="mined", epoch_batches=20, max_steps=90))
     assert resumed["step"] == 90 and resumed["history"][: len(history)] == history
     assert torch.load(tmp_path / "last.pt", weights_only=True)["state"]["step"] == 90
 
@@ -87,7 +87,7 @@ def test_hardest_in_batch_recipe_trains_and_can_keep_the_best_matching_score(tmp
     photos.mkdir()
     for name in ("brick", "camera", "coins", "moon"):  # held out with holdout_every=2: brick and coins
         cv2.imwrite(str(photos / f"{name}.png"), getattr(data, name)())
-    run = config(tmp_path / "run", scenes, recipe="hardest", in_batch_pairs=32, epoch_batches=15, max_steps=30)
+    run = config(tmp_path / "run", scenes, sampling="hardest", in_batch_pairs=32, epoch_batches=15, max_steps=30)
     run.val_photos, run.holdout_every, run.select = str(photos), 2, "matching-score"
     state = train(run)
     assert state["step"] == 30 and state["epoch"] == 2 and all(np.isfinite(loss) for _, loss in state["loss"])
@@ -110,7 +110,7 @@ def test_scenes_must_share_one_patch_geometry(tmp_path, scenes, geometry):
 def test_data_parallel_on_cpu_with_two_processes(tmp_path, scenes):
     train_scenes, val = scenes
     command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29533"]
-    command += ["-m", "train.train", "--out", str(tmp_path), "--scenes", *train_scenes, "--val-scene", val]
+    command += ["-m", "train", "train", "--out", str(tmp_path), "--scenes", *train_scenes, "--val-scene", val]
     command += ["--device", "cpu", "--epoch-batches", "8", "--max-steps", "6", "--pool", "2000", "--threads", "1"]
     result = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-3000:]
@@ -131,9 +131,8 @@ def test_resume_refuses_scenes_of_another_patch_geometry(tmp_path, scenes):
 
 @pytest.mark.parametrize("site", ["init", "last"])
 def test_crafted_init_or_last_checkpoint_is_refused_and_not_run(tmp_path, scenes, site, capsys):
-    from tests.crafted import crafted_torch_file
+    from tests.helpers import crafted_torch_file, train_command
     from train.checkpoint import CheckpointError
-    from train.train import main
 
     marker, out = tmp_path / "marker", tmp_path / "run"
     out.mkdir()
@@ -144,22 +143,26 @@ def test_crafted_init_or_last_checkpoint_is_refused_and_not_run(tmp_path, scenes
     assert not marker.exists()
     command = ["--out", str(out), "--scenes", *scenes[0], "--max-steps", "1"]
     with pytest.raises(SystemExit) as exit_info:
-        main(command + (["--init", str(path)] if site == "init" else []))
+        train_command(["train", *command, *(["--init", str(path)] if site == "init" else [])])
     assert exit_info.value.code == 2 and path.name in capsys.readouterr().err
     assert not marker.exists() and not (out / "best.pt").exists()
 
 
 def test_cli_refuses_scene_folders_that_are_missing_or_not_ps_scenes(tmp_path, scenes, capsys):
-    from train.train import main
+    from tests.helpers import train_command
 
     (tmp_path / "photos").mkdir()
     for bad, says in ((tmp_path / "missing", "not found"), (tmp_path / "photos", "not a PS scene")):
         with pytest.raises(SystemExit) as exit_info:
-            main(["--out", str(tmp_path / "run"), "--scenes", scenes[0][0], str(bad), "--max-steps", "1"])
+            train_command(
+                ["train", "--out", str(tmp_path / "run"), "--scenes", scenes[0][0], str(bad), "--max-steps", "1"]
+            )
         err = capsys.readouterr().err
         assert exit_info.value.code == 2 and str(bad) in err and says in err
     with pytest.raises(SystemExit) as exit_info:
-        main(["--out", str(tmp_path / "run"), "--scenes", *scenes[0], "--val-scene", str(tmp_path / "missing")])
+        train_command(
+            ["train", "--out", str(tmp_path / "run"), "--scenes", *scenes[0], "--val-scene", str(tmp_path / "missing")]
+        )
     assert exit_info.value.code == 2 and "--val-scene" in capsys.readouterr().err
     assert not (tmp_path / "run" / "last.pt").exists()
 
@@ -176,7 +179,7 @@ def photo_scene(tmp_path_factory) -> str:
 
 @pytest.mark.parametrize("recipe", ["hardest", "mined"])
 def test_training_on_photo_scenes_alone(tmp_path, photo_scene, recipe):
-    run = TrainConfig(out=str(tmp_path), scenes=[photo_scene], recipe=recipe, threads=2, max_steps=3)
+    run = TrainConfig(out=str(tmp_path), scenes=[photo_scene], sampling=recipe, threads=2, max_steps=3)
     run.epoch_batches, run.pool, run.in_batch_pairs = 3, 450, 16
     state = train(run)
     assert state["step"] == 3 and all(np.isfinite(loss) for loss in state["loss"] or [0.0])

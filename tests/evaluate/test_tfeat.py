@@ -26,7 +26,7 @@ def test_tfeat_rejects_wrong_patch_size():
 
 
 def test_crafted_weights_file_is_refused_and_not_run(tmp_path):
-    from tests.crafted import crafted_torch_file
+    from tests.helpers import crafted_torch_file
     from train.checkpoint import CheckpointError
 
     marker = tmp_path / "marker"

@@ -1,19 +1,16 @@
 """The reconstruction benchmark: its metrics on constructed cases, the pipeline on a rendered scene and on Strecha."""
 
 import json
-import os
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pycolmap
 import pytest
-from skimage import data
 
+from tests.helpers import DATA, look_at, render_corner_scene, strecha_text, train_command, truncated_jpeg
 from train.evaluate.descriptors import make
 from train.evaluate.reconstruct import (
     StrechaCamera,
-    main,
     pose_errors,
     read_strecha_camera,
     reconstruct,
@@ -22,9 +19,7 @@ from train.evaluate.reconstruct import (
     similarity_alignment,
 )
 
-STRECHA = (
-    Path(os.environ.get("CVMRDESC_DATA", Path(__file__).resolve().parents[2] / "shared" / "data")) / "eval" / "strecha"
-)
+STRECHA = DATA / "eval" / "strecha"
 
 
 def rotation(axis: str, degrees: float) -> np.ndarray:
@@ -32,19 +27,6 @@ def rotation(axis: str, degrees: float) -> np.ndarray:
     vector = np.zeros(3)
     vector["xyz".index(axis)] = np.radians(degrees)
     return cv2.Rodrigues(vector)[0]
-
-
-def look_at(centre: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """(3, 3) world-to-camera rotation of a camera at ``centre`` looking at ``target``, world z up on screen."""
-    z = (target - centre) / np.linalg.norm(target - centre)
-    x = np.cross(z, [0, 0, 1.0])
-    x /= np.linalg.norm(x)
-    return np.stack([x, np.cross(z, x), z])
-
-
-def strecha_text(K: np.ndarray, R: np.ndarray, C: np.ndarray, width: int, height: int) -> str:
-    rows = [*K.tolist(), [0, 0, 0], *R.tolist(), C.tolist()]
-    return "".join(" ".join(f"{v:.12g}" for v in row) + "\n" for row in rows) + f"{width} {height}\n"
 
 
 def test_similarity_alignment_recovers_known_transform():
@@ -190,42 +172,22 @@ def test_pose_errors_need_three_cameras():
     assert set(pose_errors(reconstruction, truth).values()) == {None}
 
 
-def render_corner_scene(folder: Path, num_views: int = 6) -> None:
-    """Photographs pasted on the inside of a room corner (walls x=0, y=0, floor z=0, side 4) seen from outside it.
-
-    Every camera sits in the positive octant, so each ray meets at most one face: the faces can be warped into
-    the image one by one without occlusion handling. Writes images/NNNN.png and cameras/NNNN.png.camera.
-    """
-    (folder / "images").mkdir(parents=True)
-    (folder / "cameras").mkdir()
-    textures = [cv2.resize(cv2.cvtColor(f(), cv2.COLOR_RGB2GRAY), (512, 512)) for f in (data.astronaut, data.coffee)]
-    textures.append(cv2.resize(data.camera(), (512, 512)))
-    step = 4.0 / 512
-    # texture pixel (u, v, 1) -> world point: columns are the u axis, the v axis and the origin
-    faces = [
-        np.array([[0, 0, 0], [step, 0, 0], [0, -step, 4]]),
-        np.array([[-step, 0, 4], [0, 0, 0], [0, -step, 4]]),
-        np.array([[0, step, 0], [step, 0, 0], [0, 0, 0]]),
-    ]
-    K = np.array([[500, 0, 320], [0, 500, 240], [0, 0, 1.0]])
-    for k, angle in enumerate(np.radians(np.linspace(25, 65, num_views))):
-        centre = np.array([7 * np.cos(angle), 7 * np.sin(angle), 3.0 + 1.5 * (k % 2)])
-        R = look_at(centre, np.array([1.5, 1.5, 1.2]))
-        P = K @ np.c_[R, -R @ centre]
-        image = np.zeros((480, 640), np.uint8)
-        for texture, face in zip(textures, faces):
-            H = P @ np.r_[face, [[0, 0, 1]]]
-            warped = cv2.warpPerspective(texture, H, (640, 480))
-            inside = cv2.warpPerspective(np.full_like(texture, 255), H, (640, 480), flags=cv2.INTER_NEAREST) > 0
-            image[inside] = warped[inside]
-        cv2.imwrite(str(folder / "images" / f"{k:04d}.png"), image)
-        (folder / "cameras" / f"{k:04d}.png.camera").write_text(strecha_text(K, R.T, centre, 640, 480))
-
-
 def test_cli_on_rendered_scene(tmp_path, capsys):
     scene = tmp_path / "corner"
     render_corner_scene(scene)
-    main([str(scene), "--descriptors", "sift", "--keypoints", "1500", "--out", str(tmp_path / "out")])
+    train_command(
+        [
+            "evaluate",
+            "reconstruct",
+            str(scene),
+            "--descriptors",
+            "sift",
+            "--keypoints",
+            "1500",
+            "--out",
+            str(tmp_path / "out"),
+        ]
+    )
     table = capsys.readouterr().out
     assert "### corner" in table and "| images registered | 6/6 |" in table
     (result,) = json.loads((tmp_path / "out" / "reconstruct.json").read_text())["results"]
@@ -255,7 +217,6 @@ def test_fountain_sift(tmp_path):
 @pytest.mark.parametrize("bad", ["unreadable", "truncated", "missing folder"])
 def test_cli_stops_on_a_bad_image_or_folder_before_describing(tmp_path, bad, capsys, monkeypatch):
     import train.evaluate.reconstruct as module
-    from tests.test_scenes_sfm import truncated_jpeg
 
     scene = tmp_path / "corner"
     render_corner_scene(scene, num_views=3)
@@ -268,6 +229,6 @@ def test_cli_stops_on_a_bad_image_or_folder_before_describing(tmp_path, bad, cap
         scene, named = tmp_path / "nowhere", "nowhere"
     monkeypatch.setattr(module, "make", lambda *a, **k: pytest.fail("described before the images were checked"))
     with pytest.raises(SystemExit) as exit_info:
-        main([str(scene), "--descriptors", "sift", "--out", str(tmp_path / "out")])
+        train_command(["evaluate", "reconstruct", str(scene), "--descriptors", "sift", "--out", str(tmp_path / "out")])
     assert exit_info.value.code == 2 and named in capsys.readouterr().err
     assert not (tmp_path / "out").exists()

@@ -1,5 +1,4 @@
 import json
-import os
 from pathlib import Path
 
 import cv2
@@ -7,16 +6,11 @@ import numpy as np
 import pytest
 
 from cvmrdesc.sfm import image_pairs
-from train.scenes.ps import read_ps
-from train.scenes.sfm import build_scene, labelled_test_pairs, readable_images, track_pairs
+from tests.helpers import DATA, truncated_jpeg
+from train.data.ps import read_ps, track_pairs
+from train.data.sfm import build_scene, labelled_test_pairs, readable_images
 
-KERMIT = (
-    Path(os.environ.get("CVMRDESC_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
-    / "train"
-    / "multiview"
-    / "kermit"
-    / "images"
-)
+KERMIT = DATA / "train" / "multiview" / "kermit" / "images"
 
 
 def test_track_pairs_are_all_pairs_of_a_track():
@@ -65,7 +59,7 @@ def test_unreadable_images_are_skipped_with_a_warning(tmp_path, photo, caplog):
     not KERMIT.is_dir(), reason=f"multi-view scene kermit not found at {KERMIT} (set CVMRDESC_DATA to the data folder)"
 )
 def test_kermit_scene_is_consistent_and_deterministic(tmp_path):
-    stats = build_scene(KERMIT, tmp_path / "a", support=9.0, num_keypoints=2000, max_points=800)
+    stats = build_scene(KERMIT, tmp_path / "a", support=9.0, num_keypoints=2000, max_points=800).to_dict()
     assert stats["num_registered"] == stats["num_images"] == 11 and stats["num_points"] == 800
     scene = read_ps(tmp_path / "a")
     pid = scene.point_ids
@@ -95,12 +89,6 @@ def test_kermit_scene_is_consistent_and_deterministic(tmp_path):
     np.testing.assert_array_equal(read_ps(tmp_path / "b").info, scene.info)
 
 
-def truncated_jpeg(path: Path, image: np.ndarray) -> None:
-    """A JPEG cut short halfway: OpenCV decodes it (grey below the cut) and says so only on stderr."""
-    data = cv2.imencode(".jpg", image)[1].tobytes()
-    path.write_bytes(data[: len(data) // 2])
-
-
 def test_truncated_images_are_skipped_with_a_warning_naming_them(tmp_path, photo, caplog):
     cv2.imwrite(str(tmp_path / "a.png"), photo)
     truncated_jpeg(tmp_path / "b.jpg", photo)
@@ -110,7 +98,7 @@ def test_truncated_images_are_skipped_with_a_warning_naming_them(tmp_path, photo
 
 
 def corner_images(folder: Path) -> Path:
-    from tests.test_reconstruct import render_corner_scene
+    from tests.helpers import render_corner_scene
 
     render_corner_scene(folder, num_views=4)
     return folder / "images"
@@ -135,16 +123,16 @@ def test_existing_work_and_scene_folders_are_refused_before_any_work(tmp_path, p
 
 
 def test_cli_errors_name_the_folder(tmp_path, photo, capsys):
-    from train.scenes.sfm import main
+    from tests.helpers import train_command
 
     with pytest.raises(SystemExit) as exit_info:
-        main([str(tmp_path / "missing"), "--out", str(tmp_path / "scene")])
+        train_command(["scene", "sfm", str(tmp_path / "missing"), "--out", str(tmp_path / "scene")])
     assert exit_info.value.code == 2 and "missing" in capsys.readouterr().err
     (tmp_path / "scene").mkdir()
     (tmp_path / "scene" / "patches.npy").write_bytes(b"old")
     cv2.imwrite(str(tmp_path / "a.png"), photo)
     with pytest.raises(SystemExit) as exit_info:
-        main([str(tmp_path), "--out", str(tmp_path / "scene")])
+        train_command(["scene", "sfm", str(tmp_path), "--out", str(tmp_path / "scene")])
     assert exit_info.value.code == 2 and "--overwrite" in capsys.readouterr().err
 
 
@@ -155,7 +143,7 @@ def test_rebuilt_scene_and_work_folder_hold_nothing_of_the_old_ones(tmp_path):
         folder.mkdir(parents=True)
     (scene / "test_pairs.txt").write_text("0 99999 1\n")  # a stale file of an earlier build
     (work / "database.db").write_bytes(b"stale")
-    stats = build_scene(images, scene, support=9.0, num_keypoints=800, work_dir=work, overwrite=True)
+    stats = build_scene(images, scene, support=9.0, num_keypoints=800, work_dir=work, overwrite=True).to_dict()
     assert sorted(p.name for p in scene.iterdir()) == [
         "info.txt",
         "matches.txt",

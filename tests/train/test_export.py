@@ -7,15 +7,19 @@ import torch
 from cvmrdesc import MRDescExtractor
 from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
 from cvmrdesc.runtime import DescriptorSession
+from tests.helpers import train_command
 from train.export import export, model_metadata, parity, quantize_int8, real_patches
-from train.model import MRDescNet
+from train.model import Architecture, MRDescNet
+from train.recipes import RECIPES
+
+FIRST = Architecture(pool_after=(2, 3), head_kernels=(3, 3))  # the 0.1.0 network
 
 
 def test_export_parity_and_metadata_round_trip(tmp_path, photo):
     torch.manual_seed(0)
-    model = MRDescNet().eval()
+    model = MRDescNet(FIRST).eval()
     ckpt = {
-        "config": {"bank_channels": [16, 32, 32], "command": ["python", "-m", "train.train"], "recipe": "mined"},
+        "config": {"architecture": FIRST.to_dict(), "sampling": "mined"},
         "support": 11.0,
         "max_anisotropy": 2.0,
         "step": 5,
@@ -45,7 +49,7 @@ def test_export_parity_and_metadata_round_trip(tmp_path, photo):
 
 def test_fp16_and_int8_siblings_stay_close_to_fp32(tmp_path):
     torch.manual_seed(0)
-    model = MRDescNet(pool_after=(1, 2), head_kernels=(1, 3)).eval()
+    model = MRDescNet().eval()
     patches = real_patches(9.0, 128)
     with torch.no_grad():  # realistic batch-norm statistics, so the int8 ranges are not degenerate
         model.train()(torch.from_numpy(patches[:, None]))
@@ -61,14 +65,14 @@ def test_fp16_and_int8_siblings_stay_close_to_fp32(tmp_path):
 
 
 def training_checkpoint(path, **extra) -> None:
-    """A checkpoint laid out as train.train saves best.pt (tensors and plain data only)."""
+    """A checkpoint laid out as train.training saves best.pt (tensors and plain data only)."""
     from dataclasses import asdict
 
-    from train.train import TrainConfig, build_model
+    from train.training import TrainConfig
 
-    config = TrainConfig(out="runs/x", scenes=["scenes/a"], command=["python", "-m", "train.train"])
+    config = TrainConfig(out="runs/x", scenes=["scenes/a"])
     torch.manual_seed(0)
-    model = build_model(config).eval()
+    model = MRDescNet(config.architecture).eval()
     ckpt = {"model": model.state_dict(), "config": asdict(config), "step": 3, "support": 9.0, "max_anisotropy": 1.0}
     torch.save({**ckpt, "epoch": 1, "minutes": 0.1, "val_fpr95": 0.2, "val_matching_score": None, **extra}, path)
 
@@ -76,16 +80,16 @@ def training_checkpoint(path, **extra) -> None:
 def test_crafted_checkpoint_is_refused_and_not_run(tmp_path, capsys):
     import pytest
 
-    from tests.crafted import crafted_torch_file
+    from tests.helpers import crafted_torch_file
     from train.checkpoint import CheckpointError
-    from train.export import load_checkpoint, main
+    from train.export import load_checkpoint
 
     marker = tmp_path / "marker"
     path = crafted_torch_file(tmp_path / "best.pt", marker, "model", config={"bank_channels": [16, 32, 32]})
     with pytest.raises(CheckpointError, match="best.pt"):
         load_checkpoint(path)
     with pytest.raises(SystemExit) as exit_info:
-        main(["--checkpoint", str(path), "--out", str(tmp_path / "models" / "m.onnx")])
+        train_command(["export", "--checkpoint", str(path), "--out", str(tmp_path / "models" / "m.onnx")])
     assert exit_info.value.code == 2 and "best.pt" in capsys.readouterr().err
     assert not marker.exists() and not (tmp_path / "models").exists()
 
@@ -112,9 +116,9 @@ def test_export_cli_replaces_the_models_only_with_overwrite_and_after_every_chec
     for name in names:
         (models / name).write_bytes(b"shipped " + name.encode())
     before = {name: (models / name).read_bytes() for name in names}
-    command = ["--checkpoint", str(tmp_path / "best.pt"), "--out", str(models / "m.onnx")]
+    command = ["export", "--checkpoint", str(tmp_path / "best.pt"), "--out", str(models / "m.onnx")]
     with pytest.raises(SystemExit) as exit_info:  # existing models: refused without --overwrite, before any work
-        module.main(command)
+        train_command(command)
     assert exit_info.value.code == 2 and "--overwrite" in capsys.readouterr().err
 
     # a failing parity check (here of int8) leaves all three models as they were, and no temporary file
@@ -123,13 +127,44 @@ def test_export_cli_replaces_the_models_only_with_overwrite_and_after_every_chec
         module, "parity", lambda model, path, p: 1.0 if "int8" in str(path) else real_parity(model, path, p)
     )
     with pytest.raises(SystemExit, match="int8"):
-        module.main([*command, "--overwrite"])
+        train_command([*command, "--overwrite"])
     assert {name: (models / name).read_bytes() for name in names} == before
     assert sorted(p.name for p in models.iterdir()) == sorted(names)
 
     monkeypatch.setattr(module, "parity", real_parity)
-    module.main([*command, "--overwrite"])
+    train_command([*command, "--overwrite"])
     assert sorted(p.name for p in models.iterdir()) == sorted(names)
     for name, precision in zip(names, ("fp32", "fp16", "int8")):
         info = DescriptorSession(models / name).info
         assert info.metadata["precision"] == precision and info.support == 9.0 and info.metadata["training_steps"] == 3
+
+
+def test_metadata_has_the_version_and_the_recipe_without_paths(tmp_path):
+    import cvmrdesc
+    from train.export import load_checkpoint
+
+    training_checkpoint(tmp_path / "best.pt")
+    model, ckpt = load_checkpoint(tmp_path / "best.pt")
+    assert model.architecture() == MRDescNet().architecture()  # rebuilt from the checkpoint's architecture
+    plain = model_metadata(ckpt, model)
+    assert plain["version"] == cvmrdesc.__version__ and plain["recipe"] is None
+    recipe = RECIPES["mrdesc-0.4.0"]
+    metadata = model_metadata(ckpt, model, recipe=recipe)
+    assert metadata["version"] == "0.4.0" and metadata["recipe"] == "mrdesc-0.4.0"
+    assert metadata["stages"] == recipe.commands() and metadata["stages"][-1].startswith("python -m train export")
+    text = json.dumps(metadata)
+    assert str(tmp_path) not in text and "/work" not in text and "runs/x" not in text
+
+
+def test_legacy_checkpoint_with_flat_architecture_fields_still_exports(tmp_path):
+    from dataclasses import asdict
+
+    from train.export import load_checkpoint
+    from train.training import TrainConfig
+
+    config = asdict(TrainConfig(out="runs/x", scenes=["scenes/a"]))
+    flat = {**{k: v for k, v in config.items() if k != "architecture"}, **FIRST.to_dict()}
+    flat["bank_channels"] = list(flat["bank_channels"])
+    torch.save({"model": MRDescNet(FIRST).state_dict(), "config": flat}, tmp_path / "old.pt")
+    model, _ = load_checkpoint(tmp_path / "old.pt")
+    assert model.architecture() == FIRST.to_dict()

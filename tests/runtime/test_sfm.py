@@ -12,7 +12,7 @@ from cvmrdesc import sfm
 from cvmrdesc.cli import main
 from cvmrdesc.features_io import Features, ResumableH5, match_arrays, names_to_pair, read_features, read_matches
 from cvmrdesc.files import OutputExistsError
-from tests.test_reconstruct import render_corner_scene
+from tests.helpers import render_corner_scene
 
 FEW = {"extract": {"num_keypoints": 800}}
 

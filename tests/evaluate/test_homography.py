@@ -2,7 +2,9 @@ import cv2
 import numpy as np
 import pytest
 
-from train.evaluate.homography import PairResult, average_precision, corner_error, load_sequence, match_pair, summary
+from train.evaluate.homography import load_sequence, summary
+from train.geometry import corner_error
+from train.metrics import PairResult, average_precision, match_pair
 
 
 def test_matching_score_with_planted_matches():
@@ -52,8 +54,7 @@ def test_hpatches_layout(tmp_path, photo):
 def test_homography_cli_on_a_generated_sequence(tmp_path, photo):
     import json
 
-    from tests.conftest import warp_about_centre
-    from train.evaluate.homography import main
+    from tests.helpers import train_command, warp_about_centre
 
     cv2.imwrite(str(tmp_path / "img1.png"), photo)
     for k, angle in ((2, 10), (3, 25)):
@@ -61,8 +62,10 @@ def test_homography_cli_on_a_generated_sequence(tmp_path, photo):
         cv2.imwrite(str(tmp_path / f"img{k}.png"), cv2.warpPerspective(photo, H, photo.shape[::-1]))
         np.savetxt(tmp_path / f"H1to{k}p", H)
     out = tmp_path / "out"
-    main(
+    train_command(
         [
+            "evaluate",
+            "homography",
             str(tmp_path),
             "--descriptors",
             "sift",
@@ -102,9 +105,8 @@ def test_registry_passes_the_patch_geometry_to_mrdesc(photo):
 
 @pytest.mark.parametrize("bad", ["unreadable", "truncated"])
 def test_homography_cli_stops_on_a_bad_image_before_describing(tmp_path, photo, bad, capsys, monkeypatch):
-    import train.evaluate.descriptors as registry
-    from tests.test_scenes_sfm import truncated_jpeg
-    from train.evaluate.homography import main
+    import train.evaluate.homography as module
+    from tests.helpers import train_command, truncated_jpeg
 
     cv2.imwrite(str(tmp_path / "img1.jpg"), photo)
     cv2.imwrite(str(tmp_path / "img2.jpg"), photo)
@@ -114,22 +116,24 @@ def test_homography_cli_stops_on_a_bad_image_before_describing(tmp_path, photo, 
         (tmp_path / "img3.jpg").write_bytes(b"not an image")
     for k in (2, 3):
         np.savetxt(tmp_path / f"H1to{k}p", np.eye(3))
-    monkeypatch.setattr(registry, "make", lambda *a, **k: pytest.fail("described before the images were checked"))
+    monkeypatch.setattr(module, "make", lambda *a, **k: pytest.fail("described before the images were checked"))
     with pytest.raises(SystemExit) as exit_info:
-        main([str(tmp_path), "--descriptors", "sift", "--out", str(tmp_path / "out")])
+        train_command(
+            ["evaluate", "homography", str(tmp_path), "--descriptors", "sift", "--out", str(tmp_path / "out")]
+        )
     assert exit_info.value.code == 2 and "img3.jpg" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
 
 
 def test_homography_cli_names_a_missing_folder_or_homography(tmp_path, photo, capsys):
-    from train.evaluate.homography import main
+    from tests.helpers import train_command
 
     with pytest.raises(SystemExit) as exit_info:
-        main([str(tmp_path / "missing"), "--descriptors", "sift"])
+        train_command(["evaluate", "homography", str(tmp_path / "missing"), "--descriptors", "sift"])
     assert exit_info.value.code == 2 and "missing" in capsys.readouterr().err
     cv2.imwrite(str(tmp_path / "img1.png"), photo)
     cv2.imwrite(str(tmp_path / "img2.png"), photo)
     (tmp_path / "H1to2p").write_text("1 0 0\n0 1 0\n")
     with pytest.raises(SystemExit) as exit_info:
-        main([str(tmp_path), "--descriptors", "sift"])
+        train_command(["evaluate", "homography", str(tmp_path), "--descriptors", "sift"])
     assert exit_info.value.code == 2 and "H1to2p" in capsys.readouterr().err

@@ -5,8 +5,8 @@ import pytest
 
 from cvmrdesc import MRDescExtractor
 from cvmrdesc.runtime import default_model_path
-from tests.conftest import warp_about_centre
-from train.evaluate.homography import corner_error
+from tests.helpers import warp_about_centre
+from train.geometry import corner_error
 
 
 def sift_keypoints(image: np.ndarray, n: int = 1000) -> tuple[cv2.KeyPoint, ...]:

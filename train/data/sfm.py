@@ -1,4 +1,4 @@
-"""Multi-image PS scenes from structure from motion: ``python -m train.scenes.sfm IMAGES --out SCENE``.
+"""Multi-image PS scenes from structure from motion: ``python -m train scene sfm IMAGES --out SCENE``.
 
 OpenCV SIFT keypoints per image, RootSIFT mutual nearest neighbours per image pair (exhaustive, or
 sequential within ``--overlap`` images), COLMAP (pycolmap) geometric verification and incremental
@@ -34,9 +34,10 @@ from cvmrdesc.files import ImageReadError, atomic_dir, check_output, list_images
 from cvmrdesc.matching import mutual_nearest
 from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
 from cvmrdesc.sfm import image_pairs, map_images, verify, write_database
-from train.scenes.ps import PSScene, to_uint8, write_ps
+from train.data.ps import PSScene, SceneInfo, split_tracks, to_uint8, track_pairs, write_ps
+from train.features import rootsift
 
-LOG = logging.getLogger("train.scenes.sfm")
+LOG = logging.getLogger(__name__)
 TEST_PAIRS = 25_000
 
 
@@ -105,12 +106,6 @@ def sparse_reconstruction(
     )
 
 
-def rootsift(descriptors: np.ndarray) -> np.ndarray:
-    """RootSIFT (Arandjelovic and Zisserman 2012): L1-normalise, square root; more reliable SfM matches."""
-    d = descriptors / np.maximum(np.abs(descriptors).sum(axis=1, keepdims=True), 1e-12)
-    return np.sqrt(d).astype(np.float32)
-
-
 def readable_images(folder: Path) -> tuple[list[str], dict[str, np.ndarray]]:
     """Sorted names and grey images of the whole, readable images in ``folder``; unreadable or truncated
     ones are skipped with a warning naming each (:func:`cvmrdesc.files.read_image`).
@@ -135,18 +130,6 @@ def _percentiles(values: np.ndarray) -> dict[str, float] | None:
         return None
     p = np.percentile(values, [0, 5, 50, 95, 100])
     return dict(zip(("min", "p5", "median", "p95", "max"), (round(float(v), 3) for v in p)))
-
-
-def split_tracks(point_ids: np.ndarray) -> list[np.ndarray]:
-    """Index arrays of the runs of equal ids in sorted (N,) ``point_ids``: one track per 3D point."""
-    starts = np.flatnonzero(np.r_[True, point_ids[1:] != point_ids[:-1]])
-    return np.split(np.arange(len(point_ids)), starts[1:])
-
-
-def track_pairs(track: np.ndarray) -> np.ndarray:
-    """(K, 2) all index pairs i < j of a track's patch indices."""
-    i, j = np.triu_indices(len(track), k=1)
-    return np.stack([track[i], track[j]], axis=1)
 
 
 def labelled_test_pairs(matches: np.ndarray, info: np.ndarray, rng: np.random.Generator, count: int) -> np.ndarray:
@@ -181,6 +164,102 @@ def labelled_test_pairs(matches: np.ndarray, info: np.ndarray, rng: np.random.Ge
     return rows[rng.permutation(len(rows))]
 
 
+@dataclass
+class Observations:
+    """The patches of the kept 3D points, sorted by point, then image.
+
+    Attributes:
+        patches: (N, 96, 96) uint8. info: (N, 6) float64 PS ``info.txt`` rows.
+        centres: (N, 3) float64 centre of the camera that saw each patch, in SfM world units.
+    """
+
+    patches: np.ndarray
+    info: np.ndarray
+    centres: np.ndarray
+
+
+def check_outputs(image_dir: Path, out: str | Path, work_dir: str | Path | None, overwrite: bool) -> None:
+    """Refuse, before any work, an ``out`` or ``work_dir`` that exists (without ``overwrite``), holds the
+    images, or a ``work_dir`` inside ``out``."""
+    check_output(out, [image_dir], overwrite)
+    if work_dir is not None:
+        check_output(work_dir, [image_dir, out], overwrite)
+        if Path(out).resolve() in Path(work_dir).resolve().parents:
+            raise ValueError(f"--work {work_dir} is inside --out {out}: choose a folder outside the scene")
+
+
+def sift_features(names: list[str], images: dict[str, np.ndarray], num_keypoints: int) -> tuple[dict, dict]:
+    """OpenCV SIFT keypoints and (N, 128) float32 RootSIFT descriptors of every image, by name."""
+    sift = cv2.SIFT_create(num_keypoints)
+    keypoints, descriptors = {}, {}
+    for name in tqdm(names, desc="SIFT", mininterval=5):
+        keypoints[name], raw = sift.detectAndCompute(images[name], None)
+        descriptors[name] = rootsift(raw)
+    return keypoints, descriptors
+
+
+def kept_observations(
+    rec: pycolmap.Reconstruction, rng: np.random.Generator, max_points: int, max_track: int
+) -> dict[str, list[tuple[int, int]]]:
+    """``(point3D_id, point2D_idx)`` of a random subset of at most ``max_points`` points seen twice or more
+    and at most ``max_track`` observations each, grouped by image name so that each image is sampled once."""
+    point_ids = sorted(pid for pid, p in rec.points3D.items() if p.track.length() >= 2)
+    point_ids = (
+        sorted(rng.choice(point_ids, min(max_points, len(point_ids)), replace=False).tolist()) if point_ids else []
+    )
+    by_image: dict[str, list[tuple[int, int]]] = {}
+    for pid in point_ids:
+        elements = [(rec.images[e.image_id].name, e.point2D_idx) for e in rec.points3D[pid].track.elements]
+        for k in sorted(rng.choice(len(elements), min(max_track, len(elements)), replace=False)):
+            name, idx = elements[k]
+            by_image.setdefault(name, []).append((pid, idx))
+    return by_image
+
+
+def cut_observations(
+    rec: pycolmap.Reconstruction,
+    by_image: dict[str, list[tuple[int, int]]],
+    names: list[str],
+    images: dict[str, np.ndarray],
+    keypoints: dict[str, list[cv2.KeyPoint]],
+    support: float,
+    max_anisotropy: float,
+) -> Observations:
+    """Cut a patch at each kept observation's own SIFT keypoint (``by_image`` not empty), sorted by point,
+    then image."""
+    index_of = {name: i for i, name in enumerate(names)}
+    patches, info, centres = [], [], []
+    for name in tqdm(sorted(by_image), desc="patches", mininterval=5):
+        observations = by_image[name]
+        kps = [keypoints[name][idx] for _, idx in observations]
+        cut = PatchSampler(to_gray_float(images[name]), support, max_anisotropy=max_anisotropy)(keypoint_geometry(kps))
+        patches.append(to_uint8(cut))
+        centres += [rec.find_image_with_name(name).projection_center()] * len(kps)
+        info += [(pid, index_of[name], k.pt[0], k.pt[1], k.size, k.angle) for (pid, _), k in zip(observations, kps)]
+    info_array = np.array(info, np.float64)
+    order = np.lexsort((info_array[:, 1], info_array[:, 0]))  # by point, then image
+    return Observations(np.concatenate(patches)[order], info_array[order], np.array(centres)[order])
+
+
+def observation_matches(info: np.ndarray) -> np.ndarray:
+    """(M, 2) matching pairs: every two patches of one 3D point in two different images."""
+    matches = np.concatenate([track_pairs(t) for t in split_tracks(info[:, 0].astype(np.int64))])
+    # a merged track can hold two keypoints of one image (SIFT repeats a keypoint per dominant orientation)
+    return matches[info[matches[:, 0], 1] != info[matches[:, 1], 1]]
+
+
+def pair_statistics(rec: pycolmap.Reconstruction, observed: Observations, matches: np.ndarray) -> dict:
+    """Percentiles of the viewpoint angle (degrees, at the 3D point between the two cameras) and of the
+    |log2| keypoint size ratio over the matching pairs."""
+    pids = observed.info[:, 0].astype(np.int64)
+    xyz = np.array([rec.points3D[int(p)].xyz for p in pids[matches[:, 0]]])
+    rays_a, rays_b = observed.centres[matches[:, 0]] - xyz, observed.centres[matches[:, 1]] - xyz
+    cosine = (rays_a * rays_b).sum(1) / (np.linalg.norm(rays_a, axis=1) * np.linalg.norm(rays_b, axis=1))
+    viewpoint = np.degrees(np.arccos(np.clip(cosine, -1, 1)))
+    log_scale = np.abs(np.log2(observed.info[matches[:, 1], 4] / observed.info[matches[:, 0], 4]))
+    return {"viewpoint_angle_deg": _percentiles(viewpoint), "log2_scale_ratio": _percentiles(log_scale)}
+
+
 def build_scene(
     image_dir: str | Path,
     out: str | Path,
@@ -193,8 +272,8 @@ def build_scene(
     work_dir: str | Path | None = None,
     max_anisotropy: float = 1.0,
     overwrite: bool = False,
-) -> dict:
-    """Build a PS scene in ``out`` from the images in ``image_dir`` and return its statistics (``scene.json``).
+) -> SceneInfo:
+    """Build a PS scene in ``out`` from the images in ``image_dir`` and return its ``scene.json``.
 
     The scene is built in a fresh temporary folder beside ``out`` and moved into place when complete, so
     nothing of an earlier scene stays in it; so is ``work_dir`` (COLMAP's database and models), when given.
@@ -217,20 +296,12 @@ def build_scene(
             readable images.
     """
     image_dir = Path(image_dir)
-    check_output(out, [image_dir], overwrite)
-    if work_dir is not None:
-        check_output(work_dir, [image_dir, out], overwrite)
-        if Path(out).resolve() in Path(work_dir).resolve().parents:
-            raise ValueError(f"--work {work_dir} is inside --out {out}: choose a folder outside the scene")
+    check_outputs(image_dir, out, work_dir, overwrite)
     names, images = readable_images(image_dir)
     if len(names) < 2:
         raise FileNotFoundError(f"need at least two readable images in {image_dir}")
     rng = np.random.default_rng(seed)
-    sift = cv2.SIFT_create(num_keypoints)
-    keypoints, descriptors = {}, {}
-    for name in tqdm(names, desc="SIFT", mininterval=5):
-        keypoints[name], raw = sift.detectAndCompute(images[name], None)
-        descriptors[name] = rootsift(raw)
+    keypoints, descriptors = sift_features(names, images, num_keypoints)
     with tempfile.TemporaryDirectory() if work_dir is None else atomic_dir(work_dir, overwrite) as root:
         model = sparse_reconstruction(
             image_dir,
@@ -244,112 +315,67 @@ def build_scene(
             pycolmap.CameraMode.AUTO,  # photo collections mix portrait and landscape frames
         )
     rec = model.reconstruction
-    point_ids = sorted(pid for pid, p in rec.points3D.items() if p.track.length() >= 2)
-    point_ids = (
-        sorted(rng.choice(point_ids, min(max_points, len(point_ids)), replace=False).tolist()) if point_ids else []
-    )
-    index_of = {name: i for i, name in enumerate(names)}
-
-    # observations grouped by image, so each image is sampled once
-    by_image: dict[str, list[tuple[int, int]]] = {}
-    for pid in point_ids:
-        elements = [(rec.images[e.image_id].name, e.point2D_idx) for e in rec.points3D[pid].track.elements]
-        for k in sorted(rng.choice(len(elements), min(max_track, len(elements)), replace=False)):
-            name, idx = elements[k]
-            by_image.setdefault(name, []).append((pid, idx))
-    patches, info, centres = [], [], []
-    for name in tqdm(sorted(by_image), desc="patches", mininterval=5):
-        observations = by_image[name]
-        kps = [keypoints[name][idx] for _, idx in observations]
-        cut = PatchSampler(to_gray_float(images[name]), support, max_anisotropy=max_anisotropy)(keypoint_geometry(kps))
-        patches.append(to_uint8(cut))
-        image = rec.find_image_with_name(name)
-        centres += [image.projection_center()] * len(kps)
-        info += [(pid, index_of[name], k.pt[0], k.pt[1], k.size, k.angle) for (pid, _), k in zip(observations, kps)]
-    if not info:
+    by_image = kept_observations(rec, rng, max_points, max_track)
+    if not by_image:
         raise RuntimeError(f"SfM gave no 3D point seen in two images for {image_dir}")
-    info_array = np.array(info, np.float64)
-    order = np.lexsort((info_array[:, 1], info_array[:, 0]))  # by point, then image
-    info_array, centres_array = info_array[order], np.array(centres)[order]
-    patch_array = np.concatenate(patches)[order]
-    pids = info_array[:, 0].astype(np.int64)
-    tracks = split_tracks(pids)
-    matches = np.concatenate([track_pairs(t) for t in tracks])
-    # a merged track can hold two keypoints of one image (SIFT repeats a keypoint per dominant orientation)
-    matches = matches[info_array[matches[:, 0], 1] != info_array[matches[:, 1], 1]]
-
-    xyz = np.array([rec.points3D[int(p)].xyz for p in pids[matches[:, 0]]])
-    rays_a, rays_b = centres_array[matches[:, 0]] - xyz, centres_array[matches[:, 1]] - xyz
-    cosine = (rays_a * rays_b).sum(1) / (np.linalg.norm(rays_a, axis=1) * np.linalg.norm(rays_b, axis=1))
-    viewpoint = np.degrees(np.arccos(np.clip(cosine, -1, 1)))
-    log_scale = np.abs(np.log2(info_array[matches[:, 1], 4] / info_array[matches[:, 0], 4]))
-
-    scene = PSScene(patch_array, info_array, matches, labelled_test_pairs(matches, info_array, rng, TEST_PAIRS))
-    stats = {
-        "kind": "multi-view",
-        "source": str(image_dir),
-        "images": names,
-        "num_images": len(names),
-        "num_registered": rec.num_reg_images(),
-        "num_points": len(tracks),
-        "num_patches": len(patch_array),
-        "num_matches": len(matches),
-        "num_test_pairs": len(scene.test_pairs),
-        "support": support,
-        "max_anisotropy": max_anisotropy,
-        "num_keypoints": num_keypoints,
-        "matching": "exhaustive" if overlap is None else f"sequential {overlap}",
-        "max_points": max_points,
-        "max_track": max_track,
-        "seed": seed,
-        "viewpoint_angle_deg": _percentiles(viewpoint),
-        "log2_scale_ratio": _percentiles(log_scale),
-        "sfm": {
-            "putative_matches": model.num_putative_matches,
-            "verified_pairs": model.num_verified_pairs,
-            "inlier_matches": model.num_inlier_matches,
-            "seconds": round(model.matching_s + model.verification_s + model.mapping_s, 1),
+    observed = cut_observations(rec, by_image, names, images, keypoints, support, max_anisotropy)
+    matches = observation_matches(observed.info)
+    test_pairs = labelled_test_pairs(matches, observed.info, rng, TEST_PAIRS)
+    scene = PSScene(observed.patches, observed.info, matches, test_pairs)
+    info = SceneInfo(
+        "multi-view",
+        support,
+        max_anisotropy,
+        str(image_dir),
+        names,
+        stats={
+            "num_images": len(names),
+            "num_registered": rec.num_reg_images(),
+            "num_points": len(np.unique(observed.info[:, 0])),
+            "num_patches": len(observed.patches),
+            "num_matches": len(matches),
+            "num_test_pairs": len(test_pairs),
+            "num_keypoints": num_keypoints,
+            "matching": "exhaustive" if overlap is None else f"sequential {overlap}",
+            **{"max_points": max_points, "max_track": max_track, "seed": seed},
+            **pair_statistics(rec, observed, matches),
+            "sfm": {
+                "putative_matches": model.num_putative_matches,
+                "verified_pairs": model.num_verified_pairs,
+                "inlier_matches": model.num_inlier_matches,
+                "seconds": round(model.matching_s + model.verification_s + model.mapping_s, 1),
+            },
         },
-    }
+    )
     with atomic_dir(out, overwrite) as partial:
-        write_ps(partial, scene)
-        (partial / "scene.json").write_text(json.dumps(stats, indent=1))
-    return stats
+        write_ps(partial, scene, info)
+    return info
 
 
-def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """``python -m train scene sfm``'s own options (the patch geometry, --seed and --overwrite come from
+    :mod:`train.cli`)."""
     p.add_argument("images", help="image folder (or a scene folder with images/)")
     p.add_argument("--out", required=True, help="PS scene folder to write")
-    p.add_argument("--support", type=float, default=9.0, help="patch side in units of kp.size")
-    p.add_argument("--max-anisotropy", type=float, default=1.0, help="affine shape normalisation cap (1 = none)")
     p.add_argument("--keypoints", type=int, default=4000)
     p.add_argument("--overlap", type=int, help="sequential matching window (default: exhaustive)")
     p.add_argument("--max-points", type=int, default=20_000)
     p.add_argument("--max-track", type=int, default=6)
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--work", help="keep COLMAP's database and models here, built afresh (default: a temporary folder)")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing --out scene and --work folder")
-    args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+
+
+def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
+    """Build the scene of ``args``; a bad input or output is an argparse error before any work."""
     folder = Path(args.images)
     folder = folder / "images" if (folder / "images").is_dir() else folder
     try:
         list_images(folder)
-        check_output(args.out, [folder], args.overwrite)
-        if args.work:
-            check_output(args.work, [folder, args.out], args.overwrite)
-            if Path(args.out).resolve() in Path(args.work).resolve().parents:
-                raise ValueError(f"--work {args.work} is inside --out {args.out}: choose a folder outside the scene")
+        check_outputs(folder, args.out, args.work, args.overwrite)
     except (ValueError, OSError) as error:
         p.error(str(error))
     options = (args.keypoints, args.overlap, args.max_points, args.max_track, args.seed, args.work)
     try:
-        stats = build_scene(folder, args.out, args.support, *options, args.max_anisotropy, args.overwrite)
+        info = build_scene(folder, args.out, args.support, *options, args.max_anisotropy, args.overwrite)
     except FileNotFoundError as error:  # fewer than two readable images
         p.error(str(error))
-    print(json.dumps({k: v for k, v in stats.items() if k != "images"}, indent=1))
-
-
-if __name__ == "__main__":
-    main()
+    print(json.dumps({k: v for k, v in info.to_dict().items() if k != "images"}, indent=1))

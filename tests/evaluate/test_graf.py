@@ -1,19 +1,13 @@
 """The core-slice acceptance check on Oxford graf; skipped where the shared data is absent."""
 
-import os
-from pathlib import Path
-
 import cv2
 import numpy as np
 import pytest
 
-from train.evaluate.homography import corner_error
+from tests.helpers import DATA
+from train.geometry import corner_error
 
-GRAF = (
-    Path(os.environ.get("CVMRDESC_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
-    / "eval"
-    / "oxford-graf"
-)
+GRAF = DATA / "eval" / "oxford-graf"
 pytestmark = pytest.mark.skipif(
     not (GRAF / "img1.png").exists(), reason=f"Oxford graf not found at {GRAF} (set CVMRDESC_DATA to the data folder)"
 )

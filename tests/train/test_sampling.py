@@ -3,6 +3,7 @@ import json
 import numpy as np
 import pytest
 
+from train.data.ps import PSScene, track_pairs, write_ps
 from train.losses import MARGIN
 from train.sampling import (
     STRATA,
@@ -12,8 +13,6 @@ from train.sampling import (
     perturb,
     stratified_draw,
 )
-from train.scenes.ps import PSScene, write_ps
-from train.scenes.sfm import track_pairs
 
 
 def write_scene(folder, kind: str, points: int, per_point: int, images: int, seed: int) -> PSScene:

@@ -1,0 +1,113 @@
+"""The development command: ``python -m train COMMAND ...``.
+
+- ``scene sfm|photos``: build a PS scene by structure from motion, or from warped photographs;
+- ``recut``: cut a multi-view scene's patches again with another patch geometry;
+- ``train``: train MRDescNet on PS scenes (one option per :class:`train.training.TrainConfig` field);
+- ``export``: ONNX models (fp32, fp16, int8) of a checkpoint, parity-checked;
+- ``evaluate homography|pairs|reconstruct``: matching score, FPR95, COLMAP reconstruction;
+- ``bench``: benchmarks/bench_compute.py's throughput and memory figures (from the repository root);
+- ``recipe NAME``: rebuild a shipped model end to end (:mod:`train.recipes`), resuming where it stopped.
+
+``python -m train COMMAND --help`` gives each command's options; the flags several commands share are
+declared once in :mod:`train.cli`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+
+from train import cli, export, recipes, training
+from train.data import recut, sfm, single_image
+from train.evaluate import homography, pairs, reconstruct
+
+
+def _command(subparsers, name: str, module, help: str, parents: list) -> None:
+    """A subcommand whose options are ``module.add_arguments``' and the ``parents``'; runs ``module.run_command``."""
+    doc = module.__doc__
+    p = subparsers.add_parser(
+        name, help=help, description=doc, parents=parents, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    module.add_arguments(p)
+    p.set_defaults(run=module.run_command, parser=p)
+
+
+def _bench(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
+    """Forward the arguments to benchmarks/bench_compute.py's ``main`` (which reads ``sys.argv``)."""
+    try:
+        from benchmarks import bench_compute
+    except ImportError:
+        p.error("bench runs benchmarks/bench_compute.py: run it from the repository root")
+    sys.argv = ["python -m train bench", *args.arguments]
+    bench_compute.main()
+
+
+def run_recipe(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
+    """Run (or, with ``--dry-run``, print) the stages of a recipe, skipping those whose outputs are complete."""
+    recipe = recipes.RECIPES[args.name]
+    if not args.dry_run and (args.data is None or args.work is None):
+        p.error("--data and --work are needed to run a recipe (--dry-run prints it without)")
+    data, work = args.data or "{data}", args.work or "{work}"
+    print(f"# {recipe.name}: {recipe.summary}")
+    for number, stage in enumerate(recipe.stages, start=1):
+        argv, done = stage.argv(data, work), stage.complete(data, work)
+        print(f"[{number}/{len(recipe.stages)}] {'done' if done else 'todo'}: python -m train {shlex.join(argv)}")
+        if not (done or args.dry_run):
+            main(argv)
+
+
+def parser() -> argparse.ArgumentParser:
+    """The ``python -m train`` parser, every command and its options."""
+    p = argparse.ArgumentParser(
+        prog="python -m train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    commands = p.add_subparsers(title="commands", required=True, metavar="COMMAND")
+    scene = commands.add_parser("scene", help="build a PS scene (sfm: multi-view by SfM; photos: warped photos)")
+    builders = scene.add_subparsers(title="builders", required=True, metavar="BUILDER")
+    build = [cli.support(9.0), cli.max_anisotropy(1.0), cli.seed(), cli.overwrite()]
+    _command(builders, "sfm", sfm, "multi-view scene by structure from motion (pycolmap)", build)
+    _command(builders, "photos", single_image, "single-image scene of warped photographs", build)
+    geometry = [cli.support(None, "the scene's"), cli.max_anisotropy(1.0), cli.overwrite()]
+    _command(commands, "recut", recut, "cut a multi-view scene's patches again (no SfM)", geometry)
+    _command(commands, "train", training, "train MRDescNet on PS scenes", [])
+    _command(
+        commands,
+        "export",
+        export,
+        "ONNX models of a checkpoint",
+        [cli.support(None, "the training one"), cli.overwrite()],
+    )
+    evaluate = commands.add_parser("evaluate", help="evaluate descriptors (homography, pairs, reconstruct)")
+    tasks = evaluate.add_subparsers(title="tasks", required=True, metavar="TASK")
+    describing = [cli.describers(), cli.support(), cli.max_anisotropy(), cli.overwrite()]
+    _command(tasks, "homography", homography, "matching score on homography sequences", describing)
+    _command(tasks, "pairs", pairs, "FPR95 and ROC on labelled patch pairs", [cli.describers(), cli.overwrite()])
+    _command(tasks, "reconstruct", reconstruct, "COLMAP reconstruction of Strecha-layout scenes", describing)
+    bench = commands.add_parser(
+        "bench", help="compute() throughput and memory (benchmarks/bench_compute.py)", add_help=False
+    )
+    bench.add_argument("arguments", nargs=argparse.REMAINDER, help="bench_compute.py's arguments (--help for them)")
+    bench.set_defaults(run=_bench, parser=bench)
+    recipe = commands.add_parser(
+        "recipe",
+        help="rebuild a shipped model end to end",
+        description=recipes.__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    recipe.add_argument("name", choices=sorted(recipes.RECIPES))
+    recipe.add_argument("--data", help="the shared data root (train/multiview/*, train/photos)")
+    recipe.add_argument("--work", help="folder for everything the recipe writes (scenes/, runs/, models/)")
+    recipe.add_argument("--dry-run", action="store_true", help="print the stages and which are done; run nothing")
+    recipe.set_defaults(run=run_recipe, parser=recipe)
+    return p
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Parse ``argv`` (default: the command line) and run its command."""
+    args = parser().parse_args(argv)
+    args.run(args, args.parser)
+
+
+if __name__ == "__main__":
+    main()

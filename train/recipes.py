@@ -1,0 +1,169 @@
+"""Each shipped model as a named chain of stages: scene builds, training runs with their inits, export.
+
+``python -m train recipe mrdesc-0.4.0 --data DATA --work WORK`` runs the chain end to end, skipping every
+stage whose output exists complete (so a stopped chain resumes where it stopped; a stopped training
+stage resumes from its ``last.pt``); ``--dry-run`` prints it. ``DATA`` is the shared data root
+(``train/multiview/*``, ``train/photos``); everything is written under ``WORK`` (``scenes/``, ``runs/``,
+``models/NAME/``), never into the package. The ONNX metadata of the export records the recipe's name
+and its stages as written here, with the placeholders ``{data}`` and ``{work}`` (no machine's paths).
+
+The chains are those docs/MODEL.md describes (0.2.0 from scratch, 0.3.0 and 0.4.0 fine-tunes of their
+predecessors). A rerun matches them in recipe and data, not bit for bit: 0.2.0's validation predates the
+tilt in ``train.training.VALIDATION_WARP`` and its run was stopped and resumed a few times.
+A leaf module: it describes the chains; ``train.__main__`` runs them.
+"""
+
+from __future__ import annotations
+
+import shlex
+from dataclasses import dataclass
+from pathlib import Path
+
+MULTIVIEW = ("castle-P30", "dino-sparse-ring", "et", "fern", "kermit", "lund", "monstree", "temple-ring")
+VALIDATION = "sceaux-castle"  # held out: validation FPR95, never trained on
+PHOTOS = "{data}/train/photos"
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One command of a chain.
+
+    Attributes:
+        command: the arguments of ``python -m train``, with ``{data}`` and ``{work}`` placeholders.
+        outputs: files (same placeholders) whose presence means the stage is complete; each is written
+            only when its stage has finished (moved into place, or written last).
+    """
+
+    command: tuple[str, ...]
+    outputs: tuple[str, ...]
+
+    def argv(self, data: str | Path, work: str | Path) -> list[str]:
+        """``command`` with the placeholders filled in."""
+        return [part.format(data=data, work=work) for part in self.command]
+
+    def complete(self, data: str | Path, work: str | Path) -> bool:
+        return all(Path(out.format(data=data, work=work)).is_file() for out in self.outputs)
+
+    def __str__(self) -> str:
+        return "python -m train " + shlex.join(self.command)
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """A shipped model version and the stages that rebuild it, in order."""
+
+    name: str
+    version: str
+    stages: tuple[Stage, ...]
+    summary: str
+
+    def commands(self) -> list[str]:
+        """The stages as command lines (placeholders kept): what the ONNX metadata records."""
+        return [str(stage) for stage in self.stages]
+
+
+def _scene(name: str) -> str:
+    return "{work}/scenes/" + name
+
+
+def sfm_scene(name: str, options: str = "") -> Stage:
+    """A multi-view scene of ``DATA/train/multiview/NAME``."""
+    command = ("scene", "sfm", "{data}/train/multiview/" + name, "--out", _scene(name), "--support", "9")
+    return Stage(command + tuple(shlex.split(options)), (_scene(name) + "/scene.json",))
+
+
+def photo_scene(name: str, options: str = "") -> Stage:
+    """A single-image scene of the training photos."""
+    command = ("scene", "photos", PHOTOS, "--out", _scene(name), "--support", "9", *shlex.split(options))
+    return Stage(command, (_scene(name) + "/scene.json",))
+
+
+def recut(name: str, suffix: str, options: str) -> Stage:
+    """Scene ``name`` cut again (no SfM) as ``name + suffix``."""
+    command = ("recut", _scene(name), "--out", _scene(name + suffix), *shlex.split(options))
+    return Stage(command, (_scene(name + suffix) + "/scene.json",))
+
+
+def training(run: str, scenes: list[str], validation: str, options: str) -> Stage:
+    """A training run in ``WORK/runs/RUN``, validated on scene ``validation`` and the held-out photos."""
+    command = ("train", "--out", "{work}/runs/" + run, *shlex.split(options), "--scenes", *map(_scene, scenes))
+    command += ("--val-scene", _scene(validation), "--val-photos", PHOTOS)
+    return Stage(command, ("{work}/runs/" + run + "/result.json",))
+
+
+def export(name: str, run: str, calibration: str) -> Stage:
+    """The fp32, fp16 and int8 models of run ``run``'s ``best.pt`` in ``WORK/models/NAME``."""
+    out = "{work}/models/" + name + "/mrdesc"
+    command = ("export", "--checkpoint", "{work}/runs/" + run + "/best.pt", "--out", out + ".onnx")
+    command += ("--calibration", _scene(calibration), "--recipe", name)
+    return Stage(command, tuple(out + suffix for suffix in (".onnx", "-fp16.onnx", "-int8.onnx")))
+
+
+# the fine-tunes of 0.3.0 and 0.4.0: 256-pair hardest-in-batch batches, lr 5e-4, chosen on 48 tilted photos
+FINE_TUNE = "--sampling hardest --in-batch-pairs 256 --lr 5e-4 --select matching-score --val-pairs 48"
+AFFINE = [name + "-aa3" for name in MULTIVIEW]
+
+SCENES_020 = (*(sfm_scene(name) for name in (*MULTIVIEW, VALIDATION)), photo_scene("photos"))
+TRAIN_020 = training(
+    "hardest", ["photos", *MULTIVIEW], VALIDATION, "--sampling hardest --threads 2 --epoch-batches 2000 --minutes 75"
+)
+SCENES_030 = (photo_scene("photos-tilt", "--max-tilt 2.5 --processes 2"),)
+TRAIN_030 = (
+    training(
+        "tilt256",
+        ["photos-tilt", *MULTIVIEW],
+        VALIDATION,
+        f"{FINE_TUNE} --threads 1 --epoch-batches 250 --minutes 25 --init {{work}}/runs/hardest/best.pt",
+    ),
+    training(
+        "main",
+        ["photos-tilt", *MULTIVIEW],
+        VALIDATION,
+        f"{FINE_TUNE} --threads 2 --epoch-batches 400 --minutes 45 --init {{work}}/runs/tilt256/best.pt",
+    ),
+)
+SCENES_040 = (
+    *(recut(name, "-aa3", "--max-anisotropy 3") for name in (*MULTIVIEW, VALIDATION)),
+    photo_scene("photos-tilt-aa3", "--max-tilt 2.5 --max-anisotropy 3 --processes 2"),
+)
+TRAIN_040 = (
+    training(
+        "aa3",
+        ["photos-tilt-aa3", *AFFINE],
+        VALIDATION + "-aa3",
+        f"{FINE_TUNE} --threads 1 --epoch-batches 250 --minutes 25 --init {{work}}/runs/main/best.pt",
+    ),
+    training(
+        "main-aa3",
+        ["photos-tilt-aa3", *AFFINE],
+        VALIDATION + "-aa3",
+        f"{FINE_TUNE} --threads 2 --epoch-batches 250 --minutes 40 --init {{work}}/runs/aa3/best.pt",
+    ),
+)
+
+RECIPES = {
+    recipe.name: recipe
+    for recipe in (
+        Recipe(
+            "mrdesc-0.2.0",
+            "0.2.0",
+            (*SCENES_020, TRAIN_020, export("mrdesc-0.2.0", "hardest", "photos")),
+            "lean bank, hardest-in-batch on 8 SfM scenes and the photo scene, 75 minutes from scratch",
+        ),
+        Recipe(
+            "mrdesc-0.3.0",
+            "0.3.0",
+            (*SCENES_020, TRAIN_020, *SCENES_030, *TRAIN_030, export("mrdesc-0.3.0", "main", "photos-tilt")),
+            "0.2.0 fine-tuned 25 + 45 minutes on tilted photo scenes with 256-pair batches",
+        ),
+        Recipe(
+            "mrdesc-0.4.0",
+            "0.4.0",
+            (
+                *(*SCENES_020, TRAIN_020, *SCENES_030, *TRAIN_030, *SCENES_040, *TRAIN_040),
+                export("mrdesc-0.4.0", "main-aa3", "photos-tilt-aa3"),
+            ),
+            "0.3.0 fine-tuned 25 + 40 minutes on affine-shape-normalised patches (cap 3)",
+        ),
+    )
+}
