@@ -198,6 +198,14 @@ def test_cli_on_rendered_scene(tmp_path, capsys):
     assert result["rotation_error_median_deg"] < 0.5
     assert result["position_error_median"] < 0.05  # the cameras stand about 7 units from the corner
     assert (tmp_path / "out" / "work" / "corner" / "sift" / "database.db").is_file()
+    stale = tmp_path / "out" / "work" / "corner" / "sift" / "sparse" / "1"
+    stale.mkdir()  # as an earlier run could leave: a rerun builds every work folder afresh
+    command = ["evaluate", "reconstruct", str(scene), "--descriptors", "sift", "--keypoints", "600"]
+    with pytest.raises(SystemExit) as exit_info:  # an existing output is refused without --overwrite
+        train_command([*command, "--out", str(tmp_path / "out")])
+    assert exit_info.value.code == 2 and "--overwrite" in capsys.readouterr().err and stale.is_dir()
+    train_command([*command, "--out", str(tmp_path / "out"), "--overwrite"])
+    assert not stale.exists() and (tmp_path / "out" / "reconstruct.json").is_file()
 
 
 @pytest.mark.slow

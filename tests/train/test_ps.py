@@ -58,6 +58,19 @@ def test_pairs_cli_on_a_ps_scene(tmp_path):
     assert fpr95["mrdesc"] < 0.5 and fpr95["sift"] < 0.5
 
 
+def test_evaluation_refuses_an_existing_output_without_overwrite(tmp_path, capsys):
+    write_ps(tmp_path / "s", small_scene())
+    (tmp_path / "o").mkdir()
+    (tmp_path / "o" / "results.json").write_text("earlier results")
+    command = ["evaluate", "pairs", str(tmp_path / "s"), "--descriptors", "sift", "--out", str(tmp_path / "o")]
+    with pytest.raises(SystemExit) as exit_info:
+        train_command(command)
+    assert exit_info.value.code == 2 and "--overwrite" in capsys.readouterr().err
+    assert (tmp_path / "o" / "results.json").read_text() == "earlier results"
+    train_command([*command, "--overwrite"])
+    assert "sift" in json.loads((tmp_path / "o" / "results.json").read_text())["fpr95"]
+
+
 @pytest.mark.parametrize(
     "file, content, says",
     [

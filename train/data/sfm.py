@@ -260,6 +260,26 @@ def pair_statistics(rec: pycolmap.Reconstruction, observed: Observations, matche
     return {"viewpoint_angle_deg": _percentiles(viewpoint), "log2_scale_ratio": _percentiles(log_scale)}
 
 
+def scene_stats(names: list[str], model: SparseModel, scene: PSScene, options: dict) -> dict:
+    """The counts of ``scene.json`` (images, registered, points, patches, pairs), the build ``options`` and
+    what COLMAP did."""
+    return {
+        "num_images": len(names),
+        "num_registered": model.reconstruction.num_reg_images(),
+        "num_points": len(np.unique(scene.info[:, 0])),
+        "num_patches": len(scene.patches),
+        "num_matches": len(scene.matches),
+        "num_test_pairs": len(scene.test_pairs),
+        **options,
+        "sfm": {
+            "putative_matches": model.num_putative_matches,
+            "verified_pairs": model.num_verified_pairs,
+            "inlier_matches": model.num_inlier_matches,
+            "seconds": round(model.matching_s + model.verification_s + model.mapping_s, 1),
+        },
+    }
+
+
 def build_scene(
     image_dir: str | Path,
     out: str | Path,
@@ -302,17 +322,11 @@ def build_scene(
         raise FileNotFoundError(f"need at least two readable images in {image_dir}")
     rng = np.random.default_rng(seed)
     keypoints, descriptors = sift_features(names, images, num_keypoints)
+    pairs = image_pairs(names, "exhaustive" if overlap is None else f"sequential:{overlap}")
     with tempfile.TemporaryDirectory() if work_dir is None else atomic_dir(work_dir, overwrite) as root:
+        # photo collections mix portrait and landscape frames: one camera per image size
         model = sparse_reconstruction(
-            image_dir,
-            names,
-            keypoints,
-            descriptors,
-            Path(root),
-            image_pairs(names, "exhaustive" if overlap is None else f"sequential:{overlap}"),
-            "SIMPLE_RADIAL",
-            seed,
-            pycolmap.CameraMode.AUTO,  # photo collections mix portrait and landscape frames
+            image_dir, names, keypoints, descriptors, Path(root), pairs, "SIMPLE_RADIAL", seed, pycolmap.CameraMode.AUTO
         )
     rec = model.reconstruction
     by_image = kept_observations(rec, rng, max_points, max_track)
@@ -322,31 +336,12 @@ def build_scene(
     matches = observation_matches(observed.info)
     test_pairs = labelled_test_pairs(matches, observed.info, rng, TEST_PAIRS)
     scene = PSScene(observed.patches, observed.info, matches, test_pairs)
+    options = {"num_keypoints": num_keypoints, "matching": "exhaustive" if overlap is None else f"sequential {overlap}"}
+    options |= {"max_points": max_points, "max_track": max_track, "seed": seed}
     info = SceneInfo(
-        "multi-view",
-        support,
-        max_anisotropy,
-        str(image_dir),
-        names,
-        stats={
-            "num_images": len(names),
-            "num_registered": rec.num_reg_images(),
-            "num_points": len(np.unique(observed.info[:, 0])),
-            "num_patches": len(observed.patches),
-            "num_matches": len(matches),
-            "num_test_pairs": len(test_pairs),
-            "num_keypoints": num_keypoints,
-            "matching": "exhaustive" if overlap is None else f"sequential {overlap}",
-            **{"max_points": max_points, "max_track": max_track, "seed": seed},
-            **pair_statistics(rec, observed, matches),
-            "sfm": {
-                "putative_matches": model.num_putative_matches,
-                "verified_pairs": model.num_verified_pairs,
-                "inlier_matches": model.num_inlier_matches,
-                "seconds": round(model.matching_s + model.verification_s + model.mapping_s, 1),
-            },
-        },
+        "multi-view", support, max_anisotropy, str(image_dir), names, stats=scene_stats(names, model, scene, options)
     )
+    info.stats |= pair_statistics(rec, observed, matches)
     with atomic_dir(out, overwrite) as partial:
         write_ps(partial, scene, info)
     return info

@@ -216,6 +216,22 @@ def read_scene(scene_dir: str | Path) -> tuple[Path, list[str], dict[str, np.nda
     return image_dir, names, images, ground_truth
 
 
+def detect_and_describe(
+    images: dict[str, np.ndarray], names: list[str], describe: Describe, num_keypoints: int
+) -> tuple[dict, dict, float, float]:
+    """OpenCV SIFT keypoints and ``describe``'s descriptors of every image by name, and the seconds spent
+    detecting and describing."""
+    detector = cv2.SIFT_create(num_keypoints)
+    keypoints, descriptors, detect_s, describe_s = {}, {}, 0.0, 0.0
+    for name in names:
+        start = time.perf_counter()
+        keypoints[name] = detector.detect(images[name], None)
+        middle = time.perf_counter()
+        descriptors[name] = describe(images[name], keypoints[name])
+        detect_s, describe_s = detect_s + middle - start, describe_s + time.perf_counter() - middle
+    return keypoints, descriptors, detect_s, describe_s
+
+
 def reconstruct(
     scene_dir: str | Path,
     descriptor: str,
@@ -233,16 +249,7 @@ def reconstruct(
     """
     image_dir, names, images, ground_truth = read_scene(scene_dir)
     with tempfile.TemporaryDirectory() if work_dir is None else contextlib.nullcontext(work_dir) as root:
-        detector = cv2.SIFT_create(num_keypoints)
-        keypoints, descriptors, detect_s, describe_s = {}, {}, 0.0, 0.0
-        for name in names:
-            image = images[name]
-            start = time.perf_counter()
-            keypoints[name] = detector.detect(image, None)
-            middle = time.perf_counter()
-            descriptors[name] = describe(image, keypoints[name])
-            detect_s, describe_s = detect_s + middle - start, describe_s + time.perf_counter() - middle
-
+        keypoints, descriptors, detect_s, describe_s = detect_and_describe(images, names, describe, num_keypoints)
         model = sparse_reconstruction(
             image_dir,
             names,
