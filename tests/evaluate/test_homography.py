@@ -116,7 +116,9 @@ def test_homography_cli_stops_on_a_bad_image_before_describing(tmp_path, photo, 
         (tmp_path / "img3.jpg").write_bytes(b"not an image")
     for k in (2, 3):
         np.savetxt(tmp_path / f"H1to{k}p", np.eye(3))
-    monkeypatch.setattr(module, "make", lambda *a, **k: pytest.fail("described before the images were checked"))
+    monkeypatch.setattr(
+        module, "make_available", lambda *a, **k: pytest.fail("described before the images were checked")
+    )
     with pytest.raises(SystemExit) as exit_info:
         train_command(
             ["evaluate", "homography", str(tmp_path), "--descriptors", "sift", "--out", str(tmp_path / "out")]

@@ -235,7 +235,9 @@ def test_cli_stops_on_a_bad_image_or_folder_before_describing(tmp_path, bad, cap
         (scene / "images" / named).write_bytes(b"not an image")
     else:
         scene, named = tmp_path / "nowhere", "nowhere"
-    monkeypatch.setattr(module, "make", lambda *a, **k: pytest.fail("described before the images were checked"))
+    monkeypatch.setattr(
+        module, "make_available", lambda *a, **k: pytest.fail("described before the images were checked")
+    )
     with pytest.raises(SystemExit) as exit_info:
         train_command(["evaluate", "reconstruct", str(scene), "--descriptors", "sift", "--out", str(tmp_path / "out")])
     assert exit_info.value.code == 2 and named in capsys.readouterr().err

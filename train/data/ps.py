@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from cvmrdesc.files import atomic_dir
+
 INFO_COLUMNS = ("point_id", "image_id", "x", "y", "scale", "angle")
 
 
@@ -155,6 +157,13 @@ def write_ps(folder: str | Path, scene: PSScene, info: SceneInfo | None = None) 
         np.savetxt(folder / "test_pairs.txt", scene.test_pairs.reshape(-1, 3), fmt="%d")
     if info is not None:
         (folder / "scene.json").write_text(json.dumps(info.to_dict(), indent=1))
+
+
+def save_scene(out: str | Path, scene: PSScene, info: SceneInfo, overwrite: bool = False) -> None:
+    """Write ``scene`` and its ``scene.json`` into a fresh temporary folder beside ``out`` and move it into
+    place when complete (:func:`cvmrdesc.files.atomic_dir`), so nothing of an earlier scene stays in it."""
+    with atomic_dir(out, overwrite) as partial:
+        write_ps(partial, scene, info)
 
 
 def _load_table(path: Path, columns: int, dtype=np.float64) -> np.ndarray:

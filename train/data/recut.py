@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from cvmrdesc.files import atomic_dir, check_output
+from cvmrdesc.files import check_output
 from cvmrdesc.patches import PatchSampler, to_gray_float
-from train.data.ps import PSScene, SceneInfo, read_ps, to_uint8, write_ps
+from train.data.ps import PSScene, SceneInfo, read_ps, save_scene, to_uint8
 from train.data.sfm import readable_images
 
 
@@ -78,8 +78,7 @@ def recut_scene(
     recut = dataclasses.replace(
         info, support=support, max_anisotropy=max_anisotropy, stats={**info.stats, "recut_from": str(scene_dir)}
     )
-    with atomic_dir(out, overwrite) as partial:
-        write_ps(partial, PSScene(patches, scene.info, scene.matches, scene.test_pairs), recut)
+    save_scene(out, PSScene(patches, scene.info, scene.matches, scene.test_pairs), recut, overwrite)
     return recut
 
 

@@ -34,7 +34,7 @@ from cvmrdesc.files import ImageReadError, atomic_dir, check_output, list_images
 from cvmrdesc.matching import mutual_nearest
 from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
 from cvmrdesc.sfm import image_pairs, map_images, verify, write_database
-from train.data.ps import PSScene, SceneInfo, split_tracks, to_uint8, track_pairs, write_ps
+from train.data.ps import PSScene, SceneInfo, save_scene, split_tracks, to_uint8, track_pairs
 from train.features import rootsift
 
 LOG = logging.getLogger(__name__)
@@ -342,8 +342,7 @@ def build_scene(
         "multi-view", support, max_anisotropy, str(image_dir), names, stats=scene_stats(names, model, scene, options)
     )
     info.stats |= pair_statistics(rec, observed, matches)
-    with atomic_dir(out, overwrite) as partial:
-        write_ps(partial, scene, info)
+    save_scene(out, scene, info, overwrite)
     return info
 
 

@@ -26,9 +26,9 @@ import numpy as np
 from tqdm import tqdm
 
 from cvmrdesc import files
-from cvmrdesc.files import ImageReadError, atomic_dir, check_output, read_image
+from cvmrdesc.files import ImageReadError, check_output, read_image
 from cvmrdesc.patches import PatchSampler, to_gray_float
-from train.data.ps import PSScene, SceneInfo, split_tracks, to_uint8, track_pairs, write_ps
+from train.data.ps import PSScene, SceneInfo, save_scene, split_tracks, to_uint8, track_pairs
 from train.geometry import local_similarity, project, random_homography
 
 LOG = logging.getLogger(__name__)
@@ -308,8 +308,7 @@ def build_scene(
         max_side=max_side,
         stats=stats,
     )
-    with atomic_dir(out, overwrite) as partial:
-        write_ps(partial, scene, info)
+    save_scene(out, scene, info, overwrite)
     return info
 
 

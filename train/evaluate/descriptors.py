@@ -61,6 +61,24 @@ def make(name: str, **options) -> Describe:
     return REGISTRY[name](**options)
 
 
+def make_available(names: Sequence[str], **options) -> dict[str, Describe]:
+    """The keypoint describers of ``names`` that can be made; one whose weights are missing is skipped
+    with a line saying why.
+
+    Raises:
+        ValueError: a weights file is corrupt or unsafe, or a model does not load (names the descriptor).
+    """
+    found = {}
+    for name in names:
+        try:
+            found[name] = make(name, **options)
+        except FileNotFoundError as error:
+            print(f"{name}: skipped ({error})")
+        except ValueError as error:
+            raise ValueError(f"{name}: {error}") from None
+    return found
+
+
 def make_patches(name: str, **options) -> DescribePatches:
     """The patch describer registered as ``name``; options go to its factory (errors as :func:`make`)."""
     if name not in PATCH_REGISTRY:

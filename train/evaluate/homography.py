@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from cvmrdesc.files import IMAGE_SUFFIXES, atomic_dir, check_output, read_image
-from train.evaluate.descriptors import REGISTRY, Describe, make, norm_of
+from train.evaluate.descriptors import REGISTRY, Describe, make_available, norm_of
 from train.geometry import corner_error  # noqa: F401  (tests/test_samples.py imports it from here)
 from train.metrics import PairResult, match_pair
 
@@ -128,20 +128,6 @@ def plot_scores(results: dict, path: Path) -> None:
     fig.savefig(path, dpi=120, bbox_inches="tight")
 
 
-def describers(p: argparse.ArgumentParser, args: argparse.Namespace) -> dict[str, Describe]:
-    """The requested describers that can be made; missing weights skip one, unloadable ones stop the run."""
-    found = {}
-    options = {"model_path": args.model, "support": args.support, "max_anisotropy": args.max_anisotropy}
-    for name in args.descriptors:
-        try:
-            found[name] = make(name, weights_dir=args.weights_dir, **options)
-        except FileNotFoundError as error:
-            print(f"{name}: skipped ({error})")
-        except ValueError as error:  # a weights file that is corrupt or unsafe, a model that does not load
-            p.error(f"{name}: {error}")
-    return found
-
-
 def evaluate(args: argparse.Namespace, sequences: dict, found: dict[str, Describe]) -> dict[str, dict]:
     """Per descriptor (and patch mode): the figures of every pair of every sequence, and their summary."""
     from tqdm import tqdm
@@ -205,7 +191,12 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
             check_output(args.out, args.sequences, args.overwrite)
     except (ValueError, OSError) as error:
         p.error(str(error))
-    results = evaluate(args, sequences, describers(p, args))
+    options = {"model_path": args.model, "support": args.support, "max_anisotropy": args.max_anisotropy}
+    try:
+        found = make_available(args.descriptors, weights_dir=args.weights_dir, **options)
+    except ValueError as error:
+        p.error(str(error))
+    results = evaluate(args, sequences, found)
     pair_names = [f"{seq} 1-{k + 2}" for seq, (_, hs) in sequences.items() for k in range(len(hs))]
     table = markdown_table(results, pair_names)
     print(table)

@@ -32,7 +32,7 @@ import pycolmap
 
 from cvmrdesc.files import atomic_dir, check_output, list_images, read_image
 from train.data.sfm import sparse_reconstruction
-from train.evaluate.descriptors import REGISTRY, Describe, make
+from train.evaluate.descriptors import REGISTRY, Describe, make_available
 
 
 @dataclass
@@ -328,15 +328,11 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
         check_output(args.out, args.scenes, args.overwrite)
     except (ValueError, OSError) as error:
         p.error(str(error))
-    describers = {}
     options = {"model_path": args.model, "support": args.support, "max_anisotropy": args.max_anisotropy}
-    for name in args.descriptors:
-        try:
-            describers[name] = make(name, weights_dir=args.weights_dir, **options)
-        except FileNotFoundError as error:
-            print(f"skipping {name}: {error}")
-        except ValueError as error:  # a weights file that is corrupt or unsafe, a model that does not load
-            p.error(f"{name}: {error}")
+    try:
+        describers = make_available(args.descriptors, weights_dir=args.weights_dir, **options)
+    except ValueError as error:
+        p.error(str(error))
     results = []
     with atomic_dir(args.out, args.overwrite) as out:
         for scene in args.scenes:
