@@ -1,1 +1,1 @@
-"""Training and test scenes: the PS patch-scene format."""
+"""Training and test data: the PS patch-scene format (ps.py) and its builders (sfm.py, single_image.py, recut.py)."""

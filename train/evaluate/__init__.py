@@ -1,1 +1,1 @@
-"""Evaluation of descriptors: keypoint matching on homography sequences."""
+"""Evaluation of descriptors: the registry (descriptors.py), homography matching, patch pairs, reconstruction."""
