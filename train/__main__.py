@@ -105,7 +105,13 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> None:
     """Parse ``argv`` (default: the command line) and run its command."""
-    args = parser().parse_args(argv)
+    p = parser()
+    # bench's arguments, options first (--help) too, are bench_compute.py's: argparse would claim them
+    args, unknown = p.parse_known_args(argv)
+    if args.run is _bench:
+        args.arguments = unknown + args.arguments
+    elif unknown:
+        p.error(f"unrecognized arguments: {' '.join(unknown)}")
     args.run(args, args.parser)
 
 

@@ -182,7 +182,8 @@ def _datasets(path):
 
 def test_ray_engine_gives_the_local_engines_files(tmp_path, corner):
     ray = pytest.importorskip("ray")
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    # address="local": a fresh 2-CPU instance of its own, even where another Ray cluster runs on the machine
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
     try:
         for engine in ("local", "ray"):
             sfm.extract(corner, tmp_path / engine / "features.h5", FEW, engine=engine, progress=False)

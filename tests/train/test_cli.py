@@ -125,3 +125,16 @@ def test_export_stage_outputs_are_the_files_export_writes():
         stage = recipe.stages[-1]
         out = Path(stage.argv("d", "w")[stage.command.index("--out") + 1])
         assert [str(p) for p in sibling_paths(out).values()] == [o.format(data="d", work="w") for o in stage.outputs]
+
+
+def test_bench_forwards_every_argument_to_bench_compute(monkeypatch):
+    import sys
+
+    from benchmarks import bench_compute
+
+    seen = []
+    monkeypatch.setattr(bench_compute, "main", lambda: seen.append(list(sys.argv[1:])))
+    monkeypatch.setattr(sys, "argv", list(sys.argv))
+    train_command(["bench", "--help"])
+    train_command(["bench", "img.png", "--keypoints", "2000", "--sweep"])
+    assert seen == [["--help"], ["img.png", "--keypoints", "2000", "--sweep"]]
