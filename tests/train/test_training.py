@@ -1,0 +1,186 @@
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from skimage import data
+
+from cvmrdesc.patches import PatchSampler, to_gray_float
+from tests.helpers import REPO
+from train.data.ps import PSScene, to_uint8, track_pairs, write_ps
+from train.data.sfm import labelled_test_pairs
+from train.training import TrainConfig, train
+
+SUPPORT = 9.0
+
+
+def warped_scene(image: np.ndarray, folder: Path, seed: int) -> None:
+    """A multi-view-like PS scene without SfM: SIFT points of ``image`` seen in three random similarity
+    warps of it (exact projections), with test pairs."""
+    rng = np.random.default_rng(seed)
+    keypoints = cv2.SIFT_create(300).detect(image, None)
+    geometry = np.array([(k.pt[0], k.pt[1], k.size, k.angle) for k in keypoints], np.float32)
+    geometry = geometry[np.unique(geometry[:, :2].round(), axis=0, return_index=True)[1]][:150]
+    h, w = image.shape
+    patches, info = [], []
+    for view in range(3):
+        angle, scale = rng.uniform(-20, 20), rng.uniform(0.8, 1.2)
+        M = cv2.getRotationMatrix2D((w / 2, h / 2), angle, scale)
+        warped = cv2.warpAffine(image, M, (w, h), borderMode=cv2.BORDER_REFLECT_101)
+        xy = geometry[:, :2] @ M[:, :2].T + M[:, 2]
+        g = np.c_[xy, geometry[:, 2] * scale, (geometry[:, 3] - angle) % 360].astype(np.float32)
+        patches.append(to_uint8(PatchSampler(to_gray_float(warped), SUPPORT)(g)))
+        info.append(np.c_[np.arange(len(g)), np.full(len(g), view), g])
+    info_array = np.concatenate(info)
+    order = np.argsort(info_array[:, 0], kind="stable")
+    info_array, patch_array = info_array[order], np.concatenate(patches)[order]
+    pid = info_array[:, 0].astype(np.int64)
+    matches = np.concatenate([track_pairs(np.flatnonzero(pid == p)) for p in np.unique(pid)])
+    write_ps(folder, PSScene(patch_array, info_array, matches, labelled_test_pairs(matches, info_array, rng, 400)))
+    (folder / "scene.json").write_text(json.dumps({"kind": "multi-view", "support": SUPPORT}))
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory) -> tuple[list[str], str]:
+    root = tmp_path_factory.mktemp("scenes")
+    train_scenes = []
+    for i, name in enumerate(("astronaut", "coffee", "chelsea")):
+        gray = cv2.cvtColor(getattr(data, name)(), cv2.COLOR_RGB2GRAY)
+        warped_scene(gray, root / name, seed=i)
+        train_scenes.append(str(root / name))
+    warped_scene(np.ascontiguousarray(data.camera()), root / "val", seed=9)
+    return train_scenes, str(root / "val")
+
+
+def config(out, scenes, **kw) -> TrainConfig:
+    train_scenes, val = scenes
+    base = dict(out=str(out), scenes=train_scenes, val_scene=val, minutes=30, threads=2, log_every=10, pool=3000)
+    return TrainConfig(**{**base, **kw})
+
+
+@pytest.mark.slow
+def test_mined_training_learns_validates_each_epoch_and_resumes(tmp_path, scenes):
+    state = train(config(tmp_path, scenes, sampling="mined", epoch_batches=20, max_steps=80))
+    losses = [loss for _, loss in state["loss"]]
+    assert state["step"] == 80 and state["epoch"] == 4 and len(losses) == 8
+    assert np.mean(losses[-2:]) < 0.8 * np.mean(losses[:2])
+    history = state["history"]
+    assert [h["epoch"] for h in history] == [0, 1, 2, 3, 4]  # the last epoch ends at the last step
+    # 80 steps on 3 toy scenes: FPR95 on 400 validation pairs wanders by a few points from run to run
+    # (two torch threads), so ask for an improvement at some epoch, not at the last one
+    assert min(h["val_fpr95"] for h in history[1:]) < history[0]["val_fpr95"]
+    best = torch.load(tmp_path / "best.pt", weights_only=True)
+    assert best["val_fpr95"] == min(h["val_fpr95"] for h in history) and best["support"] == SUPPORT
+    # Resume: step, epoch, optimiser and history continue from last.pt
+    resumed = train(config(tmp_path, scenes, sampling="mined", epoch_batches=20, max_steps=90))
+    assert resumed["step"] == 90 and resumed["history"][: len(history)] == history
+    assert torch.load(tmp_path / "last.pt", weights_only=True)["state"]["step"] == 90
+
+
+@pytest.mark.slow
+def test_hardest_in_batch_recipe_trains_and_can_keep_the_best_matching_score(tmp_path, scenes):
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for name in ("brick", "camera", "coins", "moon"):  # held out with holdout_every=2: brick and coins
+        cv2.imwrite(str(photos / f"{name}.png"), getattr(data, name)())
+    run = config(tmp_path / "run", scenes, sampling="hardest", in_batch_pairs=32, epoch_batches=15, max_steps=30)
+    run.val_photos, run.holdout_every, run.select = str(photos), 2, "matching-score"
+    state = train(run)
+    assert state["step"] == 30 and state["epoch"] == 2 and all(np.isfinite(loss) for _, loss in state["loss"])
+    scores = [h["val_matching_score"] for h in state["history"]]
+    assert len(scores) == 3 and all(0 < s <= 1 for s in scores)
+    best = torch.load(tmp_path / "run" / "best.pt", weights_only=True)
+    assert best["val_matching_score"] == max(scores) and state["best_val"] == -max(scores)
+
+
+@pytest.mark.parametrize("geometry", [{"support": 12.0}, {"support": SUPPORT, "max_anisotropy": 3.0}])
+def test_scenes_must_share_one_patch_geometry(tmp_path, scenes, geometry):
+    other = tmp_path / "other"
+    warped_scene(np.ascontiguousarray(data.camera()), other, seed=3)
+    (other / "scene.json").write_text(json.dumps({"kind": "multi-view", **geometry}))
+    with pytest.raises(ValueError, match="different \\(support, max_anisotropy\\)"):
+        train(config(tmp_path / "run", (scenes[0] + [str(other)], scenes[1]), max_steps=1))
+
+
+@pytest.mark.slow
+def test_data_parallel_on_cpu_with_two_processes(tmp_path, scenes):
+    train_scenes, val = scenes
+    command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29533"]
+    command += ["-m", "train", "train", "--out", str(tmp_path), "--scenes", *train_scenes, "--val-scene", val]
+    command += ["--device", "cpu", "--epoch-batches", "8", "--max-steps", "6", "--pool", "2000", "--threads", "1"]
+    result = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    ckpt = torch.load(tmp_path / "last.pt", weights_only=True)
+    assert ckpt["state"]["step"] == 6 and len(ckpt["rng"]) == 2  # one sampler state per rank
+    assert ckpt["rng"][0] != ckpt["rng"][1]
+
+
+def test_resume_refuses_scenes_of_another_patch_geometry(tmp_path, scenes):
+    train(config(tmp_path / "run", scenes, max_steps=1))
+    last = tmp_path / "run" / "last.pt"
+    ckpt = torch.load(last, weights_only=True)
+    assert (ckpt["support"], ckpt["max_anisotropy"]) == (SUPPORT, 1.0)
+    torch.save({**ckpt, "max_anisotropy": 3.0}, last)
+    with pytest.raises(ValueError, match="was trained on"):
+        train(config(tmp_path / "run", scenes, max_steps=2))
+
+
+@pytest.mark.parametrize("site", ["init", "last"])
+def test_crafted_init_or_last_checkpoint_is_refused_and_not_run(tmp_path, scenes, site, capsys):
+    from tests.helpers import crafted_torch_file, train_command
+    from train.checkpoint import CheckpointError
+
+    marker, out = tmp_path / "marker", tmp_path / "run"
+    out.mkdir()
+    path = crafted_torch_file(tmp_path / "init.pt" if site == "init" else out / "last.pt", marker, "model")
+    run = config(out, scenes, max_steps=1, init=str(path) if site == "init" else None)
+    with pytest.raises(CheckpointError, match=path.name):
+        train(run)
+    assert not marker.exists()
+    command = ["--out", str(out), "--scenes", *scenes[0], "--max-steps", "1"]
+    with pytest.raises(SystemExit) as exit_info:
+        train_command(["train", *command, *(["--init", str(path)] if site == "init" else [])])
+    assert exit_info.value.code == 2 and path.name in capsys.readouterr().err
+    assert not marker.exists() and not (out / "best.pt").exists()
+
+
+def test_cli_refuses_scene_folders_that_are_missing_or_not_ps_scenes(tmp_path, scenes, capsys):
+    from tests.helpers import train_command
+
+    (tmp_path / "photos").mkdir()
+    for bad, says in ((tmp_path / "missing", "not found"), (tmp_path / "photos", "not a PS scene")):
+        with pytest.raises(SystemExit) as exit_info:
+            train_command(
+                ["train", "--out", str(tmp_path / "run"), "--scenes", scenes[0][0], str(bad), "--max-steps", "1"]
+            )
+        err = capsys.readouterr().err
+        assert exit_info.value.code == 2 and str(bad) in err and says in err
+    with pytest.raises(SystemExit) as exit_info:
+        train_command(
+            ["train", "--out", str(tmp_path / "run"), "--scenes", *scenes[0], "--val-scene", str(tmp_path / "missing")]
+        )
+    assert exit_info.value.code == 2 and "--val-scene" in capsys.readouterr().err
+    assert not (tmp_path / "run" / "last.pt").exists()
+
+
+@pytest.fixture(scope="module")
+def photo_scene(tmp_path_factory) -> str:
+    """A single-image-kind scene (patches grouped per view image, no test pairs)."""
+    folder = tmp_path_factory.mktemp("photo") / "photos"
+    warped_scene(cv2.cvtColor(data.coffee(), cv2.COLOR_RGB2GRAY), folder, seed=5)
+    (folder / "test_pairs.txt").unlink()
+    (folder / "scene.json").write_text(json.dumps({"kind": "single-image", "support": SUPPORT}))
+    return str(folder)
+
+
+@pytest.mark.parametrize("recipe", ["hardest", "mined"])
+def test_training_on_photo_scenes_alone(tmp_path, photo_scene, recipe):
+    run = TrainConfig(out=str(tmp_path), scenes=[photo_scene], sampling=recipe, threads=2, max_steps=3)
+    run.epoch_batches, run.pool, run.in_batch_pairs = 3, 450, 16
+    state = train(run)
+    assert state["step"] == 3 and all(np.isfinite(loss) for loss in state["loss"] or [0.0])
+    assert torch.load(tmp_path / "last.pt", weights_only=True)["state"]["step"] == 3

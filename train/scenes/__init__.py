@@ -1,1 +1,0 @@
-"""Training and test scenes: the PS patch-scene format."""
