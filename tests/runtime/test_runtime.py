@@ -12,7 +12,8 @@ def test_shipped_model_metadata():
     info = session.info
     assert default_model_path().is_file()
     assert info.patch_size == 96 and info.descriptor_size == 128 and info.support > 0
-    assert info.version and "training_command" in info.metadata
+    assert info.version and info.metadata["recipe"] == f"mrdesc-{info.version}" and info.metadata["stages"]
+    assert not any("/work/" in str(value) or "/root/" in str(value) for value in info.metadata.values())  # no paths
     assert session.providers[-1] == "CPUExecutionProvider"
     out = session.run(np.random.default_rng(0).random((3, 96, 96), np.float32))
     assert out.shape == (3, 128) and out.dtype == np.float32
