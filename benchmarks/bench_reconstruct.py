@@ -50,6 +50,15 @@ def colmap_sift(image_dir: Path, out: Path) -> sfm.Summary:
     return sfm.Summary.of(model, len(list_images(image_dir, True)), sfm.verified_pairs(database), seconds)
 
 
+def mrdesc(image_dir: Path, out: Path) -> sfm.Summary:
+    """``cvmrdesc reconstruct IMAGE_DIR --out OUT`` at its defaults."""
+    return sfm.reconstruct(image_dir, out, progress=False)[1]
+
+
+PIPELINES = {"mrdesc": mrdesc, "colmap-sift": colmap_sift}
+LABELS = {"mrdesc": "MRDesc (cvmrdesc reconstruct)", "colmap-sift": "COLMAP SIFT"}
+
+
 def row(scene: str, pipeline: str, s: sfm.Summary) -> str:
     times = ", ".join(f"{k} {v:.0f}" for k, v in s.seconds.items())
     return (
@@ -63,21 +72,23 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("scenes", nargs="+", type=Path)
     parser.add_argument("--out", type=Path, required=True, help="work folder (one sub-folder per scene and pipeline)")
     parser.add_argument("--markdown", type=Path, help="also append the table rows to this file")
+    parser.add_argument("--pipelines", nargs="+", choices=PIPELINES, default=list(PIPELINES))
     args = parser.parse_args(argv)
     for scene in args.scenes:
         if not (scene / "images").is_dir():
             parser.error(f"{scene} has no images/ folder")
-        for pipeline in ("mrdesc", "colmap-sift"):
+        for pipeline in args.pipelines:
             if (args.out / scene.name / pipeline).exists():
                 parser.error(f"{args.out / scene.name / pipeline} exists: choose a new --out")
     print(f"CPU: {cpu_name()}")
     header = "| scene | pipeline | registered | 3D points | track length | reprojection (px) | inliers | seconds |"
     print(header + "\n|---|---|---|---|---|---|---|---|", flush=True)
     for scene in args.scenes:
-        _, ours = sfm.reconstruct(scene / "images", args.out / scene.name / "mrdesc", progress=False)
-        theirs = colmap_sift(scene / "images", args.out / scene.name / "colmap-sift")
-        rows = [row(scene.name, "MRDesc (cvmrdesc reconstruct)", ours), row(scene.name, "COLMAP SIFT", theirs)]
-        rows.append(f"| {scene.name} | ratio of 3D points | | {ours.points / max(theirs.points, 1):.2f}x | | | | |")
+        summaries = {p: PIPELINES[p](scene / "images", args.out / scene.name / p) for p in args.pipelines}
+        rows = [row(scene.name, LABELS[p], s) for p, s in summaries.items()]
+        if len(summaries) == 2:
+            ratio = summaries["mrdesc"].points / max(summaries["colmap-sift"].points, 1)
+            rows.append(f"| {scene.name} | ratio of 3D points | | {ratio:.2f}x | | | | |")
         print("\n".join(rows), flush=True)
         if args.markdown:
             with open(args.markdown, "a") as f:
