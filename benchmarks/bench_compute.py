@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import subprocess
 import sys
 import time
@@ -24,6 +23,7 @@ import time
 import cv2
 import numpy as np
 
+from benchmarks.machine import cpu_description
 from cvmrdesc import MRDescExtractor
 from cvmrdesc.patches import keypoint_geometry, to_gray_float
 
@@ -43,7 +43,9 @@ if name == "sift":
     describer = cv2.SIFT_create()
 else:
     from cvmrdesc import MRDescExtractor
-    describer = MRDescExtractor.create(precision=name.split("-")[1], num_threads=threads)
+    *backend, precision = name.split("-")[1:]
+    backend = (backend or ["onnxruntime"])[0]
+    describer = MRDescExtractor.create(precision=precision, num_threads=threads, backend=backend)
 describer.compute(image[:64, :64].copy(), keypoints[:8])  # loaded and warmed up
 before = high_water_kib()
 _, descriptors = describer.compute(image, keypoints)
@@ -109,8 +111,17 @@ def peak_memory(name: str, count: int, threads: int) -> dict:
     return {"loaded_mib": before, "peak_mib": after, "increase_mib": after - before, "described": described}
 
 
+def mrdesc_names(args) -> list[str]:
+    """``mrdesc-PRECISION`` for onnxruntime, ``mrdesc-openvino-PRECISION`` for OpenVINO."""
+    return [f"mrdesc-{p}" for p in args.precisions] + [f"mrdesc-openvino-{p}" for p in args.openvino]
+
+
 def describers(args) -> dict:
-    found = {f"mrdesc-{p}": MRDescExtractor.create(precision=p, num_threads=args.threads) for p in args.precisions}
+    found = {}
+    for name in mrdesc_names(args):
+        *backend, precision = name.split("-")[1:]
+        backend = (backend or ["onnxruntime"])[0]
+        found[name] = MRDescExtractor.create(precision=precision, num_threads=args.threads, backend=backend)
     found["sift"] = cv2.SIFT_create()
     found["vgg"] = cv2.xfeatures2d.VGG_create()
     if args.weights_dir:
@@ -135,6 +146,9 @@ def main() -> None:
     parser.add_argument("image", nargs="?", help="a photograph (default: scikit-image's astronaut at 1024x1024)")
     parser.add_argument("--keypoints", type=int, nargs="+", default=[2000, 8000])
     parser.add_argument("--precisions", nargs="+", default=["fp32", "int8"], choices=["fp32", "fp16", "int8"])
+    parser.add_argument(
+        "--openvino", nargs="*", default=[], choices=["auto", "fp32", "int8"], help="also MRDesc on OpenVINO"
+    )
     parser.add_argument("--weights-dir", help="folder with tfeat-liberty.params (TFeat in torch; needs [train])")
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--threads", type=int, default=0, help="onnxruntime and OpenCV threads (0 = all cores)")
@@ -146,14 +160,15 @@ def main() -> None:
         cv2.setNumThreads(args.threads)
     image = load_image(args.image)
     found = describers(args)
-    first = found[f"mrdesc-{args.precisions[0]}"]
+    first = found[mrdesc_names(args)[0]]
     report = {
-        "machine": platform.processor() or platform.machine(),
+        "machine": cpu_description(),
         "image_shape": list(image.shape),
         "model": first.model_info.version,
         "providers": first.providers,
         "runs": [],
     }
+    print(f"CPU: {report['machine']}")
     print(f"image {image.shape[1]}x{image.shape[0]}, providers {first.providers}")
     for n in args.keypoints:
         keypoints = cv2.SIFT_create(n).detect(image, None)[:n]
@@ -164,9 +179,8 @@ def main() -> None:
         rate = {name: row[name]["descriptors_per_s"] for name in found}
         print(f"{len(keypoints)} keypoints:")
         for name, value in rate.items():
-            print(f"  {name:12s} {value:9,.0f} descriptors/s  {row[name]['ms_per_image']:7.1f} ms/image")
-        for precision in args.precisions:
-            name = f"mrdesc-{precision}"
+            print(f"  {name:21s} {value:9,.0f} descriptors/s  {row[name]['ms_per_image']:7.1f} ms/image")
+        for name in mrdesc_names(args):
             ratios = {other: rate[name] / rate[other] for other in rate if not other.startswith("mrdesc")}
             stages = stage_split(found[name], image, keypoints, args.repeat)
             total = stages["conversion_s"] + stages["sampling_s"] + stages["inference_s"]
@@ -182,7 +196,7 @@ def main() -> None:
         report["sweep"] = {p: sweep(image, keypoints, p, args.repeat) for p in args.precisions}
     if args.memory_keypoints:
         report["memory"] = {}
-        for name in [*(f"mrdesc-{p}" for p in args.precisions), "sift"]:
+        for name in [*mrdesc_names(args), "sift"]:
             report["memory"][name] = memory = peak_memory(name, args.memory_keypoints, args.threads)
             print(
                 f"memory, {memory['described']:,} keypoints, {name}: peak {memory['peak_mib']:.0f} MiB "

@@ -11,23 +11,14 @@ reprojection error and the seconds of each stage, with the CPU named.
 from __future__ import annotations
 
 import argparse
-import platform
 import time
 from pathlib import Path
 
 import pycolmap
 
+from benchmarks.machine import cpu_description
 from cvmrdesc import sfm
 from cvmrdesc.files import list_images
-
-
-def cpu_name() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []:
-        if line.startswith("model name"):
-            flags = Path("/proc/cpuinfo").read_text().split("flags", 1)[1].split("\n", 1)[0]
-            extras = [f for f in ("avx512f", "avx512_vnni", "amx_tile", "avx512_bf16") if f in flags.split()]
-            return f"{line.split(':', 1)[1].strip()} ({', '.join(extras) or 'no AVX-512'})"
-    return platform.processor()
 
 
 def colmap_sift(image_dir: Path, out: Path) -> sfm.Summary:
@@ -80,7 +71,7 @@ def main(argv: list[str] | None = None) -> None:
         for pipeline in args.pipelines:
             if (args.out / scene.name / pipeline).exists():
                 parser.error(f"{args.out / scene.name / pipeline} exists: choose a new --out")
-    print(f"CPU: {cpu_name()}")
+    print(f"CPU: {cpu_description()}")
     header = "| scene | pipeline | registered | 3D points | track length | reprojection (px) | inliers | seconds |"
     print(header + "\n|---|---|---|---|---|---|---|---|", flush=True)
     for scene in args.scenes:

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 
 from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
-from cvmrdesc.runtime import DescriptorSession, check_integer, check_real
+from cvmrdesc.runtime import DescriptorSession, check_integer, check_real, open_session
 
 
 class MRDescExtractor:
@@ -43,6 +43,8 @@ class MRDescExtractor:
             ``"int8"`` or ``"auto"`` (fp16 under CUDA, fp32 on the CPU).
         max_anisotropy: affine shape normalisation of the support regions (see
             :class:`cvmrdesc.patches.PatchSampler`; 1 = square regions); the model's (its metadata) when None.
+        backend: ``"onnxruntime"``, or ``"openvino"`` (extra ``cvmrdesc[openvino]``; the same model file;
+            with ``precision="auto"`` bfloat16 on CPUs with AMX, see :class:`cvmrdesc.runtime.OpenVINOSession`).
 
     Raises:
         TypeError, ValueError: an option of the wrong type or out of range (the message names it);
@@ -61,6 +63,7 @@ class MRDescExtractor:
         detector: cv2.Feature2D | None = None,
         precision: str = "auto",
         max_anisotropy: float | None = None,
+        backend: str = "onnxruntime",
     ):
         self.batch_size = check_integer("batch_size", batch_size, minimum=1)
         if not isinstance(oriented, (bool, np.bool_)):
@@ -73,7 +76,7 @@ class MRDescExtractor:
             max_anisotropy = check_real("max_anisotropy", max_anisotropy, ">= 1", lambda v: v >= 1)
         if detector is not None and not callable(getattr(detector, "detect", None)):
             raise TypeError(f"detector must be a cv2.Feature2D such as cv2.SIFT_create(), got {detector!r}")
-        self._session = DescriptorSession(model_path, providers, num_threads, precision)
+        self._session = open_session(backend, model_path, providers, num_threads, precision, self.batch_size)
         info = self._session.info
         self.support = support if support is not None else info.support
         self.max_anisotropy = max_anisotropy if max_anisotropy is not None else info.max_anisotropy

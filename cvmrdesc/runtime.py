@@ -6,7 +6,8 @@ version) in its ONNX metadata, so the runtime never hard-codes the training set-
 The package ships the network three times, all with float32 input and output: ``mrdesc.onnx``
 (fp32), ``mrdesc-fp16.onnx`` (fp16 weights and arithmetic, for GPUs) and ``mrdesc-int8.onnx``
 (statically quantized, QDQ). ``precision="auto"`` takes fp16 under the CUDA provider and fp32 on the
-CPU, where int8 measured slower (``benchmarks/bench_compute.py``).
+CPU, where int8 measured slower (``benchmarks/bench_compute.py``). :class:`OpenVINOSession` runs the
+same files on OpenVINO (optional).
 """
 
 from __future__ import annotations
@@ -236,3 +237,85 @@ class DescriptorSession:
         for start in range(0, len(patches), batch_size):
             out[start : start + batch_size] = self.run(patches[start : start + batch_size])
         return out
+
+
+BACKENDS = ("onnxruntime", "openvino")
+
+
+class OpenVINOSession(DescriptorSession):
+    """The same model file run by OpenVINO's CPU plugin (extra ``cvmrdesc[openvino]``).
+
+    The file is opened and checked by onnxruntime first (metadata, shapes), then compiled by OpenVINO
+    for a static batch of ``batch_size`` (the network's view reshape needs a fixed batch; shorter
+    batches are padded). With ``precision="auto"`` OpenVINO picks its own arithmetic: bfloat16 on CPUs
+    with AMX or AVX-512 BF16 (measured 1.75x onnxruntime fp32 on a 2-core Sapphire Rapids, relative
+    error 1.2e-2, about int8's), float32 elsewhere; ``precision="fp32"`` asks for float32 throughout.
+    :attr:`precision` says what runs (``bf16``, ``fp32``, ``fp16`` or ``int8``).
+
+    Raises:
+        ImportError: OpenVINO is not installed.
+        ValueError: as :class:`DescriptorSession`, or ``providers`` given (OpenVINO has none).
+    """
+
+    def __init__(
+        self,
+        model_path: str | Path | None = None,
+        providers: list[str] | None = None,
+        num_threads: int = 0,
+        precision: str = "auto",
+        batch_size: int = 32,
+    ):
+        import openvino
+
+        if providers is not None:
+            raise ValueError("providers are onnxruntime's: leave them out with backend='openvino'")
+        threads = check_threads(num_threads)
+        super().__init__(model_path, ["CPUExecutionProvider"], 1, precision)
+        self.batch_size = check_integer("batch_size", batch_size, minimum=1)
+        core = openvino.Core()
+        model = core.read_model(str(self.path))
+        model.reshape([self.batch_size, 1, self.info.patch_size, self.info.patch_size])
+        config = {"PERFORMANCE_HINT": "LATENCY"}
+        if threads:
+            config["INFERENCE_NUM_THREADS"] = threads
+        if precision == "fp32":
+            config["INFERENCE_PRECISION_HINT"] = "f32"
+        compiled = core.compile_model(model, "CPU", config)
+        if self.precision == "fp32" and compiled.get_property("INFERENCE_PRECISION_HINT").get_type_name() == "bf16":
+            self.precision = "bf16"
+        self._request = compiled.create_infer_request()
+        self._output = compiled.output(0)
+        self._pad = np.zeros((self.batch_size, 1, self.info.patch_size, self.info.patch_size), np.float32)
+
+    @property
+    def providers(self) -> list[str]:
+        return ["OpenVINO CPU"]
+
+    def run(self, patches: np.ndarray) -> np.ndarray:
+        """(B, P, P) float32 patches -> (B, D) float32 descriptors, in static batches of ``batch_size``."""
+        out = np.empty((len(patches), self.info.descriptor_size), np.float32)
+        for start in range(0, len(patches), self.batch_size):
+            chunk = patches[start : start + self.batch_size]
+            self._pad[: len(chunk), 0] = chunk
+            self._pad[len(chunk) :] = 0.0
+            out[start : start + len(chunk)] = self._request.infer({0: self._pad})[self._output][: len(chunk)]
+        return out
+
+
+def open_session(
+    backend: str,
+    model_path: str | Path | None,
+    providers: list[str] | None,
+    num_threads: int,
+    precision: str,
+    batch_size: int,
+) -> DescriptorSession:
+    """A session of ``backend`` (``onnxruntime`` or ``openvino``) over the model."""
+    if backend == "onnxruntime":
+        return DescriptorSession(model_path, providers, num_threads, precision)
+    if backend == "openvino":
+        try:
+            return OpenVINOSession(model_path, providers, num_threads, precision, batch_size)
+        except ImportError as error:
+            raise ValueError("backend='openvino' needs OpenVINO: pip install 'cvmrdesc[openvino]'") from error
+    raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")

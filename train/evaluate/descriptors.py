@@ -125,6 +125,15 @@ def mrdesc_int8(support: float | None = None, max_anisotropy: float | None = Non
     return _compute(MRDescExtractor.create(precision="int8", support=support, max_anisotropy=max_anisotropy))
 
 
+@register("mrdesc-openvino")
+def mrdesc_openvino(support: float | None = None, max_anisotropy: float | None = None, **_) -> Describe:
+    """The shipped fp32 model on OpenVINO at its own arithmetic (bfloat16 on CPUs with AMX)."""
+    from cvmrdesc import MRDescExtractor
+
+    extractor = MRDescExtractor.create(backend="openvino", support=support, max_anisotropy=max_anisotropy)
+    return _compute(extractor)
+
+
 @register("sift")
 def sift(**_) -> Describe:
     return _compute(cv2.SIFT_create())

@@ -1,0 +1,49 @@
+"""The OpenVINO backend runs the same model file as onnxruntime, to the precision it reports."""
+
+import cv2
+import numpy as np
+import pytest
+
+from cvmrdesc import MRDescExtractor
+
+pytest.importorskip("openvino", reason="OpenVINO is not installed (pip install '.[openvino]')")
+
+
+@pytest.fixture(scope="module")
+def keypoints(photo):
+    return cv2.SIFT_create(300).detect(photo, None)
+
+
+@pytest.fixture(scope="module")
+def reference(photo, keypoints):
+    return MRDescExtractor.create(num_threads=1).compute(photo, keypoints)[1]
+
+
+def test_fp32_matches_onnxruntime(photo, keypoints, reference):
+    extractor = MRDescExtractor.create(backend="openvino", precision="fp32", num_threads=1)
+    assert extractor.session.precision == "fp32" and extractor.providers == ["OpenVINO CPU"]
+    _, desc = extractor.compute(photo, keypoints)
+    assert desc.shape == reference.shape and desc.dtype == np.float32 and desc.flags.c_contiguous
+    np.testing.assert_allclose(desc, reference, rtol=0, atol=1e-4)
+
+
+def test_auto_runs_at_the_precision_it_reports(photo, keypoints, reference):
+    extractor = MRDescExtractor.create(backend="openvino", num_threads=1)
+    assert extractor.session.precision in ("fp32", "bf16")
+    _, desc = extractor.compute(photo, keypoints)
+    error = np.abs(desc - reference).max() / np.abs(reference).max()
+    assert error < (5e-2 if extractor.session.precision == "bf16" else 1e-5)
+
+
+def test_a_short_last_batch_gives_the_rows_of_a_full_one(photo, keypoints):
+    extractor = MRDescExtractor.create(backend="openvino", precision="fp32", batch_size=32, num_threads=1)
+    _, whole = extractor.compute(photo, keypoints[:64])
+    _, short = extractor.compute(photo, keypoints[:37])  # one full batch and a padded one of 5
+    np.testing.assert_array_equal(short, whole[:37])
+
+
+def test_onnxruntime_options_are_refused():
+    with pytest.raises(ValueError, match="providers are onnxruntime's"):
+        MRDescExtractor.create(backend="openvino", providers=["CPUExecutionProvider"])
+    with pytest.raises(ValueError, match="backend must be one of"):
+        MRDescExtractor.create(backend="tensorrt")
