@@ -4,6 +4,7 @@
 - ``recut``: cut a multi-view scene's patches again with another patch geometry;
 - ``train``: train MRDescNet on PS scenes (one option per :class:`train.training.TrainConfig` field);
 - ``export``: ONNX models (fp32, fp16, int8) of a checkpoint, parity-checked;
+- ``import-onnx``: the reverse, a checkpoint to fine-tune from an exported model (its batch norms rebuilt);
 - ``evaluate homography|pairs|reconstruct``: matching score, FPR95, COLMAP reconstruction;
 - ``bench``: benchmarks/bench_compute.py's throughput and memory figures (from the repository root);
 - ``recipe NAME``: rebuild a shipped model end to end (:mod:`train.recipes`), resuming where it stopped.
@@ -18,7 +19,7 @@ import argparse
 import shlex
 import sys
 
-from train import cli, export, recipes, training
+from train import cli, export, onnx_import, recipes, training
 from train.data import recut, sfm, single_image
 from train.evaluate import homography, pairs, reconstruct
 
@@ -78,6 +79,7 @@ def parser() -> argparse.ArgumentParser:
         "ONNX models of a checkpoint",
         [cli.support(None, "the training one"), cli.overwrite()],
     )
+    _command(commands, "import-onnx", onnx_import, "a trainable checkpoint of an exported model", [cli.overwrite()])
     evaluate = commands.add_parser("evaluate", help="evaluate descriptors (homography, pairs, reconstruct)")
     tasks = evaluate.add_subparsers(title="tasks", required=True, metavar="TASK")
     describing = [cli.describers(), cli.support(), cli.max_anisotropy(), cli.overwrite()]

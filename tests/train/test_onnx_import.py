@@ -1,0 +1,35 @@
+"""A checkpoint rebuilt from the shipped ONNX model computes the ONNX model's function."""
+
+import numpy as np
+import pytest
+import torch
+
+from cvmrdesc.runtime import DescriptorSession, default_model_path
+from train.__main__ import main
+from train.checkpoint import load_weights
+from train.export import real_patches
+from train.model import MRDescNet
+from train.onnx_import import network_from_onnx
+
+
+def test_rebuilt_network_matches_onnxruntime_and_trains_from_batch_statistics():
+    patches = real_patches(9.0, 512, 3.0)
+    net = network_from_onnx(default_model_path(), patches)
+    reference = DescriptorSession(num_threads=1).run_batched(patches[256:], 64)  # patches the check did not see
+    with torch.no_grad():
+        ours = net.eval()(torch.from_numpy(patches[256:, None])).numpy()
+        trained = net.train()(torch.from_numpy(patches[256:, None])).numpy()
+    assert np.abs(ours - reference).max() / np.abs(reference).max() < 1e-4
+    # batch statistics of other patches move rows by a fraction of the margin (2), not past it
+    assert 0 < np.linalg.norm(trained - reference, axis=1).mean() < 1.0
+
+
+def test_cli_writes_a_checkpoint_for_init_and_refuses_to_replace_it(tmp_path, capsys):
+    out = tmp_path / "m.pt"
+    main(["import-onnx", str(default_model_path()), "--out", str(out)])
+    assert "wrote" in capsys.readouterr().out
+    net = MRDescNet()
+    net.load_state_dict(load_weights(out, keys=("model",))["model"])
+    with pytest.raises(SystemExit):
+        main(["import-onnx", str(default_model_path()), "--out", str(out)])
+    assert "--overwrite" in capsys.readouterr().err
