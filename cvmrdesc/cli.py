@@ -77,6 +77,10 @@ def main(argv: list[str] | None = None) -> int:
         from cvmrdesc import sfm
     except ImportError as error:
         parser.exit(2, f"cvmrdesc: {error.name} is missing: this command needs pip install 'cvmrdesc[sfm]'\n")
+    if args.quiet:
+        import pycolmap
+
+        pycolmap.logging.minloglevel = 2  # COLMAP's own INFO lines too: warnings and errors only
     common = {"engine": args.engine, "ray_address": args.ray_address, "overwrite": args.overwrite}
     try:
         conf = sfm.merge_conf(_conf(args))
