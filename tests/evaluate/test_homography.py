@@ -103,6 +103,15 @@ def test_registry_passes_the_patch_geometry_to_mrdesc(photo):
         assert np.abs(square - shaped).max() > 1e-3
 
 
+@pytest.mark.parametrize("name", ["mrdesc", "mrdesc-int8"])
+def test_keypoint_describers_honour_the_model_option(tmp_path, name):
+    from train.evaluate.descriptors import make
+
+    missing = tmp_path / "other.onnx"  # a model that is not there: the describer must look for it
+    with pytest.raises(FileNotFoundError, match="other.onnx"):
+        make(name, model_path=str(missing))
+
+
 @pytest.mark.parametrize("bad", ["unreadable", "truncated"])
 def test_homography_cli_stops_on_a_bad_image_before_describing(tmp_path, photo, bad, capsys, monkeypatch):
     import train.evaluate.homography as module

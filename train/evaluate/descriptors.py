@@ -118,11 +118,16 @@ def mrdesc(
 
 
 @register("mrdesc-int8")
-def mrdesc_int8(support: float | None = None, max_anisotropy: float | None = None, **_) -> Describe:
-    """The shipped statically quantized sibling (``precision="int8"``)."""
+def mrdesc_int8(
+    model_path: str | None = None, support: float | None = None, max_anisotropy: float | None = None, **_
+) -> Describe:
+    """The statically quantized sibling (``precision="int8"``): the shipped one, or the ``model_path`` model."""
     from cvmrdesc import MRDescExtractor
 
-    return _compute(MRDescExtractor.create(precision="int8", support=support, max_anisotropy=max_anisotropy))
+    extractor = MRDescExtractor.create(
+        model_path=model_path, precision="int8", support=support, max_anisotropy=max_anisotropy
+    )
+    return _compute(extractor)
 
 
 @register("mrdesc-openvino")
