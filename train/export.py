@@ -40,21 +40,24 @@ from train.model import DESCRIPTOR_SIZE, MRDescNet, from_architecture
 from train.recipes import RECIPES, Recipe
 from train.sampling import SAMPLINGS
 
-# checkpoints written before the architecture was one entry of the config held its fields flat
+# checkpoints written before the architecture was one entry of the config held its fields flat; those of
+# 0.1.0 held bank_channels alone, and the loader of the time defaulted the others to 0.1.0's network
 _FLAT_ARCHITECTURE = ("bank_channels", "pool_after", "head_kernels")
+_FLAT_DEFAULTS = {"pool_after": [2, 3], "head_kernels": [3, 3]}
 
 
 def checkpoint_architecture(config: dict) -> dict:
     """The architecture a checkpoint's config records (``config["architecture"]``, or the flat fields of
-    checkpoints from before it).
+    checkpoints from before it; 0.1.0's record ``bank_channels`` alone: pooling after conv 2 and 3 and a
+    3x3 first head convolution, as their loader assumed).
 
     Raises:
         CheckpointError: the config records none.
     """
     if "architecture" in config:
         return config["architecture"]
-    if all(key in config for key in _FLAT_ARCHITECTURE):
-        return {key: config[key] for key in _FLAT_ARCHITECTURE}
+    if "bank_channels" in config:
+        return {key: config.get(key, _FLAT_DEFAULTS.get(key)) for key in _FLAT_ARCHITECTURE}
     raise CheckpointError("the checkpoint's config records no architecture")
 
 

@@ -168,3 +168,13 @@ def test_legacy_checkpoint_with_flat_architecture_fields_still_exports(tmp_path)
     torch.save({"model": MRDescNet(FIRST).state_dict(), "config": flat}, tmp_path / "old.pt")
     model, _ = load_checkpoint(tmp_path / "old.pt")
     assert model.architecture() == FIRST.to_dict()
+
+
+def test_0_1_0_checkpoint_with_bank_channels_alone_still_exports(tmp_path):
+    from train.export import load_checkpoint
+
+    old = Architecture(pool_after=(2, 3), head_kernels=(3, 3))  # what the 0.1.0 loader defaulted to
+    config = {"bank_channels": [16, 32, 32], "support": 9.0, "scenes": ["scenes/a"]}
+    torch.save({"model": MRDescNet(old).state_dict(), "config": config}, tmp_path / "old.pt")
+    model, _ = load_checkpoint(tmp_path / "old.pt")
+    assert model.architecture() == old.to_dict()
