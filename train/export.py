@@ -6,8 +6,10 @@ arithmetic behind float32 input and output, for GPUs) and ``mrdesc-int8.onnx`` (
 quantization, per-channel int8 weights and uint8 activations, calibrated on real patches). All three
 are written under temporary names and moved into place only after every parity check passed.
 
-The metadata's version is ``cvmrdesc.__version__``, or the recipe's with ``--recipe`` (:mod:`train.recipes`),
-whose name and stages it then records too.
+The metadata's version is the recipe's with ``--recipe`` (:mod:`train.recipes`), whose name and stages it
+then records too (the checkpoint must have been trained as the recipe's last training stage trains: its
+scenes, validation scene and sampling), and ``cvmrdesc.__version__ + "+dev"`` without, so that a model of
+another run never passes for a shipped one.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ from train.losses import MARGIN
 from train.model import DESCRIPTOR_SIZE, MRDescNet, from_architecture
 from train.recipes import RECIPES, Recipe
 from train.sampling import SAMPLINGS
+from train.training import TrainConfig
 
 # checkpoints written before the architecture was one entry of the config held its fields flat; those of
 # 0.1.0 held bank_channels alone, and the loader of the time defaulted the others to 0.1.0's network
@@ -187,7 +190,7 @@ def model_metadata(ckpt: dict, model: MRDescNet, support: float | None = None, r
     training_support = ckpt.get("support", config.get("support"))
     sampling = config.get("sampling", config.get("recipe", ""))  # "recipe" in checkpoints from before
     return {
-        "version": recipe.version if recipe else cvmrdesc.__version__,
+        "version": recipe.version if recipe else f"{cvmrdesc.__version__}+dev",
         "patch_size": PATCH_SIZE,
         "support": support or training_support,
         "training_support": training_support,
@@ -206,6 +209,37 @@ def model_metadata(ckpt: dict, model: MRDescNet, support: float | None = None, r
         "sampling": SAMPLINGS.get(sampling, sampling),
         "margin": MARGIN,
     }
+
+
+def _scene_name(path: str) -> str:
+    return path.replace("\\", "/").rstrip("/").rpartition("/")[2]
+
+
+def check_recipe(ckpt: dict, recipe: Recipe) -> None:
+    """The checkpoint was trained as ``recipe``'s last training stage trains: the same training scenes (by
+    name), validation scene and sampling.
+
+    Raises:
+        ValueError: naming the recipe and each entry that differs.
+    """
+    stage, config = recipe.last_training, ckpt["config"]
+    val_scene = stage.option("--val-scene")
+    want = {
+        "training scenes": [_scene_name(s) for s in stage.option("--scenes") or []],
+        "validation scene": _scene_name(val_scene[0]) if val_scene else None,
+        "sampling": (stage.option("--sampling") or [TrainConfig.__dataclass_fields__["sampling"].default])[0],
+    }
+    got = {
+        "training scenes": [_scene_name(s) for s in config.get("scenes", [])],
+        "validation scene": _scene_name(config["val_scene"]) if config.get("val_scene") else None,
+        "sampling": config.get("sampling", config.get("recipe")),  # "recipe" in checkpoints from before
+    }
+    differ = [f"{key} {got[key]!r}, the recipe's {want[key]!r}" for key in want if got[key] != want[key]]
+    if differ:
+        raise ValueError(
+            f"--recipe {recipe.name}: the checkpoint was not trained by the recipe's last training stage "
+            f"({'; '.join(differ)}): export it without --recipe"
+        )
 
 
 def sibling_paths(out: Path) -> dict[str, Path]:
@@ -249,6 +283,8 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     inputs = [args.checkpoint] + ([args.calibration] if args.calibration else [])
     try:  # every input and output checked before the export
         model, ckpt = load_checkpoint(args.checkpoint)
+        if args.recipe:
+            check_recipe(ckpt, RECIPES[args.recipe])
         if args.calibration:
             read_ps(args.calibration)
         for target in targets.values():

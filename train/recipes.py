@@ -41,6 +41,14 @@ class Stage:
         """``command`` with the placeholders filled in."""
         return [part.format(data=data, work=work) for part in self.command]
 
+    def option(self, flag: str) -> list[str] | None:
+        """The values ``command`` gives ``flag`` (up to the next option); None when it does not give it."""
+        if flag not in self.command:
+            return None
+        start = self.command.index(flag) + 1
+        end = next((i for i in range(start, len(self.command)) if self.command[i].startswith("--")), None)
+        return list(self.command[start:end])
+
     def complete(self, data: str | Path, work: str | Path) -> bool:
         return all(Path(out.format(data=data, work=work)).is_file() for out in self.outputs)
 
@@ -56,6 +64,11 @@ class Recipe:
     version: str
     stages: tuple[Stage, ...]
     summary: str
+
+    @property
+    def last_training(self) -> Stage:
+        """The training stage whose ``best.pt`` the recipe exports."""
+        return [stage for stage in self.stages if stage.command[0] == "train"][-1]
 
     def commands(self) -> list[str]:
         """The stages as command lines (placeholders kept): what the ONNX metadata records."""

@@ -147,7 +147,7 @@ def test_metadata_has_the_version_and_the_recipe_without_paths(tmp_path):
     model, ckpt = load_checkpoint(tmp_path / "best.pt")
     assert model.architecture() == MRDescNet().architecture()  # rebuilt from the checkpoint's architecture
     plain = model_metadata(ckpt, model)
-    assert plain["version"] == cvmrdesc.__version__ and plain["recipe"] is None
+    assert plain["version"] == f"{cvmrdesc.__version__}+dev" and plain["recipe"] is None  # not the shipped one
     recipe = RECIPES["mrdesc-0.4.0"]
     metadata = model_metadata(ckpt, model, recipe=recipe)
     assert metadata["version"] == "0.4.0" and metadata["recipe"] == "mrdesc-0.4.0"
@@ -178,3 +178,26 @@ def test_0_1_0_checkpoint_with_bank_channels_alone_still_exports(tmp_path):
     torch.save({"model": MRDescNet(old).state_dict(), "config": config}, tmp_path / "old.pt")
     model, _ = load_checkpoint(tmp_path / "old.pt")
     assert model.architecture() == old.to_dict()
+
+
+def test_export_with_a_recipe_refuses_a_checkpoint_trained_otherwise(tmp_path, monkeypatch, capsys):
+    import pytest
+
+    from train.export import check_recipe, load_checkpoint
+
+    recipe = RECIPES["mrdesc-0.4.0"]
+    stage = recipe.last_training
+    scenes = stage.argv("/data", "/work")[stage.command.index("--scenes") + 1 : stage.command.index("--val-scene")]
+    val = stage.argv("/data", "/work")[stage.command.index("--val-scene") + 1]
+    training_checkpoint(tmp_path / "best.pt")  # trained on scenes/a, no validation scene
+    _, ckpt = load_checkpoint(tmp_path / "best.pt")
+    fitting = {**ckpt, "config": {**ckpt["config"], "scenes": scenes, "val_scene": val}}
+    check_recipe(fitting, recipe)  # the recipe's own run: accepted
+    with pytest.raises(ValueError, match="sampling 'mined'"):
+        check_recipe({**fitting, "config": {**fitting["config"], "sampling": "mined"}}, recipe)
+    with pytest.raises(SystemExit) as exit_info:
+        out = tmp_path / "models" / "m.onnx"
+        train_command(["export", "--checkpoint", tmp_path / "best.pt", "--out", out, "--recipe", recipe.name])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and "training scenes" in err and "validation scene" in err
+    assert not (tmp_path / "models").exists()
