@@ -56,26 +56,57 @@ def _flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
+_SCALARS = (int, float, str)
+
+
+def _optional(hint: object) -> tuple[object, bool]:
+    """``(X, True)`` for ``X | None`` (``Optional[X]``), ``(hint, False)`` otherwise."""
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        if len(args) == 1 and len(typing.get_args(hint)) == 2:
+            return args[0], True
+    return hint, False
+
+
+def _unsupported(f: dataclasses.Field, hint: object) -> TypeError:
+    return TypeError(
+        f"field {f.name!r}: annotation {hint!r} has no command-line form (int, float, str, bool, "
+        "X | None, tuple[X, ...], tuple[X, X], list[X] of int, float or str)"
+    )
+
+
 def _argument(f: dataclasses.Field, hint: object, default: object) -> dict:
     """``add_argument`` keywords for one dataclass field: type, nargs and default from its annotation
-    (``int``, ``float``, ``str``, ``X | None``, ``tuple[int, ...]`` of fixed length, ``list[str]``)."""
+    (``int``, ``float``, ``str``, ``bool`` (``--flag``/``--no-flag``), ``X | None``, ``tuple[X, ...]`` of any
+    length, ``tuple[X, X]`` of fixed length, ``list[X]``).
+
+    Raises:
+        TypeError: an annotation with no command-line form (the message names the field).
+    """
     options: dict = {"help": f.metadata.get("help", "")}
-    if typing.get_origin(hint) in (typing.Union, types.UnionType):  # X | None: optional, default None
-        hint = next(a for a in typing.get_args(hint) if a is not type(None))
+    hint, _ = _optional(hint)
     origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if origin is tuple:
-        options |= {"type": args[0], "nargs": len(args)}
-    elif origin is list:
+    if hint is bool:
+        options["action"] = argparse.BooleanOptionalAction
+    elif origin is tuple and len(args) == 2 and args[1] is Ellipsis and args[0] in _SCALARS:
         options |= {"type": args[0], "nargs": "+"}
-    else:
+    elif origin is tuple and args and Ellipsis not in args and len(set(args)) == 1 and args[0] in _SCALARS:
+        options |= {"type": args[0], "nargs": len(args)}
+    elif origin is list and len(args) == 1 and args[0] in _SCALARS:
+        options |= {"type": args[0], "nargs": "+"}
+    elif hint in _SCALARS:
         options["type"] = hint
+    else:
+        raise _unsupported(f, hint)
     if "choices" in f.metadata:
         options["choices"] = f.metadata["choices"]
+        options["help"] += f" (one of: {', '.join(map(str, f.metadata['choices']))})"
     if default is dataclasses.MISSING:
         options["required"] = True
     else:
         options["default"] = default
-        options["help"] += " (default: %(default)s)"
+        if "default" not in options["help"]:  # unless the help says what the default means
+            options["help"] += " (default: %(default)s)"
     return options
 
 
@@ -90,7 +121,11 @@ def add_dataclass_arguments(p: argparse.ArgumentParser, cls: type, prefix: str =
             continue
         default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
         options = _argument(f, hints[f.name], default)
-        p.add_argument(_flag(f.name), dest=prefix + f.name, metavar=f.name.upper(), **options)
+        if options.get("action") is not argparse.BooleanOptionalAction:
+            options["metavar"] = f.name.upper()
+        action = p.add_argument(_flag(f.name), dest=prefix + f.name, **options)
+        suffix = " (default: %(default)s)"
+        action.help = action.help.replace(suffix + suffix, suffix)  # BooleanOptionalAction's own, before 3.13
 
 
 def dataclass_from_arguments(cls: type, args: argparse.Namespace, prefix: str = ""):
@@ -102,5 +137,6 @@ def dataclass_from_arguments(cls: type, args: argparse.Namespace, prefix: str = 
             values[f.name] = dataclass_from_arguments(hints[f.name], args, prefix + f.name + ".")
         else:
             value = getattr(args, prefix + f.name)
-            values[f.name] = tuple(value) if typing.get_origin(hints[f.name]) is tuple else value
+            is_tuple = typing.get_origin(_optional(hints[f.name])[0]) is tuple
+            values[f.name] = tuple(value) if is_tuple and value is not None else value
     return cls(**values)

@@ -9,7 +9,7 @@ the intensity normalisation and the three views too and training and inference c
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 import torch
@@ -61,10 +61,16 @@ class Architecture:
         head_kernels: kernel sizes of those two convolutions.
     """
 
-    bank_channels: tuple[int, int, int] = (16, 32, 32)
-    pool_after: tuple[int, int] = (1, 2)
-    head_channels: tuple[int, int] = (128, 64)
-    head_kernels: tuple[int, int] = (1, 3)
+    bank_channels: tuple[int, int, int] = field(
+        default=(16, 32, 32), metadata={"help": "output channels of the three bank convolutions"}
+    )
+    pool_after: tuple[int, int] = field(
+        default=(1, 2), metadata={"help": "the two bank convolutions (1-based) followed by 2x2 max pooling"}
+    )
+    head_channels: tuple[int, int] = field(
+        default=(128, 64), metadata={"help": "output channels of the two convolutions after concatenation"}
+    )
+    head_kernels: tuple[int, int] = field(default=(1, 3), metadata={"help": "kernel sizes of those two convolutions"})
 
     def __post_init__(self):
         for f in fields(self):  # tuples whatever was given (lists from JSON and checkpoints)

@@ -47,6 +47,53 @@ def test_every_train_config_field_can_be_set_from_the_command_line():
     assert config.scenes == ["a", "b"] and config.max_steps == 29 and config.lr == 0.5
 
 
+@dataclasses.dataclass
+class Toy:
+    flag: bool = True
+    sizes: tuple[int, ...] = (1, 2)
+    pair: tuple[int, int] | None = None
+    mode: str = dataclasses.field(default="a", metadata={"help": "how", "choices": ("a", "b")})
+    limit: int | None = dataclasses.field(default=None, metadata={"help": "at most (default: no limit)"})
+
+
+def toy(argv: list[str]) -> tuple[Toy, argparse.ArgumentParser]:
+    p = argparse.ArgumentParser()
+    add_dataclass_arguments(p, Toy)
+    return dataclass_from_arguments(Toy, p.parse_args(argv)), p
+
+
+def test_generated_bool_options_are_flags_with_a_negation():
+    assert toy([])[0].flag is True and toy(["--no-flag"])[0].flag is False and toy(["--flag"])[0].flag is True
+    with pytest.raises(SystemExit):  # not "--flag False", which type=bool read as True
+        toy(["--flag", "False"])
+
+
+def test_generated_variadic_tuples_take_any_count_and_optional_tuples_come_back_as_tuples():
+    assert toy(["--sizes", "3"])[0].sizes == (3,) and toy(["--sizes", "3", "4", "5"])[0].sizes == (3, 4, 5)
+    assert toy(["--pair", "6", "7"])[0].pair == (6, 7) and toy([])[0].pair is None
+
+
+def test_generated_options_refuse_annotations_they_cannot_parse():
+    @dataclasses.dataclass
+    class Bad:
+        table: dict[str, int] = dataclasses.field(default_factory=dict)
+
+    with pytest.raises(TypeError, match="'table'"):
+        add_dataclass_arguments(argparse.ArgumentParser(), Bad)
+
+
+def test_generated_help_shows_choices_architecture_help_and_one_default():
+    text = " ".join(toy([])[1].format_help().split())
+    assert "how (one of: a, b) (default: a)" in text and "at most (default: no limit)" in text
+    assert "(default: no limit) (default" not in text
+    p = argparse.ArgumentParser()
+    add_dataclass_arguments(p, TrainConfig)
+    text = " ".join(p.format_help().split())
+    assert "(one of: hardest, mined)" in text and "(one of: fpr95, matching-score)" in text
+    assert "--bank-channels BANK_CHANNELS BANK_CHANNELS BANK_CHANNELS output channels" in text
+    assert "(default: the budget only) (default" not in text
+
+
 def test_train_defaults_are_the_shipped_models():
     assert TrainConfig(out="x", scenes=["y"]).sampling == "hardest"
     shipped = onnx.load(str(default_model_path()))
