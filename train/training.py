@@ -411,7 +411,9 @@ def _save_best(run: Run, entry: dict) -> None:
 
 
 def validate(run: Run) -> None:
-    """Rank 0 measures FPR95 and the matching score, logs them and keeps ``best.pt``; all ranks wait for it."""
+    """Rank 0 measures FPR95 and the matching score, logs them and keeps ``best.pt``; all ranks wait for it.
+    ``last.pt`` is saved right after, so that a crash never leaves ``best.pt`` and ``log.jsonl`` ahead of
+    the checkpoint a resumed run starts from."""
     state, config = run.state, run.config
     run.validated_at = state["step"]
     if run.rank == 0:
@@ -431,6 +433,7 @@ def validate(run: Run) -> None:
         LOG.info("validation %s", json.dumps(entry))
     if run.distributed:
         dist.barrier()
+    save_checkpoint(run)
 
 
 def control(run: Run, elapsed: float, *flags: bool) -> tuple[float, list[bool]]:

@@ -184,3 +184,24 @@ def test_training_on_photo_scenes_alone(tmp_path, photo_scene, recipe):
     state = train(run)
     assert state["step"] == 3 and all(np.isfinite(loss) for loss in state["loss"] or [0.0])
     assert torch.load(tmp_path / "last.pt", weights_only=True)["state"]["step"] == 3
+
+
+def test_a_crash_after_validation_leaves_last_pt_in_step_with_best_pt_and_the_log(tmp_path, scenes, monkeypatch):
+    import train.training as module
+
+    real_step, calls = module.step, []
+
+    def crashing(run, batch):
+        calls.append(1)
+        if len(calls) == 4:  # after the validations at steps 0 and 3, before any timed checkpoint
+            raise KeyboardInterrupt
+        return real_step(run, batch)
+
+    monkeypatch.setattr(module, "step", crashing)
+    with pytest.raises(KeyboardInterrupt):
+        train(config(tmp_path, scenes, epoch_batches=3, max_steps=9, checkpoint_minutes=30, in_batch_pairs=16))
+    last = torch.load(tmp_path / "last.pt", weights_only=True)
+    logged = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    best = torch.load(tmp_path / "best.pt", weights_only=True)
+    assert [h["step"] for h in last["state"]["history"]] == [h["step"] for h in logged] == [0, 3]
+    assert last["state"]["step"] == 3 and last["state"]["best_step"] == best["step"]
