@@ -71,7 +71,7 @@ def parser() -> argparse.ArgumentParser:
     _command(builders, "photos", single_image, "single-image scene of warped photographs", build)
     geometry = [cli.support(None, "the scene's"), cli.max_anisotropy(1.0), cli.overwrite()]
     _command(commands, "recut", recut, "cut a multi-view scene's patches again (no SfM)", geometry)
-    _command(commands, "train", training, "train MRDescNet on PS scenes", [])
+    _command(commands, "train", training, "train MRDescNet on PS scenes", [cli.overwrite()])
     _command(
         commands,
         "export",

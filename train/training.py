@@ -35,7 +35,7 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from cvmrdesc.files import atomic_file
+from cvmrdesc.files import OutputExistsError, atomic_file, check_output
 from train.checkpoint import load_weights
 from train.cli import add_dataclass_arguments, dataclass_from_arguments
 from train.data.ps import PSScene, SceneInfo, read_ps
@@ -221,8 +221,41 @@ def check_options(config: TrainConfig) -> None:
         raise ValueError(f"--multiview-share must be within [0, 1], got {config.multiview_share}")
 
 
-def check_resumable(last: Path, geometry: tuple[float, float]) -> None:
-    """``last`` (when it exists) is a checkpoint, read weights-only, trained on the scenes' patch geometry."""
+# what a resumed run may change: where it runs and how long, never what or how it trains
+RUN_CONTROL = ("out", "minutes", "max_steps", "checkpoint_minutes", "threads", "device", "log_every")
+_PATHS = ("scenes", "val_scene", "val_photos", "init")
+
+
+def _comparable(config: dict) -> dict:
+    """A config as plain JSON data (tuples as lists), paths resolved, the run-control fields left out."""
+    defaults = asdict(TrainConfig(out="", scenes=[]))
+    plain = json.loads(json.dumps({**defaults, **config}))  # fields newer than a checkpoint: their defaults
+    for key in _PATHS:
+        value = plain.get(key)
+        if value is not None:
+            resolved = [str(Path(v).resolve()) for v in (value if isinstance(value, list) else [value])]
+            plain[key] = resolved if isinstance(value, list) else resolved[0]
+    return {key: value for key, value in plain.items() if key not in RUN_CONTROL}
+
+
+def _check_weights(weights: dict, architecture: Architecture, path: Path, option: str) -> None:
+    """``weights`` (a state dict) fit ``architecture``; else a ValueError naming ``path``."""
+    try:
+        MRDescNet(architecture).load_state_dict(weights)
+    except (RuntimeError, TypeError, AttributeError) as error:
+        first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise ValueError(
+            f"{option}: {path}: its weights do not fit the architecture {architecture.to_dict()} ({first})"
+        ) from None
+
+
+def check_resumable(last: Path, geometry: tuple[float, float], config: TrainConfig | None = None) -> None:
+    """``last`` (when it exists) is a checkpoint, read weights-only, trained on the scenes' patch geometry
+    and, given ``config``, with the same settings but for :data:`RUN_CONTROL` and of its architecture.
+
+    Raises:
+        ValueError (CheckpointError for unreadable checkpoints): naming ``last`` (and the differing fields).
+    """
     if not last.exists():
         return
     ckpt = load_weights(last, keys=CHECKPOINT_KEYS)
@@ -232,12 +265,48 @@ def check_resumable(last: Path, geometry: tuple[float, float]) -> None:
             f"{last} was trained on (support, max_anisotropy) {trained}, the scenes give "
             f"{geometry}: use the scenes it was trained on, or another --out"
         )
+    if config is None:
+        return
+    if isinstance(ckpt.get("config"), dict):
+        before, now = _comparable(ckpt["config"]), _comparable(asdict(config))
+        differ = [key for key in now if before.get(key) != now[key]]
+        if differ:
+            details = "; ".join(f"{key}: {before.get(key)!r} there, {now[key]!r} now" for key in differ)
+            raise ValueError(
+                f"{last}: this run was started with other settings ({', '.join(differ)}), and resuming it would "
+                f"mix two runs ({details}): give its settings again (only {', '.join(RUN_CONTROL)} may change), "
+                "or another --out"
+            )
+    _check_weights(ckpt["model"], config.architecture, last, "--out")
 
 
-def check_inputs(config: TrainConfig) -> None:
+def check_output_folder(config: TrainConfig, overwrite: bool = False) -> None:
+    """``out`` is a folder to write in: not, and not inside, an input (so ``--init`` is not in it), and
+    empty, a run to resume (it holds ``last.pt``), or ``overwrite`` is given.
+
+    Raises:
+        OutputExistsError (an OSError), NotADirectoryError: naming ``--out``.
+    """
+    out = Path(config.out)
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"--out: not a folder: {out}")
+    inputs = [*config.scenes, config.val_scene, config.val_photos, config.init]
+    try:
+        check_output(out, [item for item in inputs if item], overwrite=True)
+    except OutputExistsError as error:
+        raise OutputExistsError(f"--out: {error}") from None
+    if out.is_dir() and any(out.iterdir()) and not (out / "last.pt").exists() and not overwrite:
+        raise OutputExistsError(
+            f"--out: {out} is not empty and holds no last.pt to resume from: pass --overwrite to train into it "
+            "(its best.pt, log.jsonl and result.json are replaced), or choose another --out"
+        )
+
+
+def check_inputs(config: TrainConfig, overwrite: bool = False) -> None:
     """Every input of a run, checked before any training: the options, the scenes (PS scenes, consistent,
-    of one patch geometry), the validation photos, ``init`` and a ``last.pt`` to resume from (read
-    weights-only, so nothing in them runs; of the scenes' geometry).
+    of one patch geometry), the validation photos, the output folder (:func:`check_output_folder`),
+    ``init`` and a ``last.pt`` to resume from (read weights-only, so nothing in them runs; weights of the
+    configured architecture; ``last.pt`` of the scenes' geometry and trained with the same settings).
 
     Raises:
         ValueError (CheckpointError for checkpoints), FileNotFoundError, NotADirectoryError: naming the
@@ -254,12 +323,11 @@ def check_inputs(config: TrainConfig) -> None:
     geometry = scene_geometry(_all_scenes(config))
     if config.val_photos:
         list_images(config.val_photos)  # a clear error for a missing folder
-    out = Path(config.out)
-    if out.exists() and not out.is_dir():
-        raise NotADirectoryError(f"--out: not a folder: {out}")
+    check_output_folder(config, overwrite)
     if config.init:
-        load_weights(config.init, keys=("model",))
-    check_resumable(out / "last.pt", geometry)
+        weights = load_weights(config.init, keys=("model",))["model"]
+        _check_weights(weights, config.architecture, Path(config.init), "--init")
+    check_resumable(Path(config.out) / "last.pt", geometry, config)
 
 
 @dataclass
@@ -328,6 +396,11 @@ def set_up(config: TrainConfig) -> Run:
     device, rank, world = set_up_process(config)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
+    if rank == 0:
+        (out / "result.json").unlink(missing_ok=True)  # the run is complete again only when it ends
+        if not (out / "last.pt").exists():  # a fresh run (into an --overwrite folder): no earlier run's files
+            for name in ("best.pt", "log.jsonl"):
+                (out / name).unlink(missing_ok=True)
     support, max_anisotropy = scene_geometry(_all_scenes(config))
     store = PatchStore(config.scenes, config.multiview_share)
     val_scene = validation_scene(config) if rank == 0 else None
@@ -491,11 +564,12 @@ def write_result(run: Run) -> None:
             partial.write_text(json.dumps(result))
 
 
-def train(config: TrainConfig) -> dict:
+def train(config: TrainConfig, overwrite: bool = False) -> dict:
     """Run (or resume) training; returns the final state: step, epoch, history, losses, and the best
     validation (``best_val``: the lowest FPR95, or minus the best matching score when ``select`` is
-    ``matching-score`` or there is no validation scene)."""
-    check_inputs(config)
+    ``matching-score`` or there is no validation scene). ``overwrite``: train into a non-empty ``out``
+    that holds no ``last.pt`` (:func:`check_output_folder`)."""
+    check_inputs(config, overwrite)
     run = set_up(config)
     resume(run)
     set_up_sampling(run)
@@ -542,8 +616,8 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     try:
         config = dataclass_from_arguments(TrainConfig, args)
-        check_inputs(config)
+        check_inputs(config, args.overwrite)
     except (ValueError, OSError) as error:
         p.error(str(error))
-    state = train(config)
+    state = train(config, args.overwrite)
     print(json.dumps({"step": state["step"], "best_val": state["best_val"], "best_step": state["best_step"]}))

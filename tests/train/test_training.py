@@ -13,6 +13,7 @@ from cvmrdesc.patches import PatchSampler, to_gray_float
 from tests.helpers import REPO
 from train.data.ps import PSScene, to_uint8, track_pairs, write_ps
 from train.data.sfm import labelled_test_pairs
+from train.model import MRDescNet
 from train.training import TrainConfig, train
 
 SUPPORT = 9.0
@@ -205,3 +206,61 @@ def test_a_crash_after_validation_leaves_last_pt_in_step_with_best_pt_and_the_lo
     best = torch.load(tmp_path / "best.pt", weights_only=True)
     assert [h["step"] for h in last["state"]["history"]] == [h["step"] for h in logged] == [0, 3]
     assert last["state"]["step"] == 3 and last["state"]["best_step"] == best["step"]
+
+
+@pytest.mark.parametrize("change", [{"lr": 5e-4}, {"sampling": "mined"}, {"epoch_batches": 7}, {"drop_scene": True}])
+def test_resume_refuses_a_last_pt_of_other_settings_naming_them(tmp_path, scenes, change):
+    train(config(tmp_path / "run", scenes, max_steps=1, in_batch_pairs=16))
+    if change.pop("drop_scene", False):
+        changed = config(tmp_path / "run", (scenes[0][:2], scenes[1]), max_steps=2, in_batch_pairs=16)
+        field = "scenes"
+    else:
+        changed = config(tmp_path / "run", scenes, max_steps=2, in_batch_pairs=16, **change)
+        field = next(iter(change))
+    with pytest.raises(ValueError, match=f"last.pt.*{field}"):
+        train(changed)
+    # the run-control fields may change: more steps, minutes, threads, another checkpoint interval
+    more = config(tmp_path / "run", scenes, max_steps=2, in_batch_pairs=16, minutes=31, threads=1)
+    assert train(more)["step"] == 2
+
+
+def test_weights_of_another_architecture_are_refused_naming_the_file(tmp_path, scenes):
+    from train.model import Architecture
+
+    init = tmp_path / "small.pt"
+    torch.save({"model": MRDescNet(Architecture(bank_channels=(8, 16, 16))).state_dict()}, init)
+    with pytest.raises(ValueError, match="small.pt.*do not fit"):
+        train(config(tmp_path / "run", scenes, max_steps=1, init=str(init)))
+    train(config(tmp_path / "run", scenes, max_steps=1, in_batch_pairs=16))
+    last = tmp_path / "run" / "last.pt"
+    ckpt = torch.load(last, weights_only=True)
+    torch.save({**ckpt, "model": torch.load(init, weights_only=True)["model"]}, last)
+    with pytest.raises(ValueError, match="last.pt.*do not fit"):
+        train(config(tmp_path / "run", scenes, max_steps=2, in_batch_pairs=16))
+
+
+def test_train_never_overwrites_an_input_or_another_run_without_overwrite(tmp_path, scenes, capsys):
+    from tests.helpers import train_command
+
+    train_scenes, val = scenes
+    run = tmp_path / "run2"
+    run.mkdir()
+    torch.save({"model": MRDescNet().state_dict()}, run / "best.pt")
+    before = (run / "best.pt").read_bytes()
+    base = ["train", "--scenes", *train_scenes, "--val-scene", val, "--max-steps", "1", "--in-batch-pairs", "16"]
+    for out, extra, says in (
+        (run, ["--init", run / "best.pt"], "the input"),  # --init inside --out, with --overwrite too
+        (run, ["--init", run / "best.pt", "--overwrite"], "the input"),
+        (train_scenes[0], [], "the input"),  # a scene folder the run reads
+        (run, [], "--overwrite"),  # a folder of another run without last.pt
+    ):
+        with pytest.raises(SystemExit) as exit_info:
+            train_command([*base, "--out", out, *extra])
+        err = capsys.readouterr().err
+        assert exit_info.value.code == 2 and "--out" in err and says in err, err
+    assert (run / "best.pt").read_bytes() == before and sorted(p.name for p in run.iterdir()) == ["best.pt"]
+    (run / "log.jsonl").write_text('{"step": 99}\n')
+    train_command([*base, "--out", run, "--overwrite"])  # replaced, not mixed: a fresh log
+    assert [json.loads(line)["step"] for line in (run / "log.jsonl").read_text().splitlines()] == [0, 1]
+    train_command([*base, "--out", run, "--max-steps", "2"])  # a resume needs no --overwrite
+    assert torch.load(run / "last.pt", weights_only=True)["state"]["step"] == 2
