@@ -45,11 +45,19 @@ def _bench(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
 
 
 def run_recipe(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
-    """Run (or, with ``--dry-run``, print) the stages of a recipe, skipping those whose outputs are complete."""
+    """Run (or, with ``--dry-run``, print) the stages of a recipe, skipping those whose outputs are complete
+    (judged when the stage comes: an earlier stage run again can make a later one stale). Before the
+    first stage runs, every ``{data}`` input of the stages from the first incomplete one on must exist."""
     recipe = recipes.RECIPES[args.name]
     if not args.dry_run and (args.data is None or args.work is None):
         p.error("--data and --work are needed to run a recipe (--dry-run prints it without)")
     data, work = args.data or "{data}", args.work or "{work}"
+    if not args.dry_run:
+        first = next((i for i, stage in enumerate(recipe.stages) if not stage.complete(data, work)), None)
+        rest = recipe.stages[first:] if first is not None else ()
+        missing = sorted({str(path) for stage in rest for path in stage.data_paths(data, work) if not path.exists()})
+        if missing:
+            p.error(f"--data {data}: the stages still to run read {', '.join(missing)}, which do not exist")
     print(f"# {recipe.name}: {recipe.summary}")
     for number, stage in enumerate(recipe.stages, start=1):
         argv, done = stage.argv(data, work), stage.complete(data, work)

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import copy
+import hashlib
 import json
 import tempfile
 import warnings
@@ -242,6 +243,21 @@ def check_recipe(ckpt: dict, recipe: Recipe) -> None:
         )
 
 
+def file_sha256(path: str | Path) -> str:
+    """The SHA-256 of a file (the exported models record their checkpoint's, so a recipe knows them current)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def read_metadata(path: str | Path) -> dict:
+    """The ``cvmrdesc.*`` metadata of an ONNX file, decoded (keys without the prefix)."""
+    proto = onnx.load(str(path), load_external_data=False)
+    return {p.key.removeprefix(META_PREFIX): json.loads(p.value) for p in proto.metadata_props}
+
+
 def sibling_paths(out: Path) -> dict[str, Path]:
     """The three files one export writes: ``out`` (fp32) and its fp16 and int8 siblings."""
     return {
@@ -294,6 +310,7 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     except RuntimeError as error:  # load_state_dict: weights of another architecture
         p.error(f"{args.checkpoint}: weights do not fit the architecture of its config ({error})")
     metadata = model_metadata(ckpt, model, args.support, RECIPES.get(args.recipe))
+    metadata["checkpoint_sha256"] = file_sha256(args.checkpoint)
     tolerances = {"fp32": args.tolerance, **TOLERANCES}
     # all three are written beside their targets under temporary names and moved in only when every check passed
     with contextlib.ExitStack() as stack:

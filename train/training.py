@@ -226,8 +226,8 @@ RUN_CONTROL = ("out", "minutes", "max_steps", "checkpoint_minutes", "threads", "
 _PATHS = ("scenes", "val_scene", "val_photos", "init")
 
 
-def _comparable(config: dict) -> dict:
-    """A config as plain JSON data (tuples as lists), paths resolved, the run-control fields left out."""
+def _comparable(config: dict, ignore: tuple[str, ...] = RUN_CONTROL) -> dict:
+    """A config as plain JSON data (tuples as lists), paths resolved, the ``ignore`` fields left out."""
     defaults = asdict(TrainConfig(out="", scenes=[]))
     plain = json.loads(json.dumps({**defaults, **config}))  # fields newer than a checkpoint: their defaults
     for key in _PATHS:
@@ -235,7 +235,14 @@ def _comparable(config: dict) -> dict:
         if value is not None:
             resolved = [str(Path(v).resolve()) for v in (value if isinstance(value, list) else [value])]
             plain[key] = resolved if isinstance(value, list) else resolved[0]
-    return {key: value for key, value in plain.items() if key not in RUN_CONTROL}
+    return {key: value for key, value in plain.items() if key not in ignore}
+
+
+def differing_fields(recorded: dict, config: TrainConfig, ignore: tuple[str, ...] = RUN_CONTROL) -> dict:
+    """The fields of ``config`` whose values differ from the ``recorded`` config (a checkpoint's or
+    ``result.json``'s), but for ``ignore``: ``{field: (recorded, now)}``, paths compared resolved."""
+    before, now = _comparable(recorded, ignore), _comparable(asdict(config), ignore)
+    return {key: (before.get(key), value) for key, value in now.items() if before.get(key) != value}
 
 
 def _check_weights(weights: dict, architecture: Architecture, path: Path, option: str) -> None:
@@ -268,10 +275,9 @@ def check_resumable(last: Path, geometry: tuple[float, float], config: TrainConf
     if config is None:
         return
     if isinstance(ckpt.get("config"), dict):
-        before, now = _comparable(ckpt["config"]), _comparable(asdict(config))
-        differ = [key for key in now if before.get(key) != now[key]]
+        differ = differing_fields(ckpt["config"], config)
         if differ:
-            details = "; ".join(f"{key}: {before.get(key)!r} there, {now[key]!r} now" for key in differ)
+            details = "; ".join(f"{key}: {there!r} there, {now!r} now" for key, (there, now) in differ.items())
             raise ValueError(
                 f"{last}: this run was started with other settings ({', '.join(differ)}), and resuming it would "
                 f"mix two runs ({details}): give its settings again (only {', '.join(RUN_CONTROL)} may change), "
@@ -557,9 +563,10 @@ def _log_loss(run: Run, losses: list[float], bar: tqdm) -> list[float]:
 
 
 def write_result(run: Run) -> None:
-    """``OUT/result.json`` (rank 0): the run is complete; what it reached."""
+    """``OUT/result.json`` (rank 0): the run is complete; what it reached and its config (a recipe compares it)."""
     if run.rank == 0:
         result = {k: run.state[k] for k in ("step", "epoch", "elapsed", "best_val", "best_step")}
+        result["config"] = asdict(run.config)
         with atomic_file(run.out / "result.json", overwrite=True) as partial:
             partial.write_text(json.dumps(result))
 

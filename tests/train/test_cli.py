@@ -5,6 +5,7 @@ import argparse
 import dataclasses
 import json
 import re
+from pathlib import Path
 
 import onnx
 import pytest
@@ -15,7 +16,7 @@ from tests.helpers import REPO, train_command
 from train.__main__ import parser, run_recipe
 from train.cli import add_dataclass_arguments, dataclass_from_arguments
 from train.model import Architecture, MRDescNet
-from train.recipes import RECIPES
+from train.recipes import MULTIVIEW, RECIPES, VALIDATION
 from train.training import TrainConfig
 
 COMMANDS = ("scene", "recut", "train", "export", "evaluate", "bench", "recipe")
@@ -139,22 +140,92 @@ def test_recipe_dry_run_prints_the_chain_and_runs_nothing(tmp_path, capsys, monk
     assert "{data}/train/multiview/castle-P30" in lines[1] and lines[-1].endswith("--recipe mrdesc-0.4.0")
 
 
-def test_recipe_skips_complete_stages_and_runs_the_rest_in_order(tmp_path, capsys, monkeypatch):
+def data_root(tmp_path, photos: bool = True):
+    """The data folders a recipe reads (empty: the stages are not run)."""
+    data = tmp_path / "data"
+    for name in (*MULTIVIEW, VALIDATION):
+        (data / "train" / "multiview" / name).mkdir(parents=True)
+    if photos:
+        (data / "train" / "photos").mkdir(parents=True)
+    return data
+
+
+def built_scene_json(stage, data, work, **change) -> None:
+    """The scene.json the sfm builder writes for ``stage`` (its options), with ``change`` applied."""
+    args = parser().parse_args(stage.argv(data, work))
+    info = {"kind": "multi-view", "support": args.support, "max_anisotropy": args.max_anisotropy}
+    info |= {"source": args.images, "num_keypoints": args.keypoints, "matching": "exhaustive"}
+    info |= {"max_points": args.max_points, "max_track": args.max_track, "seed": args.seed, "num_patches": 5}
+    out = Path(stage.outputs[0].format(data=data, work=work))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({**info, **change}))
+
+
+def test_recipe_skips_only_stages_whose_outputs_record_the_stage(tmp_path, capsys, monkeypatch):
     import train.__main__ as module
 
     ran = []
     monkeypatch.setattr(module, "main", ran.append)
     recipe = RECIPES["mrdesc-0.2.0"]
     args = recipe_args("mrdesc-0.2.0", tmp_path)
+    data_root(tmp_path)
     for stage in recipe.stages[:3]:  # three scenes built before the chain stopped
-        for out in stage.outputs:
-            path = tmp_path / out.format(data=tmp_path / "data", work=tmp_path / "work")
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_text("{}")
+        built_scene_json(stage, args.data, args.work)
+    built_scene_json(recipe.stages[3], args.data, args.work, seed=1)  # built with another seed: not this stage
+    built_scene_json(recipe.stages[4], args.data, args.work, max_anisotropy=3.0)
+    built_scene_json(recipe.stages[5], args.data, args.work, source=str(tmp_path / "elsewhere"))
+    train_stage = recipe.last_training
+    result = Path(train_stage.outputs[0].format(data=args.data, work=args.work))
+    result.parent.mkdir(parents=True)
+    config = dataclass_from_arguments(TrainConfig, parser().parse_args(train_stage.argv(args.data, args.work)))
+    result.write_text(json.dumps({"step": 3, "config": dataclasses.asdict(dataclasses.replace(config, max_steps=3))}))
     run_recipe(args, parser())
     assert ran == [s.argv(args.data, args.work) for s in recipe.stages[3:]]
     out = capsys.readouterr().out
     assert out.count("done:") == 3 and out.count("todo:") == len(recipe.stages) - 3
+    result.write_text(json.dumps({"step": 3000, "config": dataclasses.asdict(config)}))  # the stage's own run
+    assert train_stage.complete(args.data, args.work)
+
+
+def test_recipe_export_stage_is_done_only_for_the_current_checkpoint(tmp_path):
+    from onnx import TensorProto, helper
+
+    from train.export import _write_metadata, file_sha256
+
+    stage = RECIPES["mrdesc-0.2.0"].stages[-1]
+    data, work = tmp_path / "data", tmp_path / "work"
+    checkpoint = Path(stage.argv(data, work)[stage.command.index("--checkpoint") + 1])
+    checkpoint.parent.mkdir(parents=True)
+    checkpoint.write_bytes(b"weights of the run")
+    x, y = (helper.make_tensor_value_info(name, TensorProto.FLOAT, [1]) for name in "xy")
+    graph = helper.make_graph([helper.make_node("Identity", ["x"], ["y"])], "g", [x], [y])
+    models = [Path(out.format(data=data, work=work)) for out in stage.outputs]
+    models[0].parent.mkdir(parents=True)
+
+    def write(recipe: str, digest: str) -> None:
+        for path in models:
+            onnx.save(helper.make_model(graph), str(path))
+            _write_metadata(path, {"recipe": recipe, "checkpoint_sha256": digest})
+
+    write("mrdesc-0.2.0", file_sha256(checkpoint))
+    assert stage.complete(data, work)
+    write("mrdesc-0.3.0", file_sha256(checkpoint))  # another recipe's models
+    assert not stage.complete(data, work)
+    write("mrdesc-0.2.0", file_sha256(checkpoint))
+    checkpoint.write_bytes(b"weights of a rerun")  # exported from an earlier best.pt
+    assert not stage.complete(data, work)
+
+
+def test_recipe_stops_on_a_missing_data_folder_before_the_first_stage(tmp_path, capsys, monkeypatch):
+    import train.__main__ as module
+
+    monkeypatch.setattr(module, "main", lambda argv: pytest.fail(f"ran {argv}"))
+    data_root(tmp_path, photos=False)
+    with pytest.raises(SystemExit) as exit_info:
+        run_recipe(recipe_args("mrdesc-0.4.0", tmp_path), parser())
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and str(tmp_path / "data" / "train" / "photos") in err
+    assert "castle-P30" not in err  # the folders that exist are not named
 
 
 def test_recipe_needs_data_and_work_to_run(tmp_path, capsys):
@@ -185,3 +256,22 @@ def test_bench_forwards_every_argument_to_bench_compute(monkeypatch):
     train_command(["bench", "--help"])
     train_command(["bench", "img.png", "--keypoints", "2000", "--sweep"])
     assert seen == [["--help"], ["img.png", "--keypoints", "2000", "--sweep"]]
+
+
+@pytest.mark.slow
+def test_a_photo_scene_built_by_its_stage_is_complete_and_one_of_other_options_is_not(tmp_path):
+    import cv2
+    from skimage import data as images
+
+    stages = RECIPES["mrdesc-0.4.0"].stages  # photos-tilt-aa3: --max-tilt 2.5 --max-anisotropy 3
+    stage = next(s for s in stages if s.command[:2] == ("scene", "photos") and "--max-anisotropy" in s.command)
+    photos = tmp_path / "data" / "train" / "photos"
+    photos.mkdir(parents=True)
+    for name in ("astronaut", "coffee", "chelsea"):
+        cv2.imwrite(str(photos / f"{name}.png"), cv2.resize(getattr(images, name)(), (320, 240)))
+    data, work = tmp_path / "data", tmp_path / "work"
+    argv = stage.argv(data, work)
+    train_command([*argv[: argv.index("--processes")], "--holdout-every", "3"])  # one process; another hold-out
+    assert not stage.complete(data, work)
+    train_command([*argv[: argv.index("--processes")], "--overwrite"])  # as the stage says (processes aside)
+    assert stage.complete(data, work)

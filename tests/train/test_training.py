@@ -264,3 +264,19 @@ def test_train_never_overwrites_an_input_or_another_run_without_overwrite(tmp_pa
     assert [json.loads(line)["step"] for line in (run / "log.jsonl").read_text().splitlines()] == [0, 1]
     train_command([*base, "--out", run, "--max-steps", "2"])  # a resume needs no --overwrite
     assert torch.load(run / "last.pt", weights_only=True)["state"]["step"] == 2
+
+
+def test_result_json_records_the_config_and_goes_when_the_run_resumes(tmp_path, scenes, monkeypatch):
+    import train.training as module
+
+    train(config(tmp_path, scenes, max_steps=1, in_batch_pairs=16))
+    result = json.loads((tmp_path / "result.json").read_text())
+    assert result["step"] == 1 and result["config"]["max_steps"] == 1 and result["config"]["in_batch_pairs"] == 16
+
+    def crash(run, batch):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(module, "step", crash)
+    with pytest.raises(KeyboardInterrupt):  # resumed for more steps, stopped: the run is not complete
+        train(config(tmp_path, scenes, max_steps=3, in_batch_pairs=16))
+    assert not (tmp_path / "result.json").exists()
