@@ -6,12 +6,17 @@ each batch of random matching pairs; ``--sampling mined`` is Mitra et al.'s (per
 matching pairs and bucketed non-matching ones, :class:`train.sampling.MinedSampler`). Both use the
 contrastive loss with margin 2 and the paper's rotation/zoom perturbation on one side of every pair.
 
-Bounded by ``--minutes`` of training time (cosine learning-rate decay over it); checkpoints atomically
-to ``OUT/last.pt`` every ``--checkpoint-minutes`` and resumes from it; validates every epoch (FPR95 on
-the test pairs of ``--val-scene``, a multi-view scene kept out of training, and the matching score on
-photos held out by the single-image builder) and keeps the checkpoint with the lowest FPR95 in
-``OUT/best.pt``; writes ``OUT/result.json`` when the budget is spent (the run is complete). Data-parallel
-under ``torchrun --nproc_per_node=N -m train train ...`` (gloo on CPU, NCCL on CUDA).
+Bounded by ``--minutes`` of training time (cosine learning-rate decay over it) and ``--max-steps``;
+checkpoints atomically to ``OUT/last.pt`` every ``--checkpoint-minutes`` and after every validation, and
+resumes from it (only with the settings it was started with; the run-control options ``RUN_CONTROL`` may
+change); validates every epoch (FPR95 on the test pairs of ``--val-scene``, a multi-view scene kept out of
+training, and the matching score on photos held out by the single-image builder) and keeps the checkpoint
+with the best ``--select`` figure in ``OUT/best.pt`` (the lowest FPR95, or the highest matching score with
+``--select matching-score`` or without a validation scene); writes ``OUT/result.json`` (what the run
+reached, and its config) when the budget is spent or ``--max-steps`` is reached (the run is complete),
+and removes it when a run starts or resumes. A non-empty ``OUT`` without ``last.pt`` is refused unless
+``--overwrite``; ``OUT`` never is or holds an input. Data-parallel under ``torchrun --nproc_per_node=N
+-m train train ...`` (gloo on CPU, NCCL on CUDA).
 
 The options are :class:`TrainConfig`'s fields, generated from it (:mod:`train.cli`).
 """
