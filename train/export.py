@@ -6,8 +6,10 @@ arithmetic behind float32 input and output, for GPUs) and ``mrdesc-int8.onnx`` (
 quantization, per-channel int8 weights and uint8 activations, calibrated on real patches). All three
 are written under temporary names and moved into place only after every parity check passed.
 
-The metadata's version is ``cvmrdesc.__version__``, or the recipe's with ``--recipe`` (:mod:`train.recipes`),
-whose name and stages it then records too.
+The metadata's version is the recipe's with ``--recipe`` (:mod:`train.recipes`), whose name and stages it
+then records too (the checkpoint must have been trained as the recipe's last training stage trains: its
+scenes, validation scene and sampling), and ``cvmrdesc.__version__ + "+dev"`` without, so that a model of
+another run never passes for a shipped one.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import copy
+import hashlib
 import json
 import tempfile
 import warnings
@@ -39,22 +42,26 @@ from train.losses import MARGIN
 from train.model import DESCRIPTOR_SIZE, MRDescNet, from_architecture
 from train.recipes import RECIPES, Recipe
 from train.sampling import SAMPLINGS
+from train.training import TrainConfig
 
-# checkpoints written before the architecture was one entry of the config held its fields flat
+# checkpoints written before the architecture was one entry of the config held its fields flat; those of
+# 0.1.0 held bank_channels alone, and the loader of the time defaulted the others to 0.1.0's network
 _FLAT_ARCHITECTURE = ("bank_channels", "pool_after", "head_kernels")
+_FLAT_DEFAULTS = {"pool_after": [2, 3], "head_kernels": [3, 3]}
 
 
 def checkpoint_architecture(config: dict) -> dict:
     """The architecture a checkpoint's config records (``config["architecture"]``, or the flat fields of
-    checkpoints from before it).
+    checkpoints from before it; 0.1.0's record ``bank_channels`` alone: pooling after conv 2 and 3 and a
+    3x3 first head convolution, as their loader assumed).
 
     Raises:
         CheckpointError: the config records none.
     """
     if "architecture" in config:
         return config["architecture"]
-    if all(key in config for key in _FLAT_ARCHITECTURE):
-        return {key: config[key] for key in _FLAT_ARCHITECTURE}
+    if "bank_channels" in config:
+        return {key: config.get(key, _FLAT_DEFAULTS.get(key)) for key in _FLAT_ARCHITECTURE}
     raise CheckpointError("the checkpoint's config records no architecture")
 
 
@@ -184,7 +191,7 @@ def model_metadata(ckpt: dict, model: MRDescNet, support: float | None = None, r
     training_support = ckpt.get("support", config.get("support"))
     sampling = config.get("sampling", config.get("recipe", ""))  # "recipe" in checkpoints from before
     return {
-        "version": recipe.version if recipe else cvmrdesc.__version__,
+        "version": recipe.version if recipe else f"{cvmrdesc.__version__}+dev",
         "patch_size": PATCH_SIZE,
         "support": support or training_support,
         "training_support": training_support,
@@ -203,6 +210,52 @@ def model_metadata(ckpt: dict, model: MRDescNet, support: float | None = None, r
         "sampling": SAMPLINGS.get(sampling, sampling),
         "margin": MARGIN,
     }
+
+
+def _scene_name(path: str) -> str:
+    return path.replace("\\", "/").rstrip("/").rpartition("/")[2]
+
+
+def check_recipe(ckpt: dict, recipe: Recipe) -> None:
+    """The checkpoint was trained as ``recipe``'s last training stage trains: the same training scenes (by
+    name), validation scene and sampling.
+
+    Raises:
+        ValueError: naming the recipe and each entry that differs.
+    """
+    stage, config = recipe.last_training, ckpt["config"]
+    val_scene = stage.option("--val-scene")
+    want = {
+        "training scenes": [_scene_name(s) for s in stage.option("--scenes") or []],
+        "validation scene": _scene_name(val_scene[0]) if val_scene else None,
+        "sampling": (stage.option("--sampling") or [TrainConfig.__dataclass_fields__["sampling"].default])[0],
+    }
+    got = {
+        "training scenes": [_scene_name(s) for s in config.get("scenes", [])],
+        "validation scene": _scene_name(config["val_scene"]) if config.get("val_scene") else None,
+        "sampling": config.get("sampling", config.get("recipe")),  # "recipe" in checkpoints from before
+    }
+    differ = [f"{key} {got[key]!r}, the recipe's {want[key]!r}" for key in want if got[key] != want[key]]
+    if differ:
+        raise ValueError(
+            f"--recipe {recipe.name}: the checkpoint was not trained by the recipe's last training stage "
+            f"({'; '.join(differ)}): export it without --recipe"
+        )
+
+
+def file_sha256(path: str | Path) -> str:
+    """The SHA-256 of a file (the exported models record their checkpoint's, so a recipe knows them current)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def read_metadata(path: str | Path) -> dict:
+    """The ``cvmrdesc.*`` metadata of an ONNX file, decoded (keys without the prefix)."""
+    proto = onnx.load(str(path), load_external_data=False)
+    return {p.key.removeprefix(META_PREFIX): json.loads(p.value) for p in proto.metadata_props}
 
 
 def sibling_paths(out: Path) -> dict[str, Path]:
@@ -246,6 +299,8 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     inputs = [args.checkpoint] + ([args.calibration] if args.calibration else [])
     try:  # every input and output checked before the export
         model, ckpt = load_checkpoint(args.checkpoint)
+        if args.recipe:
+            check_recipe(ckpt, RECIPES[args.recipe])
         if args.calibration:
             read_ps(args.calibration)
         for target in targets.values():
@@ -255,6 +310,7 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     except RuntimeError as error:  # load_state_dict: weights of another architecture
         p.error(f"{args.checkpoint}: weights do not fit the architecture of its config ({error})")
     metadata = model_metadata(ckpt, model, args.support, RECIPES.get(args.recipe))
+    metadata["checkpoint_sha256"] = file_sha256(args.checkpoint)
     tolerances = {"fp32": args.tolerance, **TOLERANCES}
     # all three are written beside their targets under temporary names and moved in only when every check passed
     with contextlib.ExitStack() as stack:

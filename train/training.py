@@ -6,12 +6,17 @@ each batch of random matching pairs; ``--sampling mined`` is Mitra et al.'s (per
 matching pairs and bucketed non-matching ones, :class:`train.sampling.MinedSampler`). Both use the
 contrastive loss with margin 2 and the paper's rotation/zoom perturbation on one side of every pair.
 
-Bounded by ``--minutes`` of training time (cosine learning-rate decay over it); checkpoints atomically
-to ``OUT/last.pt`` every ``--checkpoint-minutes`` and resumes from it; validates every epoch (FPR95 on
-the test pairs of ``--val-scene``, a multi-view scene kept out of training, and the matching score on
-photos held out by the single-image builder) and keeps the checkpoint with the lowest FPR95 in
-``OUT/best.pt``; writes ``OUT/result.json`` when the budget is spent (the run is complete). Data-parallel
-under ``torchrun --nproc_per_node=N -m train train ...`` (gloo on CPU, NCCL on CUDA).
+Bounded by ``--minutes`` of training time (cosine learning-rate decay over it) and ``--max-steps``;
+checkpoints atomically to ``OUT/last.pt`` every ``--checkpoint-minutes`` and after every validation, and
+resumes from it (only with the settings it was started with; the run-control options ``RUN_CONTROL`` may
+change); validates every epoch (FPR95 on the test pairs of ``--val-scene``, a multi-view scene kept out of
+training, and the matching score on photos held out by the single-image builder) and keeps the checkpoint
+with the best ``--select`` figure in ``OUT/best.pt`` (the lowest FPR95, or the highest matching score with
+``--select matching-score`` or without a validation scene); writes ``OUT/result.json`` (what the run
+reached, and its config) when the budget is spent or ``--max-steps`` is reached (the run is complete),
+and removes it when a run starts or resumes. A non-empty ``OUT`` without ``last.pt`` is refused unless
+``--overwrite``; ``OUT`` never is or holds an input. Data-parallel under ``torchrun --nproc_per_node=N
+-m train train ...`` (gloo on CPU, NCCL on CUDA).
 
 The options are :class:`TrainConfig`'s fields, generated from it (:mod:`train.cli`).
 """
@@ -35,7 +40,7 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from cvmrdesc.files import atomic_file
+from cvmrdesc.files import OutputExistsError, atomic_file, check_output
 from train.checkpoint import load_weights
 from train.cli import add_dataclass_arguments, dataclass_from_arguments
 from train.data.ps import PSScene, SceneInfo, read_ps
@@ -221,8 +226,48 @@ def check_options(config: TrainConfig) -> None:
         raise ValueError(f"--multiview-share must be within [0, 1], got {config.multiview_share}")
 
 
-def check_resumable(last: Path, geometry: tuple[float, float]) -> None:
-    """``last`` (when it exists) is a checkpoint, read weights-only, trained on the scenes' patch geometry."""
+# what a resumed run may change: where it runs and how long, never what or how it trains
+RUN_CONTROL = ("out", "minutes", "max_steps", "checkpoint_minutes", "threads", "device", "log_every")
+_PATHS = ("scenes", "val_scene", "val_photos", "init")
+
+
+def _comparable(config: dict, ignore: tuple[str, ...] = RUN_CONTROL) -> dict:
+    """A config as plain JSON data (tuples as lists), paths resolved, the ``ignore`` fields left out."""
+    defaults = asdict(TrainConfig(out="", scenes=[]))
+    plain = json.loads(json.dumps({**defaults, **config}))  # fields newer than a checkpoint: their defaults
+    for key in _PATHS:
+        value = plain.get(key)
+        if value is not None:
+            resolved = [str(Path(v).resolve()) for v in (value if isinstance(value, list) else [value])]
+            plain[key] = resolved if isinstance(value, list) else resolved[0]
+    return {key: value for key, value in plain.items() if key not in ignore}
+
+
+def differing_fields(recorded: dict, config: TrainConfig, ignore: tuple[str, ...] = RUN_CONTROL) -> dict:
+    """The fields of ``config`` whose values differ from the ``recorded`` config (a checkpoint's or
+    ``result.json``'s), but for ``ignore``: ``{field: (recorded, now)}``, paths compared resolved."""
+    before, now = _comparable(recorded, ignore), _comparable(asdict(config), ignore)
+    return {key: (before.get(key), value) for key, value in now.items() if before.get(key) != value}
+
+
+def _check_weights(weights: dict, architecture: Architecture, path: Path, option: str) -> None:
+    """``weights`` (a state dict) fit ``architecture``; else a ValueError naming ``path``."""
+    try:
+        MRDescNet(architecture).load_state_dict(weights)
+    except (RuntimeError, TypeError, AttributeError) as error:
+        first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise ValueError(
+            f"{option}: {path}: its weights do not fit the architecture {architecture.to_dict()} ({first})"
+        ) from None
+
+
+def check_resumable(last: Path, geometry: tuple[float, float], config: TrainConfig | None = None) -> None:
+    """``last`` (when it exists) is a checkpoint, read weights-only, trained on the scenes' patch geometry
+    and, given ``config``, with the same settings but for :data:`RUN_CONTROL` and of its architecture.
+
+    Raises:
+        ValueError (CheckpointError for unreadable checkpoints): naming ``last`` (and the differing fields).
+    """
     if not last.exists():
         return
     ckpt = load_weights(last, keys=CHECKPOINT_KEYS)
@@ -232,12 +277,47 @@ def check_resumable(last: Path, geometry: tuple[float, float]) -> None:
             f"{last} was trained on (support, max_anisotropy) {trained}, the scenes give "
             f"{geometry}: use the scenes it was trained on, or another --out"
         )
+    if config is None:
+        return
+    if isinstance(ckpt.get("config"), dict):
+        differ = differing_fields(ckpt["config"], config)
+        if differ:
+            details = "; ".join(f"{key}: {there!r} there, {now!r} now" for key, (there, now) in differ.items())
+            raise ValueError(
+                f"{last}: this run was started with other settings ({', '.join(differ)}), and resuming it would "
+                f"mix two runs ({details}): give its settings again (only {', '.join(RUN_CONTROL)} may change), "
+                "or another --out"
+            )
+    _check_weights(ckpt["model"], config.architecture, last, "--out")
 
 
-def check_inputs(config: TrainConfig) -> None:
+def check_output_folder(config: TrainConfig, overwrite: bool = False) -> None:
+    """``out`` is a folder to write in: not, and not inside, an input (so ``--init`` is not in it), and
+    empty, a run to resume (it holds ``last.pt``), or ``overwrite`` is given.
+
+    Raises:
+        OutputExistsError (an OSError), NotADirectoryError: naming ``--out``.
+    """
+    out = Path(config.out)
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"--out: not a folder: {out}")
+    inputs = [*config.scenes, config.val_scene, config.val_photos, config.init]
+    try:
+        check_output(out, [item for item in inputs if item], overwrite=True)
+    except OutputExistsError as error:
+        raise OutputExistsError(f"--out: {error}") from None
+    if out.is_dir() and any(out.iterdir()) and not (out / "last.pt").exists() and not overwrite:
+        raise OutputExistsError(
+            f"--out: {out} is not empty and holds no last.pt to resume from: pass --overwrite to train into it "
+            "(its best.pt, log.jsonl and result.json are replaced), or choose another --out"
+        )
+
+
+def check_inputs(config: TrainConfig, overwrite: bool = False) -> None:
     """Every input of a run, checked before any training: the options, the scenes (PS scenes, consistent,
-    of one patch geometry), the validation photos, ``init`` and a ``last.pt`` to resume from (read
-    weights-only, so nothing in them runs; of the scenes' geometry).
+    of one patch geometry), the validation photos, the output folder (:func:`check_output_folder`),
+    ``init`` and a ``last.pt`` to resume from (read weights-only, so nothing in them runs; weights of the
+    configured architecture; ``last.pt`` of the scenes' geometry and trained with the same settings).
 
     Raises:
         ValueError (CheckpointError for checkpoints), FileNotFoundError, NotADirectoryError: naming the
@@ -254,12 +334,11 @@ def check_inputs(config: TrainConfig) -> None:
     geometry = scene_geometry(_all_scenes(config))
     if config.val_photos:
         list_images(config.val_photos)  # a clear error for a missing folder
-    out = Path(config.out)
-    if out.exists() and not out.is_dir():
-        raise NotADirectoryError(f"--out: not a folder: {out}")
+    check_output_folder(config, overwrite)
     if config.init:
-        load_weights(config.init, keys=("model",))
-    check_resumable(out / "last.pt", geometry)
+        weights = load_weights(config.init, keys=("model",))["model"]
+        _check_weights(weights, config.architecture, Path(config.init), "--init")
+    check_resumable(Path(config.out) / "last.pt", geometry, config)
 
 
 @dataclass
@@ -328,6 +407,11 @@ def set_up(config: TrainConfig) -> Run:
     device, rank, world = set_up_process(config)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
+    if rank == 0:
+        (out / "result.json").unlink(missing_ok=True)  # the run is complete again only when it ends
+        if not (out / "last.pt").exists():  # a fresh run (into an --overwrite folder): no earlier run's files
+            for name in ("best.pt", "log.jsonl"):
+                (out / name).unlink(missing_ok=True)
     support, max_anisotropy = scene_geometry(_all_scenes(config))
     store = PatchStore(config.scenes, config.multiview_share)
     val_scene = validation_scene(config) if rank == 0 else None
@@ -411,7 +495,9 @@ def _save_best(run: Run, entry: dict) -> None:
 
 
 def validate(run: Run) -> None:
-    """Rank 0 measures FPR95 and the matching score, logs them and keeps ``best.pt``; all ranks wait for it."""
+    """Rank 0 measures FPR95 and the matching score, logs them and keeps ``best.pt``; all ranks wait for it.
+    ``last.pt`` is saved right after, so that a crash never leaves ``best.pt`` and ``log.jsonl`` ahead of
+    the checkpoint a resumed run starts from."""
     state, config = run.state, run.config
     run.validated_at = state["step"]
     if run.rank == 0:
@@ -431,6 +517,7 @@ def validate(run: Run) -> None:
         LOG.info("validation %s", json.dumps(entry))
     if run.distributed:
         dist.barrier()
+    save_checkpoint(run)
 
 
 def control(run: Run, elapsed: float, *flags: bool) -> tuple[float, list[bool]]:
@@ -481,18 +568,20 @@ def _log_loss(run: Run, losses: list[float], bar: tqdm) -> list[float]:
 
 
 def write_result(run: Run) -> None:
-    """``OUT/result.json`` (rank 0): the run is complete; what it reached."""
+    """``OUT/result.json`` (rank 0): the run is complete; what it reached and its config (a recipe compares it)."""
     if run.rank == 0:
         result = {k: run.state[k] for k in ("step", "epoch", "elapsed", "best_val", "best_step")}
+        result["config"] = asdict(run.config)
         with atomic_file(run.out / "result.json", overwrite=True) as partial:
             partial.write_text(json.dumps(result))
 
 
-def train(config: TrainConfig) -> dict:
+def train(config: TrainConfig, overwrite: bool = False) -> dict:
     """Run (or resume) training; returns the final state: step, epoch, history, losses, and the best
     validation (``best_val``: the lowest FPR95, or minus the best matching score when ``select`` is
-    ``matching-score`` or there is no validation scene)."""
-    check_inputs(config)
+    ``matching-score`` or there is no validation scene). ``overwrite``: train into a non-empty ``out``
+    that holds no ``last.pt`` (:func:`check_output_folder`)."""
+    check_inputs(config, overwrite)
     run = set_up(config)
     resume(run)
     set_up_sampling(run)
@@ -539,8 +628,8 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     try:
         config = dataclass_from_arguments(TrainConfig, args)
-        check_inputs(config)
+        check_inputs(config, args.overwrite)
     except (ValueError, OSError) as error:
         p.error(str(error))
-    state = train(config)
+    state = train(config, args.overwrite)
     print(json.dumps({"step": state["step"], "best_val": state["best_val"], "best_step": state["best_step"]}))
