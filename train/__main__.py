@@ -16,8 +16,10 @@ declared once in :mod:`train.cli`.
 from __future__ import annotations
 
 import argparse
+import json
 import shlex
 import sys
+from pathlib import Path
 
 from train import cli, export, onnx_import, recipes, training
 from train.data import recut, sfm, single_image
@@ -44,6 +46,68 @@ def _bench(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     bench_compute.main()
 
 
+def stage_complete(stage: recipes.Stage, data: str | Path, work: str | Path) -> bool:
+    """Every output exists and records that it was made by this stage as written now (a scene's build
+    options, a run's training config, the models' recipe and checkpoint); outputs that cannot be read
+    count as not made."""
+    outputs = [Path(out.format(data=data, work=work)) for out in stage.outputs]
+    if not all(path.is_file() for path in outputs):
+        return False
+    args = parser().parse_args(stage.argv(data, work))
+    try:
+        if stage.command[0] == "train":
+            return _trained_as(args, outputs[0])
+        if stage.command[0] == "export":
+            return _exported_as(args, outputs)
+        return _built_as(stage.command[:2], args, outputs[0])
+    except (OSError, ValueError, KeyError, TypeError):  # unreadable or foreign records
+        return False
+
+
+def _same_path(recorded: object, given: str | Path) -> bool:
+    return isinstance(recorded, str) and Path(recorded).resolve() == Path(given).resolve()
+
+
+def _built_as(command: tuple[str, ...], args, scene_json: Path) -> bool:
+    """The ``scene.json`` records the build options of ``args`` (the ones that change the scene)."""
+    recorded = json.loads(scene_json.read_text())
+    want = {"max_anisotropy": args.max_anisotropy}
+    if args.support is not None:  # recut without --support keeps the scene's
+        want["support"] = args.support
+    if command[0] == "recut":
+        return _same_path(recorded.get("recut_from"), args.scene) and all(recorded.get(k) == v for k, v in want.items())
+    if command[1] == "sfm":
+        images = Path(args.images) / "images" if (Path(args.images) / "images").is_dir() else Path(args.images)
+        source = images
+        want |= {"num_keypoints": args.keypoints, "max_points": args.max_points, "max_track": args.max_track}
+        want["matching"] = "exhaustive" if args.overlap is None else f"sequential {args.overlap}"
+    else:
+        source = Path(args.photos)
+        want |= {"views": args.views, "max_side": args.max_side, "max_pairs": args.max_pairs}
+        want |= {"perspective": args.perspective, "max_tilt": args.max_tilt, "holdout_every": args.holdout_every}
+    want["seed"] = args.seed
+    return _same_path(recorded.get("source"), source) and all(recorded.get(k) == v for k, v in want.items())
+
+
+def _trained_as(args, result_json: Path) -> bool:
+    """The ``result.json`` records the training config ``args`` describe (every field, paths resolved)."""
+    recorded = json.loads(result_json.read_text()).get("config")
+    config = cli.dataclass_from_arguments(training.TrainConfig, args)
+    return isinstance(recorded, dict) and not training.differing_fields(recorded, config, ignore=())
+
+
+def _exported_as(args, models: list[Path]) -> bool:
+    """Every model records the recipe ``args`` name and the SHA-256 of the checkpoint as it is now."""
+    if not Path(args.checkpoint).is_file():
+        return False
+    digest = export.file_sha256(args.checkpoint)
+    for path in models:
+        metadata = export.read_metadata(path)
+        if metadata.get("recipe") != args.recipe or metadata.get("checkpoint_sha256") != digest:
+            return False
+    return True
+
+
 def run_recipe(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     """Run (or, with ``--dry-run``, print) the stages of a recipe, skipping those whose outputs are complete
     (judged when the stage comes: an earlier stage run again can make a later one stale). Before the
@@ -53,14 +117,14 @@ def run_recipe(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
         p.error("--data and --work are needed to run a recipe (--dry-run prints it without)")
     data, work = args.data or "{data}", args.work or "{work}"
     if not args.dry_run:
-        first = next((i for i, stage in enumerate(recipe.stages) if not stage.complete(data, work)), None)
+        first = next((i for i, stage in enumerate(recipe.stages) if not stage_complete(stage, data, work)), None)
         rest = recipe.stages[first:] if first is not None else ()
         missing = sorted({str(path) for stage in rest for path in stage.data_paths(data, work) if not path.exists()})
         if missing:
             p.error(f"--data {data}: the stages still to run read {', '.join(missing)}, which do not exist")
     print(f"# {recipe.name}: {recipe.summary}")
     for number, stage in enumerate(recipe.stages, start=1):
-        argv, done = stage.argv(data, work), stage.complete(data, work)
+        argv, done = stage.argv(data, work), stage_complete(stage, data, work)
         print(f"[{number}/{len(recipe.stages)}] {'done' if done else 'todo'}: python -m train {shlex.join(argv)}")
         if not (done or args.dry_run):
             main(argv)

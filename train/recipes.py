@@ -13,7 +13,7 @@ tilt in ``train.training.VALIDATION_WARP`` and its run was stopped and resumed a
 A stage is complete when its outputs exist and record that they were made by the stage as written now:
 a scene's ``scene.json`` its build options, a run's ``result.json`` its whole training config, the
 three models the recipe's name and the SHA-256 of the checkpoint they were exported from.
-It describes the chains and imports the commands only to check a stage; ``train.__main__`` runs them.
+It describes the chains; ``train.__main__`` checks and runs them.
 """
 
 from __future__ import annotations
@@ -56,80 +56,8 @@ class Stage:
         """The inputs under the data root the stage reads (its arguments holding ``{data}``)."""
         return [Path(part.format(data=data, work=work)) for part in self.command if "{data}" in part]
 
-    def complete(self, data: str | Path, work: str | Path) -> bool:
-        """Every output exists and records that it was made by this stage as written now (a scene's build
-        options, a run's training config, the models' recipe and checkpoint); outputs that cannot be read
-        count as not made."""
-        outputs = [Path(out.format(data=data, work=work)) for out in self.outputs]
-        if not all(path.is_file() for path in outputs):
-            return False
-        from train.__main__ import parser  # here, so that this module stays a description of the chains
-
-        args = parser().parse_args(self.argv(data, work))
-        try:
-            if self.command[0] == "train":
-                return _trained_as(args, outputs[0])
-            if self.command[0] == "export":
-                return _exported_as(args, outputs)
-            return _built_as(self.command[:2], args, outputs[0])
-        except (OSError, ValueError, KeyError, TypeError):  # unreadable or foreign records
-            return False
-
     def __str__(self) -> str:
         return "python -m train " + shlex.join(self.command)
-
-
-def _same_path(recorded: object, given: str | Path) -> bool:
-    return isinstance(recorded, str) and Path(recorded).resolve() == Path(given).resolve()
-
-
-def _built_as(command: tuple[str, ...], args, scene_json: Path) -> bool:
-    """The ``scene.json`` records the build options of ``args`` (the ones that change the scene)."""
-    import json
-
-    recorded = json.loads(scene_json.read_text())
-    want = {"max_anisotropy": args.max_anisotropy}
-    if args.support is not None:  # recut without --support keeps the scene's
-        want["support"] = args.support
-    if command[0] == "recut":
-        return _same_path(recorded.get("recut_from"), args.scene) and all(recorded.get(k) == v for k, v in want.items())
-    if command[1] == "sfm":
-        images = Path(args.images) / "images" if (Path(args.images) / "images").is_dir() else Path(args.images)
-        source = images
-        want |= {"num_keypoints": args.keypoints, "max_points": args.max_points, "max_track": args.max_track}
-        want["matching"] = "exhaustive" if args.overlap is None else f"sequential {args.overlap}"
-    else:
-        source = Path(args.photos)
-        want |= {"views": args.views, "max_side": args.max_side, "max_pairs": args.max_pairs}
-        want |= {"perspective": args.perspective, "max_tilt": args.max_tilt, "holdout_every": args.holdout_every}
-    want["seed"] = args.seed
-    return _same_path(recorded.get("source"), source) and all(recorded.get(k) == v for k, v in want.items())
-
-
-def _trained_as(args, result_json: Path) -> bool:
-    """The ``result.json`` records the training config ``args`` describe (every field, paths resolved)."""
-    import json
-
-    from train.cli import dataclass_from_arguments
-    from train.training import TrainConfig, differing_fields
-
-    recorded = json.loads(result_json.read_text()).get("config")
-    config = dataclass_from_arguments(TrainConfig, args)
-    return isinstance(recorded, dict) and not differing_fields(recorded, config, ignore=())
-
-
-def _exported_as(args, models: list[Path]) -> bool:
-    """Every model records the recipe ``args`` name and the SHA-256 of the checkpoint as it is now."""
-    from train.export import file_sha256, read_metadata
-
-    if not Path(args.checkpoint).is_file():
-        return False
-    digest = file_sha256(args.checkpoint)
-    for path in models:
-        metadata = read_metadata(path)
-        if metadata.get("recipe") != args.recipe or metadata.get("checkpoint_sha256") != digest:
-            return False
-    return True
 
 
 @dataclass(frozen=True)

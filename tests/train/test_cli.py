@@ -13,7 +13,7 @@ import pytest
 import cvmrdesc
 from cvmrdesc.runtime import default_model_path
 from tests.helpers import REPO, train_command
-from train.__main__ import parser, run_recipe
+from train.__main__ import parser, run_recipe, stage_complete
 from train.cli import add_dataclass_arguments, dataclass_from_arguments
 from train.model import Architecture, MRDescNet
 from train.recipes import MULTIVIEW, RECIPES, VALIDATION
@@ -184,7 +184,7 @@ def test_recipe_skips_only_stages_whose_outputs_record_the_stage(tmp_path, capsy
     out = capsys.readouterr().out
     assert out.count("done:") == 3 and out.count("todo:") == len(recipe.stages) - 3
     result.write_text(json.dumps({"step": 3000, "config": dataclasses.asdict(config)}))  # the stage's own run
-    assert train_stage.complete(args.data, args.work)
+    assert stage_complete(train_stage, args.data, args.work)
 
 
 def test_recipe_export_stage_is_done_only_for_the_current_checkpoint(tmp_path):
@@ -208,12 +208,12 @@ def test_recipe_export_stage_is_done_only_for_the_current_checkpoint(tmp_path):
             _write_metadata(path, {"recipe": recipe, "checkpoint_sha256": digest})
 
     write("mrdesc-0.2.0", file_sha256(checkpoint))
-    assert stage.complete(data, work)
+    assert stage_complete(stage, data, work)
     write("mrdesc-0.3.0", file_sha256(checkpoint))  # another recipe's models
-    assert not stage.complete(data, work)
+    assert not stage_complete(stage, data, work)
     write("mrdesc-0.2.0", file_sha256(checkpoint))
     checkpoint.write_bytes(b"weights of a rerun")  # exported from an earlier best.pt
-    assert not stage.complete(data, work)
+    assert not stage_complete(stage, data, work)
 
 
 def test_recipe_stops_on_a_missing_data_folder_before_the_first_stage(tmp_path, capsys, monkeypatch):
@@ -272,6 +272,6 @@ def test_a_photo_scene_built_by_its_stage_is_complete_and_one_of_other_options_i
     data, work = tmp_path / "data", tmp_path / "work"
     argv = stage.argv(data, work)
     train_command([*argv[: argv.index("--processes")], "--holdout-every", "3"])  # one process; another hold-out
-    assert not stage.complete(data, work)
+    assert not stage_complete(stage, data, work)
     train_command([*argv[: argv.index("--processes")], "--overwrite"])  # as the stage says (processes aside)
-    assert stage.complete(data, work)
+    assert stage_complete(stage, data, work)
