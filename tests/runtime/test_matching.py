@@ -26,3 +26,17 @@ def test_binary_descriptors_use_hamming():
     a = rng.integers(0, 256, (20, 32), dtype=np.uint8)
     found = mutual_nearest(a, a[::-1].copy(), cv2.NORM_HAMMING)
     assert sorted(found.tolist()) == [[i, 19 - i] for i in range(20)]
+
+
+def test_blocks_of_rows_give_the_pairs_of_one_whole_matrix():
+    rng = np.random.default_rng(1)
+    a = rng.standard_normal((2500, 16)).astype(np.float32)  # three blocks of rows, the last one short
+    b = np.concatenate([a[:1200] + 0.05 * rng.standard_normal((1200, 16)), rng.standard_normal((800, 16))])
+    b = b.astype(np.float32)
+    d = ((a[:, None] - b[None]) ** 2).sum(-1)
+    nearest2, nearest1 = d.argmin(1), d.argmin(0)
+    i = np.flatnonzero(nearest1[nearest2] == np.arange(len(a)))
+    assert mutual_nearest(a, b).tolist() == np.c_[i, nearest2[i]].tolist()
+    second = np.partition(d, 1, axis=1)[:, 1]
+    keep = i[d[i, nearest2[i]] < 0.8**2 * second[i]]
+    assert mutual_nearest(a, b, ratio=0.8).tolist() == np.c_[keep, nearest2[keep]].tolist()
