@@ -203,6 +203,22 @@ def atomic_file(path: str | Path, overwrite: bool = False) -> Iterator[Path]:
         partial.unlink(missing_ok=True)
 
 
+def write_image(path: str | Path, image: np.ndarray, overwrite: bool = False) -> None:
+    """``cv2.imwrite`` through :func:`atomic_file`: the picture is in place whole, or not at all.
+
+    Raises:
+        OutputExistsError: ``path`` exists and ``overwrite`` is False.
+        OSError: OpenCV wrote nothing or refused the image (no writer for the extension, a failed encode).
+    """
+    with atomic_file(path, overwrite) as partial:
+        try:
+            written = cv2.imwrite(str(partial), image)
+        except cv2.error as error:  # e.g. a channel count the format cannot hold
+            raise OSError(f"OpenCV could not write {path}: {error.err}") from error
+        if not written:
+            raise OSError(f"OpenCV could not write {path}")
+
+
 @contextmanager
 def atomic_dir(path: str | Path, overwrite: bool = False) -> Iterator[Path]:
     """Yield a fresh empty folder beside ``path``; on success, put it in the place of ``path``.

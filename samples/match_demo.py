@@ -17,7 +17,7 @@ import numpy as np
 from synthetic import corner_error
 
 from cvmrdesc import MRDescExtractor
-from cvmrdesc.files import ImageReadError, atomic_file, check_output, read_image
+from cvmrdesc.files import ImageReadError, check_output, read_image, write_image
 
 
 def load_image(path: str | None) -> np.ndarray:
@@ -106,9 +106,7 @@ def main() -> None:
         if picture is None:
             raise SystemExit(f"error: MRDesc found no homography, so there are no inlier matches to draw in {args.out}")
         try:
-            with atomic_file(args.out, args.overwrite) as partial:
-                if not cv2.imwrite(str(partial), picture):
-                    raise OSError(f"OpenCV could not write {args.out}")
+            write_image(args.out, picture, args.overwrite)
         except OSError as error:
             raise SystemExit(f"error: {error}") from None
         print(f"wrote {args.out}")

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 import pycolmap
 
-from cvmrdesc.files import OutputExistsError, atomic_file, check_output
+from cvmrdesc.files import OutputExistsError, check_output, write_image
 
 
 def top_view(model: pycolmap.Reconstruction, side: int = 900) -> np.ndarray:
@@ -73,9 +73,10 @@ def main() -> None:
     model = pycolmap.Reconstruction(args.model)
     if model.num_reg_images() < 2 or model.num_points3D() == 0:
         sys.exit(f"{args.model}: too little to draw ({model.num_reg_images()} images, {model.num_points3D()} points)")
-    with atomic_file(args.out, args.overwrite) as partial:
-        if not cv2.imwrite(str(partial), top_view(model)):
-            sys.exit(f"could not write {args.out}")
+    try:
+        write_image(args.out, top_view(model), args.overwrite)
+    except OSError as error:
+        sys.exit(f"error: {error}")
     print(f"wrote {args.out}: {model.num_reg_images()} cameras, {model.num_points3D()} points")
 
 

@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 
 from cvmrdesc import MRDescExtractor
-from cvmrdesc.files import atomic_file, check_output, list_images, read_images
+from cvmrdesc.files import check_output, list_images, read_images, write_image
 
 PROJECTIONS = ("spherical", "cylindrical", "plane", "fisheye", "stereographic", "mercator", "transverseMercator")
 CONFIDENCE = 1.0  # pairs below this confidence do not link two images (OpenCV's stitcher default)
@@ -275,9 +275,7 @@ def main() -> None:
             print(line)
     print("time: " + ", ".join(f"{k} {v * 1000:.0f} ms" for k, v in timings.items()) + f" ({n} images)")
     try:
-        with atomic_file(args.out, args.overwrite) as partial:
-            if not cv2.imwrite(str(partial), panorama):
-                raise OSError(f"OpenCV could not write {args.out}")
+        write_image(args.out, panorama, args.overwrite)
     except OSError as error:
         raise SystemExit(f"error: {error}") from None
     print(f"wrote {args.out} ({panorama.shape[1]}x{panorama.shape[0]})")

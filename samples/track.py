@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 
 from cvmrdesc import MRDescExtractor
-from cvmrdesc.files import ImageReadError, atomic_file, check_output, read_image
+from cvmrdesc.files import ImageReadError, atomic_file, check_output, read_image, write_image
 
 
 class PlanarTracker:
@@ -236,9 +236,7 @@ def main() -> None:
         back = next((i for i in range(first_lost or 0, len(lost)) if not lost[i]), None) if first_lost else None
         picks = [0, first_lost, back, len(annotated) - 1] if back else np.linspace(0, len(annotated) - 1, 4).astype(int)
         try:
-            with atomic_file(args.snapshot, args.overwrite) as partial:
-                if not cv2.imwrite(str(partial), np.concatenate([annotated[i] for i in picks], axis=1)):
-                    raise OSError(f"OpenCV could not write {args.snapshot}")
+            write_image(args.snapshot, np.concatenate([annotated[i] for i in picks], axis=1), args.overwrite)
         except OSError as error:
             raise SystemExit(f"error: {error}") from None
         print(f"wrote {args.snapshot}")

@@ -14,6 +14,7 @@ from cvmrdesc.files import (
     list_images,
     read_image,
     read_images,
+    write_image,
 )
 
 
@@ -134,3 +135,13 @@ def test_atomic_dir(tmp_path):
         (partial / "b.txt").write_text("second")
     assert [p.name for p in target.iterdir()] == ["b.txt"]  # nothing stale from the first build
     assert sorted(p.name for p in tmp_path.iterdir()) == ["scene"]
+
+
+def test_write_image(tmp_path):
+    write_image(tmp_path / "a.png", data.camera())
+    assert np.array_equal(cv2.imread(str(tmp_path / "a.png"), cv2.IMREAD_GRAYSCALE), data.camera())
+    with pytest.raises(OutputExistsError):
+        write_image(tmp_path / "a.png", data.camera())
+    with pytest.raises(OSError, match="OpenCV could not write"):
+        write_image(tmp_path / "b.png", np.zeros((4, 4, 7), np.uint8))  # 7 channels: PNG cannot hold them
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.png"]
