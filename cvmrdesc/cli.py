@@ -17,16 +17,12 @@ from cvmrdesc import __version__
 STEP_ERRORS = (ValueError, TypeError, KeyError, OSError, RuntimeError)
 
 
-def _conf(args: argparse.Namespace) -> dict:
-    """The options given on the command line, as overrides of :data:`cvmrdesc.sfm.DEFAULT_CONF`."""
-    fields = {
-        "extract": ("num_keypoints", "detector", "contrast_threshold", "precision", "batch_size"),
-        "match": ("pairs", "ratio"),
-        "reconstruct": ("camera_model", "camera_mode", "mapper", "seed"),
-    }
+def _conf(args: argparse.Namespace, defaults: dict) -> dict:
+    """The options given on the command line, as overrides of ``defaults`` (:data:`cvmrdesc.sfm.DEFAULT_CONF`,
+    whose keys are the options' names)."""
     return {
-        step: {key: getattr(args, key) for key in keys if getattr(args, key, None) is not None}
-        for step, keys in fields.items()
+        step: {key: getattr(args, key) for key in values if getattr(args, key, None) is not None}
+        for step, values in defaults.items()
     }
 
 
@@ -83,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
         pycolmap.logging.minloglevel = 2  # COLMAP's own INFO lines too: warnings and errors only
     common = {"engine": args.engine, "ray_address": args.ray_address, "overwrite": args.overwrite}
     try:
-        conf = sfm.merge_conf(_conf(args))
+        conf = sfm.merge_conf(_conf(args, sfm.DEFAULT_CONF))
         if args.step == "extract":
             names, skipped = sfm.extract(args.images, args.out, conf, progress=not args.quiet, **common)
             print(f"wrote {args.out}: {len(names)} images in the file, {len(skipped)} unreadable ones skipped")

@@ -32,11 +32,10 @@ PAIRS_PER_CHUNK = 256
 
 
 def _progress(items, total: int, label: str, enabled: bool):
-    if not enabled:
-        return items
+    """A tqdm bar over ``items`` (or to update by hand when None); a silent one when not ``enabled``."""
     from tqdm import tqdm
 
-    return tqdm(items, total=total, desc=label, unit=label.split()[-1])
+    return tqdm(items, total=total, desc=label, unit=label.split()[-1], disable=not enabled)
 
 
 def _chunks(pairs: Sequence, size: int = PAIRS_PER_CHUNK) -> list[Sequence]:
@@ -57,10 +56,8 @@ class LocalEngine:
         bar = _progress(None, len(pairs), "matching pairs", progress)
         for chunk in _chunks(pairs):
             yield from matcher(chunk)
-            if bar is not None:
-                bar.update(len(chunk))
-        if bar is not None:
-            bar.close()
+            bar.update(len(chunk))
+        bar.close()
 
 
 def _pack(features: Features) -> bytes:
@@ -131,15 +128,13 @@ class RayEngine:
                 done, pending = self.ray.wait(pending, num_returns=1)
                 results = self.ray.get(done[0])
                 yield from results
-                if bar is not None:
-                    bar.update(len(results))
+                bar.update(len(results))
         except self.ray.exceptions.RayError as error:
             raise RuntimeError(f"a Ray task failed while matching pairs: {error}") from error
         finally:
             for ref in pending:  # after a failure or an interruption, stop what has not run
                 self.ray.cancel(ref)
-            if bar is not None:
-                bar.close()
+            bar.close()
 
 
 def make_engine(engine: str, ray_address: str | None = None, workers: int | None = None):

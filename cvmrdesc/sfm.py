@@ -41,7 +41,7 @@ from cvmrdesc.features_io import (
 )
 from cvmrdesc.files import ImageReadError, atomic_dir, check_output, list_images, read_image
 from cvmrdesc.matching import mutual_nearest
-from cvmrdesc.runtime import PRECISIONS, check_integer
+from cvmrdesc.runtime import PRECISIONS, check_integer, check_real
 
 LOG = logging.getLogger("cvmrdesc.sfm")
 
@@ -86,15 +86,14 @@ def check_conf(conf: dict) -> None:
     check_integer("num_keypoints", extract["num_keypoints"], minimum=1)
     check_integer("batch_size", extract["batch_size"], minimum=1)
     check_integer("seed", rec["seed"], minimum=0)
-    if not (isinstance(extract["contrast_threshold"], (int, float)) and 0 < extract["contrast_threshold"] < 1):
-        raise ValueError(f"contrast_threshold must be in (0, 1), got {extract['contrast_threshold']!r}")
+    check_real("contrast_threshold", extract["contrast_threshold"], "in (0, 1)", lambda v: 0 < v < 1)
     if extract["detector"] not in DETECTORS:
         raise ValueError(f"detector must be one of {sorted(DETECTORS)}, got {extract['detector']!r}")
     if extract["precision"] not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {extract['precision']!r}")
     parse_pairs(match["pairs"])
-    if match["ratio"] is not None and not 0 < match["ratio"] <= 1:
-        raise ValueError(f"ratio must be in (0, 1], got {match['ratio']}")
+    if match["ratio"] is not None:
+        check_real("ratio", match["ratio"], "in (0, 1]", lambda v: 0 < v <= 1)
     if rec["camera_model"] not in pycolmap.CameraModelId.__members__ or rec["camera_model"] == "INVALID":
         raise ValueError(f"camera_model {rec['camera_model']!r} is not a COLMAP camera model")
     if rec["camera_mode"] not in CAMERA_MODES:
