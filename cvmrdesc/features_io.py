@@ -136,6 +136,12 @@ def _stamps_in(f: h5py.File) -> dict[str, str]:
     return stamps
 
 
+def read_config(path: str | Path) -> str:
+    """The settings (JSON) a features or matches file was made with ('' when it records none)."""
+    with h5py.File(path, "r") as f:
+        return str(f.attrs.get(CONFIG_ATTR, ""))
+
+
 def read_stamps(path: str | Path) -> dict[str, str]:
     """Entry name -> stamp (what it was made from) of a features or matches file."""
     with h5py.File(path, "r") as f:

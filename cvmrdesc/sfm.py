@@ -29,12 +29,12 @@ import pycolmap
 
 from cvmrdesc.extractor import MRDescExtractor
 from cvmrdesc.features_io import (
-    CONFIG_ATTR,
     Features,
     ResumableH5,
     keypoint_counts,
     match_arrays,
     names_to_pair,
+    read_config,
     read_features,
     read_matches,
     read_stamps,
@@ -306,7 +306,7 @@ def match(
     check_output(matches_path, inputs=[features_path, *([spec[1]] if spec[0] == "file" else [])], overwrite=True)
     runner = make_engine(engine, ray_address)
     image_stamps = read_stamps(features_path)
-    config = {"features": _features_config(features_path), "ratio": conf["match"]["ratio"]}
+    config = {"features": read_config(features_path), "ratio": conf["match"]["ratio"]}
     wanted = {keys[pair]: f"{image_stamps[pair[0]]}|{image_stamps[pair[1]]}" for pair in pairs}
     with ResumableH5(matches_path, config, overwrite) as store:
         todo = [pair for pair in pairs if store.stamps.get(keys[pair]) != wanted[keys[pair]]]
@@ -339,14 +339,6 @@ def _pair_keys(pairs: list[tuple[str, str]]) -> dict[tuple[str, str], str]:
             raise ValueError(f"pairs {owners[key]} and {pair} have the same hloc key {key!r}: rename one image")
         keys[pair], owners[key] = key, pair
     return keys
-
-
-def _features_config(path: Path) -> str:
-    """The extraction settings recorded in a features file."""
-    import h5py
-
-    with h5py.File(path, "r") as f:
-        return str(f.attrs.get(CONFIG_ATTR, ""))
 
 
 def write_database(
