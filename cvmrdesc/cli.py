@@ -37,7 +37,10 @@ def _parser() -> argparse.ArgumentParser:
     extract = argparse.ArgumentParser(add_help=False)
     extract.add_argument("--num-keypoints", type=int, help="keypoints per image, at most (default 8192)")
     extract.add_argument("--contrast-threshold", type=float, help="SIFT's contrast threshold (default 0.02, COLMAP's)")
-    extract.add_argument("--detector", help="keypoint detector: sift (default) or orb")
+    extract.add_argument(
+        "--detector",
+        help="keypoint detector: sift (default, OpenCV's), colmap-sift (COLMAP's own SIFT keypoints) or orb",
+    )
     extract.add_argument("--precision", choices=("auto", "fp32", "fp16", "int8"), help="shipped model to run")
     extract.add_argument("--batch-size", type=int, help="patches per inference call")
     match = argparse.ArgumentParser(add_help=False)

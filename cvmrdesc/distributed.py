@@ -121,7 +121,9 @@ class RayEngine:
 
     def match(self, matcher, pairs: Sequence[tuple[str, str]], progress: bool) -> Iterator[tuple]:
         task = self.ray.remote(num_cpus=1)(lambda m, chunk: m(chunk))
-        pending = [task.remote(matcher, chunk) for chunk in _chunks(pairs)]
+        # about four chunks per worker, so a small collection still keeps every worker busy
+        size = max(1, min(PAIRS_PER_CHUNK, -(-len(pairs) // (4 * self.workers))))
+        pending = [task.remote(matcher, chunk) for chunk in _chunks(pairs, size)]
         bar = _progress(None, len(pairs), "matching pairs", progress)
         try:
             while pending:

@@ -58,8 +58,52 @@ DEFAULT_CONF = {
     "match": {"pairs": "exhaustive", "ratio": None},
     "reconstruct": {"camera_model": "SIMPLE_RADIAL", "camera_mode": "per_image", "mapper": "incremental", "seed": 0},
 }
+
+
+class ColmapSift:
+    """COLMAP's own SIFT detector (pycolmap, CPU) behind OpenCV's ``detect``: the keypoints of COLMAP's
+    default pipeline, so MRDesc and COLMAP's descriptor can be compared on the very same points.
+
+    Conversions, measured against OpenCV's SIFT on fountain-P11 (6,056 keypoints found by both within
+    1 px): COLMAP's pixel centres sit at +0.5, so ``pt = (x, y) - 0.5`` (OpenCV's own positions are a
+    further +0.25 px off, from its 2x upsampling); OpenCV's size is twice COLMAP's scale (median ratio
+    2.03); the angles agree (both clockwise on screen). COLMAP reports no detector response: scores are 0.
+
+    Args:
+        num_keypoints: COLMAP's ``max_num_features`` (each point can carry two orientations, so COLMAP
+            returns up to about 1.5 times as many keypoints, as its own pipeline does).
+        contrast_threshold: OpenCV's convention; COLMAP's peak threshold is it divided by the 3 layers
+            per octave (0.02 -> COLMAP's default 0.00667).
+    """
+
+    def __init__(self, num_keypoints: int, contrast_threshold: float):
+        options = pycolmap.FeatureExtractionOptions()
+        options.use_gpu = False
+        options.max_image_size = -1  # the whole image, as its pixels are described
+        options.sift.max_num_features = num_keypoints
+        options.sift.peak_threshold = contrast_threshold / options.sift.octave_resolution
+        self._extractor = pycolmap.FeatureExtractor.create(options)
+
+    def detect(self, image: np.ndarray, mask: np.ndarray | None = None) -> list[cv2.KeyPoint]:
+        """(H, W) uint8 image -> keypoints (where ``mask`` is non-zero, when given)."""
+        points, _ = self._extractor.extract_from_uint8_array(np.ascontiguousarray(image))
+        keypoints = [
+            cv2.KeyPoint(p.x - 0.5, p.y - 0.5, 2.0 * p.compute_scale(), np.rad2deg(p.compute_orientation()) % 360.0)
+            for p in points
+        ]
+        if mask is None:
+            return keypoints
+        height, width = mask.shape[:2]
+        return [
+            k
+            for k in keypoints
+            if mask[min(max(round(k.pt[1]), 0), height - 1), min(max(round(k.pt[0]), 0), width - 1)]
+        ]
+
+
 DETECTORS = {
     "sift": lambda n, contrast: cv2.SIFT_create(n, contrastThreshold=contrast),
+    "colmap-sift": ColmapSift,
     "orb": lambda n, contrast: cv2.ORB_create(n),
 }
 CAMERA_MODES = {"per_image": pycolmap.CameraMode.PER_IMAGE, "single": pycolmap.CameraMode.SINGLE}

@@ -161,6 +161,39 @@ def test_reconstruct_rendered_scene(tmp_path, corner):
         sfm.reconstruct(corner, tmp_path / "out", FEW, progress=False)
 
 
+def test_colmap_keypoints_follow_opencvs_conventions(photo):
+    """COLMAP's SIFT and OpenCV's find many of the same blobs: converted, those agree in position (up to
+    OpenCV's 0.25 px upsampling offset), size and angle, so MRDesc cuts the patches it was trained on."""
+    colmap = sfm.ColmapSift(4000, 0.02).detect(photo)
+    opencv = cv2.SIFT_create(4000, contrastThreshold=0.02).detect(photo, None)
+    a = np.array([(*k.pt, k.size, k.angle) for k in colmap])
+    b = np.array([(*k.pt, k.size, k.angle) for k in opencv])
+    distance = np.linalg.norm(a[:, None, :2] - b[None, :, :2] + 0.25, axis=-1)
+    nearest = distance.argmin(1)
+    both = distance[np.arange(len(a)), nearest] < 0.2
+    assert both.sum() > 300
+    size_ratio = b[nearest[both], 2] / a[both, 2]
+    turn = (b[nearest[both], 3] - a[both, 3] + 180) % 360 - 180
+    assert 0.95 < np.median(size_ratio) < 1.05
+    assert np.median(np.abs(turn)) < 5
+
+
+def test_colmap_keypoints_respect_the_mask_and_the_count(photo):
+    detector = sfm.ColmapSift(500, 0.02)
+    everywhere = detector.detect(photo)
+    mask = np.zeros_like(photo)
+    mask[:, :256] = 1
+    left = detector.detect(photo, mask)
+    assert 500 <= len(everywhere) <= 1000  # up to two orientations per point, as COLMAP keeps them
+    assert 0 < len(left) < len(everywhere) and all(k.pt[0] < 256 for k in left)
+
+
+def test_reconstruct_on_colmaps_keypoints(tmp_path, corner):
+    conf = {"extract": {"num_keypoints": 800, "detector": "colmap-sift"}}
+    _, summary = sfm.reconstruct(corner, tmp_path / "out", conf, progress=False)
+    assert summary.registered == 6 and summary.points > 300 and summary.mean_reprojection_error < 1.0
+
+
 def test_reconstruct_global_single_camera(tmp_path, corner):
     conf = {**FEW, "reconstruct": {"mapper": "global", "camera_mode": "single"}}
     model, summary = sfm.reconstruct(corner, tmp_path / "out", conf, progress=False)
