@@ -5,9 +5,10 @@ version) in its ONNX metadata, so the runtime never hard-codes the training set-
 
 The package ships the network three times, all with float32 input and output: ``mrdesc.onnx``
 (fp32), ``mrdesc-fp16.onnx`` (fp16 weights and arithmetic, for GPUs) and ``mrdesc-int8.onnx``
-(statically quantized, QDQ). ``precision="auto"`` takes fp16 under the CUDA provider and fp32 on the
-CPU, where int8 measured slower (``benchmarks/bench_compute.py``). :class:`OpenVINOSession` runs the
-same files on OpenVINO (optional).
+(statically quantized, QDQ). ``precision="auto"`` takes fp16 under the CUDA provider; on the CPU it
+times fp32 and int8 on this machine once per process and takes int8 only where it is clearly faster
+(:func:`fastest_cpu_precision`; on the development machines it never was). :class:`OpenVINOSession`
+runs the same files on OpenVINO (optional).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import json
 import math
 import numbers
 import os
+import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -95,6 +97,38 @@ def resolve_precision(precision: str, providers: list[str]) -> str:
     return "fp16" if providers and providers[0] == "CUDAExecutionProvider" else "fp32"
 
 
+# int8 must beat fp32 by this factor to be picked: near a tie the reference arithmetic wins, so a noisy
+# measurement does not flip the descriptors between runs
+INT8_MARGIN = 1.15
+_TIMING_PATCHES = 64
+_fastest: dict[tuple, str] = {}
+
+
+def _seconds_per_batch(session: ort.InferenceSession, patches: np.ndarray, repeat: int = 3) -> float:
+    name = session.get_inputs()[0].name
+    session.run(None, {name: patches})  # warm-up: allocations, kernel selection
+    times = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        session.run(None, {name: patches})
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
+def fastest_cpu_precision(options: ort.SessionOptions, providers: list[str]) -> str:
+    """``fp32`` or ``int8``: whichever shipped model runs a batch of patches faster here, int8 only when
+    at least :data:`INT8_MARGIN` times faster. Measured once per process for each providers and thread
+    count (about 0.3 s on 2 cores), then remembered."""
+    key = (tuple(providers), options.intra_op_num_threads)
+    if key not in _fastest:
+        sessions = {p: _open(default_model_path(p), options, providers) for p in ("fp32", "int8")}
+        size = int(sessions["fp32"].get_inputs()[0].shape[-1])
+        patches = np.random.default_rng(0).random((_TIMING_PATCHES, 1, size, size), dtype=np.float32)
+        seconds = {precision: _seconds_per_batch(session, patches) for precision, session in sessions.items()}
+        _fastest[key] = "int8" if seconds["int8"] * INT8_MARGIN < seconds["fp32"] else "fp32"
+    return _fastest[key]
+
+
 @dataclass(frozen=True)
 class ModelInfo:
     """What the runtime reads from a model file's metadata.
@@ -139,7 +173,7 @@ class DescriptorSession:
         num_threads: intra-op threads for the CPU provider; 0 lets onnxruntime choose (one per core);
             more than the cores available is clamped to them, with a warning.
         precision: which shipped model to load when ``model_path`` is None: fp32, fp16, int8, or auto
-            (:func:`resolve_precision`).
+            (:func:`resolve_precision`; on the CPU :func:`fastest_cpu_precision`).
 
     Raises:
         FileNotFoundError: the model file does not exist.
@@ -168,6 +202,9 @@ class DescriptorSession:
         options.intra_op_num_threads = check_threads(num_threads)
         options.inter_op_num_threads = 1
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        if model_path is None and precision == "auto" and resolved == "fp32":
+            resolved = fastest_cpu_precision(options, providers)
+            path = default_model_path(resolved)
         self.session = _open(path, options, providers)
         if model_path is None and precision == "auto" and self.session.get_providers()[0] != providers[0]:
             # the CUDA provider was asked for but did not load: the CPU runs the fp32 model instead
@@ -270,7 +307,8 @@ class OpenVINOSession(DescriptorSession):
         if providers is not None:
             raise ValueError("providers are onnxruntime's: leave them out with backend='openvino'")
         threads = check_threads(num_threads)
-        super().__init__(model_path, ["CPUExecutionProvider"], 1, precision)
+        # OpenVINO chooses its own arithmetic for auto (below): the float32 file is its input
+        super().__init__(model_path, ["CPUExecutionProvider"], 1, "fp32" if precision == "auto" else precision)
         self.batch_size = check_integer("batch_size", batch_size, minimum=1)
         core = openvino.Core()
         model = core.read_model(str(self.path))

@@ -4,6 +4,7 @@ import onnxruntime as ort
 import pytest
 from onnx import TensorProto, helper
 
+from cvmrdesc import runtime
 from cvmrdesc.runtime import MODEL_FILES, DescriptorSession, default_model_path, default_providers, resolve_precision
 
 
@@ -37,6 +38,30 @@ def test_auto_precision_is_fp16_under_cuda_and_fp32_on_cpu():
     assert resolve_precision("int8", ["CUDAExecutionProvider"]) == "int8"
     with pytest.raises(ValueError, match="precision"):
         resolve_precision("fp8", ["CPUExecutionProvider"])
+
+
+@pytest.mark.parametrize(("int8_seconds", "expected"), [(0.5, "int8"), (0.9, "fp32"), (1.5, "fp32")])
+def test_auto_on_the_cpu_takes_int8_only_when_measured_clearly_faster(monkeypatch, int8_seconds, expected):
+    measured = []
+
+    def seconds_per_batch(session, patches):
+        measured.append(patches.shape)
+        return 1.0 if len(measured) == 1 else int8_seconds  # fp32 is timed first
+
+    monkeypatch.setattr(runtime, "_fastest", {})
+    monkeypatch.setattr(runtime, "_seconds_per_batch", seconds_per_batch)
+    session = DescriptorSession(num_threads=1)
+    assert session.precision == expected and session.path.name == MODEL_FILES[expected]
+    assert measured == [(64, 1, 96, 96)] * 2
+    DescriptorSession(num_threads=1)  # remembered: not timed again
+    assert len(measured) == 2
+    DescriptorSession(num_threads=2)  # another thread count is another measurement
+    assert len(measured) == 4
+
+
+def test_auto_on_this_cpu_is_one_of_the_cpu_models():
+    assert DescriptorSession(num_threads=1).precision in ("fp32", "int8")
+    assert DescriptorSession(num_threads=1, precision="fp32").precision == "fp32"
 
 
 def test_default_providers_end_with_cpu():
