@@ -61,7 +61,9 @@ def main() -> None:
     print(f"CPU: {cpu_description()}\nscene {args.scene.name}")
     times = {"local": run(image_dir, args.out / "local", "local")}
     for workers in args.workers:
-        ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, configure_logging=False)
+        ray.init(
+            address="local", num_cpus=workers, include_dashboard=False, log_to_driver=False, configure_logging=False
+        )
         try:
             times[f"ray-{workers}"] = run(image_dir, args.out / f"ray-{workers}", "ray")
         finally:

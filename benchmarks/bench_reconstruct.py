@@ -4,14 +4,17 @@
 
 Each SCENE_DIR holds its images in ``images/``. Both pipelines map incrementally with one camera per
 image (SIMPLE_RADIAL); COLMAP's side is pycolmap's defaults otherwise: its SIFT (8,192 features),
-exhaustive matching with its verification. Prints registered images, 3D points, track length,
-reprojection error and the seconds of each stage, with the CPU named.
+exhaustive matching with its verification. ``mrdesc-colmap-keypoints`` runs MRDesc on COLMAP's very
+keypoints (its detector at its own threshold). Prints keypoints per image, registered images, 3D
+points, track length, reprojection error and the seconds of each stage, with the CPU named.
 """
 
 from __future__ import annotations
 
 import argparse
+import sqlite3
 import time
+from contextlib import closing
 from pathlib import Path
 
 import pycolmap
@@ -46,15 +49,32 @@ def mrdesc(image_dir: Path, out: Path) -> sfm.Summary:
     return sfm.reconstruct(image_dir, out, progress=False)[1]
 
 
-PIPELINES = {"mrdesc": mrdesc, "colmap-sift": colmap_sift}
-LABELS = {"mrdesc": "MRDesc (cvmrdesc reconstruct)", "colmap-sift": "COLMAP SIFT"}
+def mrdesc_on_colmaps_keypoints(image_dir: Path, out: Path) -> sfm.Summary:
+    """MRDesc on exactly the keypoints of COLMAP's pipeline (its detector at its own threshold): the
+    descriptor alone makes the difference."""
+    conf = {"extract": {"detector": "colmap-sift", "contrast_threshold": 0.02}}
+    return sfm.reconstruct(image_dir, out, conf, progress=False)[1]
 
 
-def row(scene: str, pipeline: str, s: sfm.Summary) -> str:
+PIPELINES = {"mrdesc": mrdesc, "mrdesc-colmap-keypoints": mrdesc_on_colmaps_keypoints, "colmap-sift": colmap_sift}
+LABELS = {
+    "mrdesc": "MRDesc (cvmrdesc reconstruct)",
+    "mrdesc-colmap-keypoints": "MRDesc on COLMAP's keypoints",
+    "colmap-sift": "COLMAP SIFT",
+}
+
+
+def keypoints_per_image(database: Path) -> float:
+    with closing(sqlite3.connect(f"file:{database}?mode=ro", uri=True)) as connection:
+        return connection.execute("SELECT AVG(rows) FROM keypoints").fetchone()[0] or 0.0
+
+
+def row(scene: str, pipeline: str, s: sfm.Summary, keypoints: float) -> str:
     times = ", ".join(f"{k} {v:.0f}" for k, v in s.seconds.items())
     return (
-        f"| {scene} | {pipeline} | {s.registered}/{s.images} | {s.points:,} | {s.mean_track_length:.2f} | "
-        f"{s.mean_reprojection_error:.3f} | {s.inlier_matches:,} | {sum(s.seconds.values()):.0f} ({times}) |"
+        f"| {scene} | {pipeline} | {keypoints:,.0f} | {s.registered}/{s.images} | {s.points:,} | "
+        f"{s.mean_track_length:.2f} | {s.mean_reprojection_error:.3f} | {s.inlier_matches:,} | "
+        f"{sum(s.seconds.values()):.0f} ({times}) |"
     )
 
 
@@ -72,14 +92,21 @@ def main(argv: list[str] | None = None) -> None:
             if (args.out / scene.name / pipeline).exists():
                 parser.error(f"{args.out / scene.name / pipeline} exists: choose a new --out")
     print(f"CPU: {cpu_description()}")
-    header = "| scene | pipeline | registered | 3D points | track length | reprojection (px) | inliers | seconds |"
-    print(header + "\n|---|---|---|---|---|---|---|---|", flush=True)
+    header = (
+        "| scene | pipeline | keypoints/image | registered | 3D points | track length | reprojection (px) "
+        "| inliers | seconds |"
+    )
+    print(header + "\n|---|---|---|---|---|---|---|---|---|", flush=True)
     for scene in args.scenes:
         summaries = {p: PIPELINES[p](scene / "images", args.out / scene.name / p) for p in args.pipelines}
-        rows = [row(scene.name, LABELS[p], s) for p, s in summaries.items()]
-        if len(summaries) == 2:
-            ratio = summaries["mrdesc"].points / max(summaries["colmap-sift"].points, 1)
-            rows.append(f"| {scene.name} | ratio of 3D points | | {ratio:.2f}x | | | | |")
+        rows = [
+            row(scene.name, LABELS[p], s, keypoints_per_image(args.out / scene.name / p / "database.db"))
+            for p, s in summaries.items()
+        ]
+        if "colmap-sift" in summaries:
+            for p in [p for p in summaries if p != "colmap-sift"]:
+                ratio = summaries[p].points / max(summaries["colmap-sift"].points, 1)
+                rows.append(f"| {scene.name} | 3D points of {LABELS[p]} / COLMAP SIFT | | | {ratio:.2f}x | | | | |")
         print("\n".join(rows), flush=True)
         if args.markdown:
             with open(args.markdown, "a") as f:

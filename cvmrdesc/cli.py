@@ -36,10 +36,14 @@ def _parser() -> argparse.ArgumentParser:
     engine.add_argument("--quiet", action="store_true", help="no progress bars")
     extract = argparse.ArgumentParser(add_help=False)
     extract.add_argument("--num-keypoints", type=int, help="keypoints per image, at most (default 8192)")
-    extract.add_argument("--contrast-threshold", type=float, help="SIFT's contrast threshold (default 0.02, COLMAP's)")
+    extract.add_argument(
+        "--contrast-threshold",
+        type=float,
+        help="SIFT's contrast threshold in OpenCV's convention (default 0.01, half COLMAP's)",
+    )
     extract.add_argument(
         "--detector",
-        help="keypoint detector: sift (default, OpenCV's), colmap-sift (COLMAP's own SIFT keypoints) or orb",
+        help="keypoint detector: colmap-sift (default: COLMAP's own SIFT keypoints), sift (OpenCV's) or orb",
     )
     extract.add_argument("--precision", choices=("auto", "fp32", "fp16", "int8"), help="shipped model to run")
     extract.add_argument("--batch-size", type=int, help="patches per inference call")

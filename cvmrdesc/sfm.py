@@ -46,12 +46,14 @@ from cvmrdesc.runtime import PRECISIONS, check_integer, check_real
 LOG = logging.getLogger("cvmrdesc.sfm")
 
 DEFAULT_CONF = {
-    # SIFT's contrast threshold 0.02 is COLMAP's peak threshold (0.02 / 3 per octave layer): OpenCV's 0.04
-    # keeps a third of COLMAP's keypoints on sceaux-castle (3,662 against 11,403)
+    # chosen on training-side sets (docs/RESULTS.md): COLMAP's own keypoints gave more 3D points than
+    # OpenCV's SIFT (sceaux-castle 11,807 against 9,664; temple-ring 8,003 against 7,395), and half
+    # COLMAP's contrast threshold (0.01 in OpenCV's convention, COLMAP's peak threshold 0.02 / 3 = 0.0067
+    # becomes 0.0033) more again (14,015; 10,122), as MRDesc still matches the fainter blobs
     "extract": {
         "num_keypoints": 8192,
-        "detector": "sift",
-        "contrast_threshold": 0.02,
+        "detector": "colmap-sift",
+        "contrast_threshold": 0.01,
         "precision": "auto",
         "batch_size": 32,
     },
