@@ -135,9 +135,25 @@ def rotation_matrices(theta: np.ndarray | float) -> np.ndarray:
     return np.stack([np.stack([cos, -sin], -1), np.stack([sin, cos], -1)], -2)
 
 
+def symmetric_eigen(matrices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eigen-decomposition of (N, 2, 2) symmetric positive definite matrices, in closed form.
+
+    ``np.linalg.eigh`` calls LAPACK once per matrix, which costs more than the arithmetic on a 2 x 2.
+
+    Returns:
+        values (N, 2) float64, larger first, and rotations (N, 2, 2) whose columns are the matching
+        unit eigenvectors: ``matrices == rotations @ diag(values) @ rotations.T``.
+    """
+    a, b, c = matrices[:, 0, 0], matrices[:, 0, 1], matrices[:, 1, 1]
+    larger = (a + c) / 2 + np.hypot((a - c) / 2, b)
+    # the smaller as det / larger: mean - radius would cancel when the two differ by orders of magnitude
+    values = np.stack([larger, (a * c - b * b) / larger], -1)
+    return values, rotation_matrices(0.5 * np.arctan2(2 * b, a - c))
+
+
 def _symmetric_power(matrices: np.ndarray, power: float) -> np.ndarray:
     """(N, 2, 2) symmetric positive definite -> their ``power``-th matrix power."""
-    values, vectors = np.linalg.eigh(matrices)
+    values, vectors = symmetric_eigen(matrices)
     return (vectors * values[:, None, :] ** power) @ vectors.transpose(0, 2, 1)
 
 
@@ -229,7 +245,7 @@ class PatchSampler:
         out = np.empty((n, side, side), np.float32)
         if n == 0:
             return out
-        spacing = np.sqrt(np.abs(np.linalg.det(linear)))
+        spacing = np.sqrt(np.abs(linear[:, 0, 0] * linear[:, 1, 1] - linear[:, 0, 1] * linear[:, 1, 0]))
         level = np.floor(np.log2(np.maximum(spacing, 1e-12)) + 0.5) - finer
         level = np.clip(level, 0, self._max_level).astype(int)
         factor = 2.0**level  # pyrDown's pixel i sits on pixel 2i of the level below
@@ -272,7 +288,8 @@ class PatchSampler:
         spacing = _SHAPE_EXTENT * sigma / r  # image pixels per grid pixel
         g, dg = _gaussian_kernels(_SHAPE_DERIVATIVE * r / _SHAPE_EXTENT, m)
         t = np.arange(-r, r + 1) / (_SHAPE_INTEGRATION * r / _SHAPE_EXTENT)
-        window = np.exp(-0.5 * (t[:, None] ** 2 + t[None, :] ** 2)).astype(np.float32)
+        # the window's square root weights each gradient once, so the moments are dot products of rows
+        root_window = np.exp(-0.25 * (t[:, None] ** 2 + t[None, :] ** 2)).astype(np.float32)
         limit = np.sqrt(self.max_anisotropy)  # det 1: axis ratio = largest eigenvalue squared
         side = 2 * (r + m) + 1
         for _ in range(self.shape_iterations):
@@ -281,20 +298,22 @@ class PatchSampler:
             # would bias the shapes toward round (an 8 x 4 blob measured 1.74:1, 1.93:1 one level finer)
             stack = self._warp(x, y, spacing[:, None, None] * shapes, side, finer=1).reshape(n * side, side)
             gx, gy = (
-                cv2.sepFilter2D(stack, cv2.CV_32F, kx, ky).reshape(n, side, side)[:, m:-m, m:-m]
+                (
+                    cv2.sepFilter2D(stack, cv2.CV_32F, kx, ky).reshape(n, side, side)[:, m:-m, m:-m] * root_window
+                ).reshape(n, -1)
                 for kx, ky in ((dg, g), (g, dg))
             )
             moment = np.empty((n, 2, 2))
-            moment[:, 0, 0] = (window * gx * gx).sum((1, 2))
-            moment[:, 0, 1] = moment[:, 1, 0] = (window * gx * gy).sum((1, 2))
-            moment[:, 1, 1] = (window * gy * gy).sum((1, 2))
-            det = np.linalg.det(moment)
+            moment[:, 0, 0] = np.einsum("ij,ij->i", gx, gx)
+            moment[:, 0, 1] = moment[:, 1, 0] = np.einsum("ij,ij->i", gx, gy)
+            moment[:, 1, 1] = np.einsum("ij,ij->i", gy, gy)
+            det = moment[:, 0, 0] * moment[:, 1, 1] - moment[:, 0, 1] ** 2
             textured = det > 1e-12 * np.maximum(np.trace(moment, axis1=1, axis2=2), 1e-30) ** 2
             moment[textured] /= np.sqrt(det[textured])[:, None, None]
             moment[~textured] = np.eye(2)  # flat or one-directional: keep the current shape
             # the region's gradients are isotropic once mapped through shape @ moment^(-1/2)
             updated = shapes @ _symmetric_power(moment, -0.5)
-            values, vectors = np.linalg.eigh(updated @ updated.transpose(0, 2, 1))
+            values, vectors = symmetric_eigen(updated @ updated.transpose(0, 2, 1))
             values = np.sqrt(np.maximum(values, 1e-12))
             values /= np.sqrt(values.prod(-1, keepdims=True))
             values = np.clip(values, 1 / limit, limit)

@@ -2,7 +2,7 @@ import cv2
 import numpy as np
 import pytest
 
-from cvmrdesc.patches import PATCH_SIZE, PatchSampler, keypoint_geometry, to_gray_float
+from cvmrdesc.patches import PATCH_SIZE, PatchSampler, keypoint_geometry, symmetric_eigen, to_gray_float
 
 
 def test_to_gray_float_depths_and_channels(photo):
@@ -119,6 +119,18 @@ def test_chunking_and_order_do_not_change_patches(photo, max_anisotropy, monkeyp
     np.testing.assert_array_equal(sampler(geo[100:132], shapes[100:132]), all_at_once[100:132])
     monkeypatch.setattr(cvmrdesc.patches, "_SHAPE_CHUNK", 96)  # estimated in 9 chunks
     np.testing.assert_array_equal(sampler.affine_shapes(geo), shapes)
+
+
+def test_symmetric_eigen_matches_numpy():
+    rng = np.random.default_rng(3)
+    root = rng.normal(size=(500, 2, 2))
+    spd = root @ root.transpose(0, 2, 1) + 1e-3 * np.eye(2)
+    spd[:3] = [np.diag([2.0, 2.0]), np.diag([1.0, 5.0]), [[1.0, 0.999999], [0.999999, 1.0]]]  # round, ill-conditioned
+    values, vectors = symmetric_eigen(spd)
+    np.testing.assert_allclose(values, np.linalg.eigvalsh(spd)[:, ::-1], rtol=1e-9)
+    np.testing.assert_allclose(vectors @ vectors.transpose(0, 2, 1), np.tile(np.eye(2), (500, 1, 1)), atol=1e-12)
+    rebuilt = (vectors * values[:, None, :]) @ vectors.transpose(0, 2, 1)
+    np.testing.assert_allclose(rebuilt, spd, rtol=0, atol=1e-12 * np.abs(spd).max())
 
 
 def _blob(width: float, height: float, degrees: float) -> tuple[np.ndarray, np.ndarray]:
