@@ -75,6 +75,20 @@ def best_time(fn, repeat: int) -> float:
     return min(times)
 
 
+def interleaved_best_times(fns: dict, repeat: int) -> dict[str, float]:
+    """Least seconds of each function over ``repeat`` rounds that run every function once in turn, so
+    a load that comes and goes (another process, a noisy neighbour) weighs on every describer alike."""
+    for fn in fns.values():
+        fn()  # warm-up
+    best = dict.fromkeys(fns, float("inf"))
+    for _ in range(repeat):
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            best[name] = min(best[name], time.perf_counter() - start)
+    return best
+
+
 def stage_split(extractor: MRDescExtractor, image: np.ndarray, keypoints, repeat: int) -> dict:
     """Seconds for each stage of compute(), run the way compute() runs them; ``shape_s`` is the part of
     ``sampling_s`` spent estimating affine shapes."""
@@ -173,8 +187,8 @@ def main() -> None:
     for n in args.keypoints:
         keypoints = cv2.SIFT_create(n).detect(image, None)[:n]
         row = {"keypoints": len(keypoints)}
-        for name, describer in found.items():
-            seconds = best_time(lambda d=describer, k=keypoints: d.compute(image, k), args.repeat)
+        runs = {name: (lambda d=describer, k=keypoints: d.compute(image, k)) for name, describer in found.items()}
+        for name, seconds in interleaved_best_times(runs, args.repeat).items():
             row[name] = {"ms_per_image": seconds * 1000, "descriptors_per_s": len(keypoints) / seconds}
         rate = {name: row[name]["descriptors_per_s"] for name in found}
         print(f"{len(keypoints)} keypoints:")
