@@ -15,23 +15,15 @@ import argparse
 import time
 from pathlib import Path
 
-import h5py
 import numpy as np
 
 from benchmarks.machine import cpu_description
 from cvmrdesc import sfm
-
-
-def datasets(path: Path) -> dict[str, np.ndarray]:
-    """Every dataset of an HDF5 file by its path."""
-    found = {}
-    with h5py.File(path, "r") as f:
-        f.visititems(lambda name, item: found.setdefault(name, item[()]) if isinstance(item, h5py.Dataset) else None)
-    return found
+from cvmrdesc.features_io import read_datasets
 
 
 def identical(a: Path, b: Path) -> bool:
-    left, right = datasets(a), datasets(b)
+    left, right = read_datasets(a), read_datasets(b)
     return left.keys() == right.keys() and all(np.array_equal(left[k], right[k]) for k in left)
 
 

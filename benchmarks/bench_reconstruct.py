@@ -52,7 +52,10 @@ def mrdesc(image_dir: Path, out: Path) -> sfm.Summary:
 def mrdesc_on_colmaps_keypoints(image_dir: Path, out: Path) -> sfm.Summary:
     """MRDesc on exactly the keypoints of COLMAP's pipeline (its detector at its own threshold): the
     descriptor alone makes the difference."""
-    conf = {"extract": {"detector": "colmap-sift", "contrast_threshold": 0.02}}
+    options = pycolmap.SiftExtractionOptions()
+    conf = {
+        "extract": {"detector": "colmap-sift", "contrast_threshold": options.peak_threshold * options.octave_resolution}
+    }
     return sfm.reconstruct(image_dir, out, conf, progress=False)[1]
 
 

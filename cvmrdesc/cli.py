@@ -35,7 +35,11 @@ def _parser() -> argparse.ArgumentParser:
     engine.add_argument("--overwrite", action="store_true", help="replace an existing output instead of resuming")
     engine.add_argument("--quiet", action="store_true", help="no progress bars")
     extract = argparse.ArgumentParser(add_help=False)
-    extract.add_argument("--num-keypoints", type=int, help="keypoints per image, at most (default 8192)")
+    extract.add_argument(
+        "--num-keypoints",
+        type=int,
+        help="keypoints per image (default 8192; colmap-sift exceeds it as COLMAP does: whole octaves, 2 orientations)",
+    )
     extract.add_argument(
         "--contrast-threshold",
         type=float,

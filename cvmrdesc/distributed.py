@@ -38,8 +38,16 @@ def _progress(items, total: int, label: str, enabled: bool):
     return tqdm(items, total=total, desc=label, unit=label.split()[-1], disable=not enabled)
 
 
+CHUNKS_PER_WORKER = 4  # so a small collection still keeps every worker busy, and a slow chunk hides
+
+
 def _chunks(pairs: Sequence, size: int = PAIRS_PER_CHUNK) -> list[Sequence]:
     return [pairs[k : k + size] for k in range(0, len(pairs), size)]
+
+
+def chunk_size(pairs: int, workers: int) -> int:
+    """Pairs per Ray task: about :data:`CHUNKS_PER_WORKER` tasks per worker, 1 to :data:`PAIRS_PER_CHUNK`."""
+    return max(1, min(PAIRS_PER_CHUNK, -(-pairs // (CHUNKS_PER_WORKER * workers))))
 
 
 class LocalEngine:
@@ -121,9 +129,7 @@ class RayEngine:
 
     def match(self, matcher, pairs: Sequence[tuple[str, str]], progress: bool) -> Iterator[tuple]:
         task = self.ray.remote(num_cpus=1)(lambda m, chunk: m(chunk))
-        # about four chunks per worker, so a small collection still keeps every worker busy
-        size = max(1, min(PAIRS_PER_CHUNK, -(-len(pairs) // (4 * self.workers))))
-        pending = [task.remote(matcher, chunk) for chunk in _chunks(pairs, size)]
+        pending = [task.remote(matcher, chunk) for chunk in _chunks(pairs, chunk_size(len(pairs), self.workers))]
         bar = _progress(None, len(pairs), "matching pairs", progress)
         try:
             while pending:

@@ -148,6 +148,14 @@ def read_stamps(path: str | Path) -> dict[str, str]:
         return _stamps_in(f)
 
 
+def read_datasets(path: str | Path) -> dict[str, np.ndarray]:
+    """Every dataset of an HDF5 file by its path inside it (to compare two files whole)."""
+    found = {}
+    with h5py.File(path, "r") as f:
+        f.visititems(lambda name, item: found.update({name: item[()]}) if isinstance(item, h5py.Dataset) else None)
+    return found
+
+
 def keypoint_counts(path: str | Path) -> dict[str, int]:
     """Keypoints per image of a features file, read without loading the descriptors."""
     with h5py.File(path, "r") as f:
@@ -214,6 +222,19 @@ class ResumableH5:
                 self.stamps.update(_stamps_in(f))
         for keys, stamps, _ in self._read_parts():
             self.stamps.update(zip(keys, stamps))
+
+    @staticmethod
+    def recorded_config(path: str | Path) -> dict | None:
+        """The settings a run on ``path`` would resume with: its unmerged parts' or the file's (None if
+        neither records any)."""
+        path = Path(path)
+        record = path.with_name(path.name + ".parts") / "config.json"
+        if record.is_file():
+            return json.loads(json.loads(record.read_text())["config"])
+        if path.is_file():
+            stored = read_config(path)
+            return json.loads(stored) if stored else None
+        return None
 
     def _refuse(self, stored: str, where: Path) -> None:
         raise OutputExistsError(

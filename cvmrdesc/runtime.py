@@ -5,10 +5,11 @@ version) in its ONNX metadata, so the runtime never hard-codes the training set-
 
 The package ships the network three times, all with float32 input and output: ``mrdesc.onnx``
 (fp32), ``mrdesc-fp16.onnx`` (fp16 weights and arithmetic, for GPUs) and ``mrdesc-int8.onnx``
-(statically quantized, QDQ). ``precision="auto"`` takes fp16 under the CUDA provider; on the CPU it
-times fp32 and int8 on this machine once per process and takes int8 only where it is clearly faster
-(:func:`fastest_cpu_precision`; on the development machines it never was). :class:`OpenVINOSession`
-runs the same files on OpenVINO (optional).
+(statically quantized, QDQ). ``precision="auto"`` takes fp16 under the CUDA provider; under the CPU
+provider it times fp32 and int8 on this machine once per process and takes int8 only where it is
+clearly faster (:func:`fastest_cpu_precision`; at 2 threads on the development machines int8 was
+slower, at 1 thread it once measured 1.22x faster). :class:`OpenVINOSession` runs the same files on
+OpenVINO (optional).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import json
 import math
 import numbers
 import os
+import threading
 import time
 import warnings
 from collections.abc import Callable
@@ -89,7 +91,8 @@ def default_model_path(precision: str = "fp32") -> Path:
 
 
 def resolve_precision(precision: str, providers: list[str]) -> str:
-    """``auto`` -> fp16 when the CUDA provider leads ``providers``, else fp32; other values pass through."""
+    """``auto`` -> fp16 when the CUDA provider leads ``providers``, else fp32 (which the CPU provider then
+    times against int8, :func:`fastest_cpu_precision`); other values pass through."""
     if not isinstance(precision, str) or precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     if precision != "auto":
@@ -102,6 +105,7 @@ def resolve_precision(precision: str, providers: list[str]) -> str:
 INT8_MARGIN = 1.15
 _TIMING_PATCHES = 64
 _fastest: dict[tuple, str] = {}
+_fastest_lock = threading.Lock()  # extractors built at once in threads would time each other
 
 
 def _seconds_per_batch(session: ort.InferenceSession, patches: np.ndarray, repeat: int = 3) -> float:
@@ -117,16 +121,23 @@ def _seconds_per_batch(session: ort.InferenceSession, patches: np.ndarray, repea
 
 def fastest_cpu_precision(options: ort.SessionOptions, providers: list[str]) -> str:
     """``fp32`` or ``int8``: whichever shipped model runs a batch of patches faster here, int8 only when
-    at least :data:`INT8_MARGIN` times faster. Measured once per process for each providers and thread
-    count (about 0.3 s on 2 cores), then remembered."""
+    at least :data:`INT8_MARGIN` times faster (fp32 when the int8 file is not installed). Measured once
+    per process for each providers and thread count (about 0.3 s on 2 cores), then remembered."""
+    if not default_model_path("int8").is_file():
+        return "fp32"
     key = (tuple(providers), options.intra_op_num_threads)
-    if key not in _fastest:
-        sessions = {p: _open(default_model_path(p), options, providers) for p in ("fp32", "int8")}
-        size = int(sessions["fp32"].get_inputs()[0].shape[-1])
-        patches = np.random.default_rng(0).random((_TIMING_PATCHES, 1, size, size), dtype=np.float32)
-        seconds = {precision: _seconds_per_batch(session, patches) for precision, session in sessions.items()}
-        _fastest[key] = "int8" if seconds["int8"] * INT8_MARGIN < seconds["fp32"] else "fp32"
-    return _fastest[key]
+    with _fastest_lock:
+        if key not in _fastest:
+            _fastest[key] = _time_cpu_precisions(options, providers)
+        return _fastest[key]
+
+
+def _time_cpu_precisions(options: ort.SessionOptions, providers: list[str]) -> str:
+    sessions = {p: _open(default_model_path(p), options, providers) for p in ("fp32", "int8")}
+    size = int(sessions["fp32"].get_inputs()[0].shape[-1])
+    patches = np.random.default_rng(0).random((_TIMING_PATCHES, 1, size, size), dtype=np.float32)
+    seconds = {precision: _seconds_per_batch(session, patches) for precision, session in sessions.items()}
+    return "int8" if seconds["int8"] * INT8_MARGIN < seconds["fp32"] else "fp32"
 
 
 @dataclass(frozen=True)
@@ -202,7 +213,7 @@ class DescriptorSession:
         options.intra_op_num_threads = check_threads(num_threads)
         options.inter_op_num_threads = 1
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        if model_path is None and precision == "auto" and resolved == "fp32":
+        if model_path is None and precision == "auto" and providers[0] == "CPUExecutionProvider":
             resolved = fastest_cpu_precision(options, providers)
             path = default_model_path(resolved)
         self.session = _open(path, options, providers)

@@ -41,7 +41,7 @@ from cvmrdesc.features_io import (
 )
 from cvmrdesc.files import ImageReadError, atomic_dir, check_output, list_images, read_image
 from cvmrdesc.matching import mutual_nearest
-from cvmrdesc.runtime import PRECISIONS, check_integer, check_real
+from cvmrdesc.runtime import MODEL_FILES, PRECISIONS, check_integer, check_real
 
 LOG = logging.getLogger("cvmrdesc.sfm")
 
@@ -63,8 +63,10 @@ DEFAULT_CONF = {
 
 
 class ColmapSift:
-    """COLMAP's own SIFT detector (pycolmap, CPU) behind OpenCV's ``detect``: the keypoints of COLMAP's
-    default pipeline, so MRDesc and COLMAP's descriptor can be compared on the very same points.
+    """COLMAP's own SIFT detector (pycolmap, on the CPU) behind OpenCV's ``detect``: the keypoints of
+    COLMAP's default pipeline for images up to its 3,200 px (larger ones it would first downscale;
+    here every image is detected at full size), so MRDesc and COLMAP's descriptor can be compared on
+    the very same points.
 
     Conversions, measured against OpenCV's SIFT on fountain-P11 (6,056 keypoints found by both within
     1 px): COLMAP's pixel centres sit at +0.5, so ``pt = (x, y) - 0.5`` (OpenCV's own positions are a
@@ -80,14 +82,25 @@ class ColmapSift:
 
     def __init__(self, num_keypoints: int, contrast_threshold: float):
         options = pycolmap.FeatureExtractionOptions()
-        options.use_gpu = False
-        options.max_image_size = -1  # the whole image, as its pixels are described
         options.sift.max_num_features = num_keypoints
         options.sift.peak_threshold = contrast_threshold / options.sift.octave_resolution
-        self._extractor = pycolmap.FeatureExtractor.create(options)
+        # the device decides, not use_gpu: SiftGPU's keypoints differ from the CPU's, and Ray actors
+        # would compete for one GPU
+        self._extractor = pycolmap.FeatureExtractor.create(options, pycolmap.Device.cpu)
 
     def detect(self, image: np.ndarray, mask: np.ndarray | None = None) -> list[cv2.KeyPoint]:
-        """(H, W) uint8 image -> keypoints (where ``mask`` is non-zero, when given)."""
+        """Keypoints of an (H, W) grey or (H, W, 3) BGR / (H, W, 4) BGRA uint8 image.
+
+        ``mask`` (H, W), when given, keeps the keypoints on its non-zero pixels; it applies after
+        COLMAP's ``max_num_features`` has chosen them (OpenCV's SIFT fills its count inside the mask).
+
+        Raises:
+            ValueError: ``mask`` is not the image's size.
+        """
+        if image.ndim == 3:
+            image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY if image.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+        if mask is not None and mask.shape[:2] != image.shape[:2]:
+            raise ValueError(f"mask is {mask.shape[:2]}, the image {image.shape[:2]}: they must be the same size")
         points, _ = self._extractor.extract_from_uint8_array(np.ascontiguousarray(image))
         keypoints = [
             cv2.KeyPoint(p.x - 0.5, p.y - 0.5, 2.0 * p.compute_scale(), np.rad2deg(p.compute_orientation()) % 360.0)
@@ -282,6 +295,11 @@ def extract(
         raise ValueError(f"no images found in {image_dir}")
     check_output(features_path, inputs=[image_dir, *(image_dir / n for n in names)], overwrite=True)
     runner = make_engine(engine, ray_address)
+    if conf["extract"]["precision"] == "auto" and not overwrite:
+        # auto is timed on this machine: a resumed or extended file keeps the precision it was begun with
+        recorded = ResumableH5.recorded_config(features_path) or {}
+        if recorded.get("precision") in MODEL_FILES:
+            conf["extract"]["precision"] = recorded["precision"]
     config = extraction_config(conf["extract"])
     stamps = {name: image_stamp(image_dir / name) for name in names}
     skipped = []

@@ -59,9 +59,22 @@ def test_auto_on_the_cpu_takes_int8_only_when_measured_clearly_faster(monkeypatc
     assert len(measured) == 4
 
 
-def test_auto_on_this_cpu_is_one_of_the_cpu_models():
-    assert DescriptorSession(num_threads=1).precision in ("fp32", "int8")
+def test_auto_without_the_int8_file_is_fp32_untimed(monkeypatch, tmp_path):
+    shipped = runtime.default_model_path
+    monkeypatch.setattr(
+        runtime, "default_model_path", lambda p="fp32": tmp_path / "no.onnx" if p == "int8" else shipped(p)
+    )
+    monkeypatch.setattr(runtime, "_fastest", {})
+    monkeypatch.setattr(runtime, "_seconds_per_batch", lambda *args: pytest.fail("timed without an int8 model"))
+    assert DescriptorSession(num_threads=1).precision == "fp32"
+
+
+def test_auto_is_timed_only_for_the_shipped_models_under_the_cpu_provider(monkeypatch):
+    monkeypatch.setattr(runtime, "fastest_cpu_precision", lambda *args: pytest.fail("timed"))
     assert DescriptorSession(num_threads=1, precision="fp32").precision == "fp32"
+    assert (
+        DescriptorSession(model_path=runtime.default_model_path("int8"), num_threads=1).path.name == "mrdesc-int8.onnx"
+    )
 
 
 def test_default_providers_end_with_cpu():

@@ -1,5 +1,6 @@
 """The COLMAP pipeline of cvmrdesc.sfm: hloc files, resumable extraction, matching, mapping, CLI, Ray."""
 
+import json
 import shutil
 
 import cv2
@@ -8,9 +9,19 @@ import numpy as np
 import pycolmap
 import pytest
 
-from cvmrdesc import sfm
+from cvmrdesc import runtime, sfm
 from cvmrdesc.cli import main
-from cvmrdesc.features_io import Features, ResumableH5, match_arrays, names_to_pair, read_features, read_matches
+from cvmrdesc.distributed import CHUNKS_PER_WORKER, PAIRS_PER_CHUNK, chunk_size
+from cvmrdesc.features_io import (
+    Features,
+    ResumableH5,
+    match_arrays,
+    names_to_pair,
+    read_config,
+    read_datasets,
+    read_features,
+    read_matches,
+)
 from cvmrdesc.files import OutputExistsError
 from cvmrdesc.matching import mutual_nearest
 from tests.helpers import render_corner_scene
@@ -188,10 +199,36 @@ def test_colmap_keypoints_respect_the_mask_and_the_count(photo):
     assert 0 < len(left) < len(everywhere) and all(k.pt[0] < 256 for k in left)
 
 
-def test_reconstruct_on_colmaps_keypoints(tmp_path, corner):
-    conf = {"extract": {"num_keypoints": 800, "detector": "colmap-sift"}}
+def test_reconstruct_on_opencvs_sift_keypoints(tmp_path, corner):
+    conf = {"extract": {"num_keypoints": 800, "detector": "sift", "contrast_threshold": 0.02}}
     _, summary = sfm.reconstruct(corner, tmp_path / "out", conf, progress=False)
     assert summary.registered == 6 and summary.points > 300 and summary.mean_reprojection_error < 1.0
+
+
+def test_colmap_keypoints_of_colour_images_and_a_mask_of_another_size(photo):
+    detector = sfm.ColmapSift(500, 0.02)
+    grey = [(k.pt, k.size) for k in detector.detect(photo)]
+    assert [(k.pt, k.size) for k in detector.detect(cv2.cvtColor(photo, cv2.COLOR_GRAY2BGR))] == grey
+    with pytest.raises(ValueError, match="mask is"):
+        detector.detect(photo, np.ones((100, 100), np.uint8))
+
+
+def test_auto_precision_of_an_extended_file_stays_the_recorded_one(tmp_path, corner, monkeypatch):
+    images = tmp_path / "images"
+    images.mkdir()
+    for source in sorted(corner.iterdir())[:2]:
+        shutil.copy(source, images / source.name)
+    features = tmp_path / "features.h5"
+    sfm.extract(images, features, FEW, progress=False)
+    begun = json.loads(read_config(features))["precision"]
+    other = "int8" if begun == "fp32" else "fp32"
+    monkeypatch.setattr(runtime, "fastest_cpu_precision", lambda options, providers: other)
+    third = sorted(corner.iterdir())[2]
+    shutil.copy(third, images / third.name)
+    names, _ = sfm.extract(images, features, FEW, progress=False)  # timing now says otherwise
+    assert len(names) == 3 and json.loads(read_config(features))["precision"] == begun
+    sfm.extract(images, tmp_path / "fresh.h5", FEW, progress=False)
+    assert json.loads(read_config(tmp_path / "fresh.h5"))["precision"] == other
 
 
 def test_reconstruct_global_single_camera(tmp_path, corner):
@@ -214,13 +251,13 @@ def test_cli(tmp_path, corner, capsys):
     assert "9 image pairs in the file" in capsys.readouterr().out
 
 
-def _datasets(path):
-    out = {}
-    with h5py.File(path) as f:
-        f.visititems(
-            lambda name, item: out.update({name: np.asarray(item)}) if isinstance(item, h5py.Dataset) else None
-        )
-    return out
+@pytest.mark.parametrize(
+    ("pairs", "workers", "size"), [(0, 2, 1), (1, 2, 1), (5, 2, 1), (55, 2, 7), (55, 1, 14), (100_000, 2, 256)]
+)
+def test_ray_chunks_keep_every_worker_busy(pairs, workers, size):
+    assert chunk_size(pairs, workers) == size
+    chunks = -(-pairs // size)
+    assert pairs == 0 or chunks >= min(pairs, CHUNKS_PER_WORKER * workers) or size == PAIRS_PER_CHUNK
 
 
 def test_ray_engine_gives_the_local_engines_files(tmp_path, corner):
@@ -236,7 +273,7 @@ def test_ray_engine_gives_the_local_engines_files(tmp_path, corner):
     finally:
         ray.shutdown()
     for name in ("features.h5", "matches.h5"):
-        local, remote = _datasets(tmp_path / "local" / name), _datasets(tmp_path / "ray" / name)
+        local, remote = read_datasets(tmp_path / "local" / name), read_datasets(tmp_path / "ray" / name)
         assert local.keys() == remote.keys() and len(local) > 0
         assert all(np.array_equal(local[k], remote[k]) for k in local)
 
