@@ -4,8 +4,9 @@
 
 Each SCENE_DIR holds its images in ``images/``. Both pipelines map incrementally with one camera per
 image (SIMPLE_RADIAL); COLMAP's side is pycolmap's defaults otherwise: its SIFT (8,192 features),
-exhaustive matching with its verification. ``mrdesc-colmap-keypoints`` runs MRDesc on COLMAP's very
-keypoints (its detector at its own threshold). Prints keypoints per image, registered images, 3D
+exhaustive matching with its verification. ``mrdesc-colmap-keypoints`` runs MRDesc on COLMAP's
+keypoints (its detector at its own threshold, on OpenCV's grey image, so the counts differ slightly
+from COLMAP's own run). Prints keypoints per image, registered images, 3D
 points, track length, reprojection error and the seconds of each stage, with the CPU named.
 """
 
@@ -50,8 +51,8 @@ def mrdesc(image_dir: Path, out: Path) -> sfm.Summary:
 
 
 def mrdesc_on_colmaps_keypoints(image_dir: Path, out: Path) -> sfm.Summary:
-    """MRDesc on exactly the keypoints of COLMAP's pipeline (its detector at its own threshold): the
-    descriptor alone makes the difference."""
+    """MRDesc on the keypoints of COLMAP's pipeline (its detector at its own threshold): nearly only the
+    descriptor differs."""
     options = pycolmap.SiftExtractionOptions()
     conf = {
         "extract": {"detector": "colmap-sift", "contrast_threshold": options.peak_threshold * options.octave_resolution}
