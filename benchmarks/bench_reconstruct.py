@@ -13,9 +13,7 @@ points, track length, reprojection error and the seconds of each stage, with the
 from __future__ import annotations
 
 import argparse
-import sqlite3
 import time
-from contextlib import closing
 from pathlib import Path
 
 import pycolmap
@@ -69,8 +67,8 @@ LABELS = {
 
 
 def keypoints_per_image(database: Path) -> float:
-    with closing(sqlite3.connect(f"file:{database}?mode=ro", uri=True)) as connection:
-        return connection.execute("SELECT AVG(rows) FROM keypoints").fetchone()[0] or 0.0
+    with pycolmap.Database.open(database) as db:
+        return db.num_keypoints() / max(db.num_images(), 1)
 
 
 def row(scene: str, pipeline: str, s: sfm.Summary, keypoints: float) -> str:

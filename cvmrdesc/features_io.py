@@ -182,6 +182,20 @@ def read_matches(path: str | Path, name0: str, name1: str) -> np.ndarray:
     raise KeyError(f"{path} holds no matches of {name0!r} and {name1!r}")
 
 
+PARTS_RECORD = "config.json"  # beside the parts: the settings they were made with
+
+
+def _parts_folder(path: Path) -> Path:
+    """Where :class:`ResumableH5` keeps the unmerged parts of ``path``."""
+    return path.with_name(path.name + ".parts")
+
+
+def _parts_record(path: Path) -> dict | None:
+    """``{"config": JSON text, "fresh": bool}`` of the unmerged parts of ``path``, None without parts."""
+    record = _parts_folder(path) / PARTS_RECORD
+    return json.loads(record.read_text()) if record.is_file() else None
+
+
 class ResumableH5:
     """An HDF5 file of named groups of arrays, added a few groups at a time, safe to kill at any moment.
 
@@ -204,12 +218,12 @@ class ResumableH5:
 
     def __init__(self, path: str | Path, config: dict, overwrite: bool = False):
         self.path = Path(path)
-        self.parts = self.path.with_name(self.path.name + ".parts")
+        self.parts = _parts_folder(self.path)
         self.config = json.dumps(config, sort_keys=True)
-        recorded = self._parts_record()
+        recorded = _parts_record(self.path)
         if recorded is not None and json.loads(recorded["config"]) != config:
             if not overwrite:
-                self._refuse(recorded["config"], self.parts / "config.json")
+                self._refuse(recorded["config"], self.parts / PARTS_RECORD)
             shutil.rmtree(self.parts)
             recorded = None
         # a fresh run replaces the file; a killed fresh run's parts still say so
@@ -228,9 +242,9 @@ class ResumableH5:
         """The settings a run on ``path`` would resume with: its unmerged parts' or the file's (None if
         neither records any)."""
         path = Path(path)
-        record = path.with_name(path.name + ".parts") / "config.json"
-        if record.is_file():
-            return json.loads(json.loads(record.read_text())["config"])
+        record = _parts_record(path)
+        if record is not None:
+            return json.loads(record["config"])
         if path.is_file():
             stored = read_config(path)
             return json.loads(stored) if stored else None
@@ -240,10 +254,6 @@ class ResumableH5:
         raise OutputExistsError(
             f"{where} was made with other settings ({stored}, now {self.config}): pass --overwrite to start again"
         )
-
-    def _parts_record(self) -> dict | None:
-        record = self.parts / "config.json"
-        return json.loads(record.read_text()) if record.is_file() else None
 
     def _read_parts(self) -> Iterator[tuple[list[str], list[str], list[dict[str, np.ndarray]]]]:
         parts = sorted(p for p in self.parts.glob("*.npz") if not p.name.startswith("."))  # not temporaries
@@ -264,9 +274,9 @@ class ResumableH5:
         """Store ``(key, arrays, stamp)`` groups as one part (whole, until :meth:`close` merges it)."""
         if not groups:
             return
-        if not (self.parts / "config.json").is_file():
+        if not (self.parts / PARTS_RECORD).is_file():
             self.parts.mkdir(parents=True, exist_ok=True)
-            with atomic_file(self.parts / "config.json", overwrite=True) as partial:
+            with atomic_file(self.parts / PARTS_RECORD, overwrite=True) as partial:
                 partial.write_text(json.dumps({"config": self.config, "fresh": self.fresh}))
         arrays = {f"{i}/{name}": array for i, (_, group, _) in enumerate(groups) for name, array in group.items()}
         keys = [key for key, _, _ in groups]
