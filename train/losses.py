@@ -1,10 +1,12 @@
-"""Contrastive loss (Hadsell et al.; margin 2 as in Mitra et al.) with non-matching pairs mined in the batch."""
+"""The training losses on in-batch distances: contrastive (Hadsell et al.; margin 2 as in Mitra et al.) and
+HardNet's triplet margin loss (Mishchuk et al.; margin 1 on unit-length descriptors)."""
 
 from __future__ import annotations
 
 import torch
 
 MARGIN = 2.0
+TRIPLET_MARGIN = 1.0
 
 
 def contrastive_loss(positive: torch.Tensor, negative: torch.Tensor, margin: float = MARGIN) -> torch.Tensor:
@@ -16,6 +18,16 @@ def contrastive_loss(positive: torch.Tensor, negative: torch.Tensor, margin: flo
     """
     terms = torch.cat([positive.pow(2), (margin - negative).clamp(min=0).pow(2)])
     return terms.mean()
+
+
+def triplet_margin_loss(positive: torch.Tensor, hardest: torch.Tensor, margin: float = TRIPLET_MARGIN) -> torch.Tensor:
+    """Mean over matching pairs of ``max(0, margin + d_i - n_i)`` (HardNet's loss).
+
+    Args:
+        positive: (P,) distances of matching pairs.
+        hardest: (P,) distance of each pair's hardest non-matching partner; +inf (none) adds nothing.
+    """
+    return (margin + positive - hardest).clamp(min=0).mean()
 
 
 def pairwise_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:

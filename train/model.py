@@ -59,6 +59,8 @@ class Architecture:
             third of the multiply-adds.
         head_channels: output channels of the two convolutions after concatenation.
         head_kernels: kernel sizes of those two convolutions.
+        unit_length: descriptors scaled to unit Euclidean length (for the triplet loss; the contrastive
+            loss's margin of 2 needs unbounded ones).
     """
 
     bank_channels: tuple[int, int, int] = field(
@@ -71,16 +73,18 @@ class Architecture:
         default=(128, 64), metadata={"help": "output channels of the two convolutions after concatenation"}
     )
     head_kernels: tuple[int, int] = field(default=(1, 3), metadata={"help": "kernel sizes of those two convolutions"})
+    unit_length: bool = field(default=False, metadata={"help": "descriptors of unit length (the triplet loss's)"})
 
     def __post_init__(self):
         for f in fields(self):  # tuples whatever was given (lists from JSON and checkpoints)
-            object.__setattr__(self, f.name, tuple(int(v) for v in getattr(self, f.name)))
+            value = getattr(self, f.name)
+            object.__setattr__(self, f.name, bool(value) if isinstance(f.default, bool) else tuple(map(int, value)))
         if len(set(self.pool_after)) != 2 or not set(self.pool_after) <= {1, 2, 3}:
             raise ValueError(f"pool_after must name two of the bank convolutions 1, 2, 3; got {self.pool_after}")
 
     def to_dict(self) -> dict:
-        """Lists of ints, as stored in checkpoints and the ONNX metadata ``cvmrdesc.architecture``."""
-        return {key: list(value) for key, value in asdict(self).items()}
+        """Lists of ints and a bool, as stored in checkpoints and the ONNX metadata ``cvmrdesc.architecture``."""
+        return {key: value if isinstance(value, bool) else list(value) for key, value in asdict(self).items()}
 
 
 def from_architecture(architecture: Mapping) -> MRDescNet:
@@ -154,11 +158,12 @@ class MRDescNet(nn.Module):
             patches: (B, 1, 96, 96) float32 grey patches, any intensity scale (normalised here).
 
         Returns:
-            (B, 128) float32 descriptors, not unit-normalised: training puts matching pairs at
-            Euclidean distance near 0 and non-matching ones beyond the contrastive margin (2).
+            (B, 128) float32 descriptors. Unless ``unit_length``, not normalised: the contrastive loss
+            puts matching pairs at Euclidean distance near 0 and non-matching ones beyond its margin (2).
         """
         if patches.ndim != 4 or patches.shape[1:] != (1, PATCH_SIZE, PATCH_SIZE):
             raise ValueError(f"patches must be (B, 1, {PATCH_SIZE}, {PATCH_SIZE}), got {tuple(patches.shape)}")
         features = self.bank(self.views(self.normalize(patches)))  # (3B, c3, 8, 8), view-major
         features = features.unflatten(0, (3, -1)).transpose(0, 1).flatten(1, 2)  # (B, 3 * c3, 8, 8)
-        return self.fc(self.head(features))
+        descriptors = self.fc(self.head(features))
+        return nn.functional.normalize(descriptors, dim=1) if self.spec.unit_length else descriptors

@@ -4,7 +4,9 @@ Scenes come from ``python -m train scene sfm`` (multi-view) and ``scene photos``
 ``--sampling hardest`` (the default, the shipped models') takes the hardest non-matching partners inside
 each batch of random matching pairs; ``--sampling mined`` is Mitra et al.'s (per-epoch distance-stratified
 matching pairs and bucketed non-matching ones, :class:`train.sampling.MinedSampler`). Both use the
-contrastive loss with margin 2 and the paper's rotation/zoom perturbation on one side of every pair.
+contrastive loss with margin 2 (``--loss triplet --unit-length``: HardNet's triplet margin loss on the
+hardest partners, with unit-length descriptors) and the paper's rotation/zoom perturbation on one side of
+every pair. ``--init-partial`` starts a changed architecture from the tensors of ``--init`` that fit it.
 
 Bounded by ``--minutes`` of training time (cosine learning-rate decay over it) and ``--max-steps``;
 checkpoints atomically to ``OUT/last.pt`` every ``--checkpoint-minutes`` and after every validation, and
@@ -47,7 +49,7 @@ from train.data.ps import PSScene, SceneInfo, read_ps
 from train.data.single_image import holdout_split, list_images, load_gray, photometric_noise
 from train.describe import TorchDescriber, describe_patches
 from train.geometry import random_homography
-from train.losses import contrastive_loss, hardest_negatives
+from train.losses import contrastive_loss, hardest_negatives, triplet_margin_loss
 from train.metrics import fpr_at_recall, match_pair, pair_distances
 from train.model import Architecture, MRDescNet
 from train.sampling import SAMPLINGS, Batch, HardestInBatchSampler, MinedSampler, PatchStore, perturb, perturb_free
@@ -55,6 +57,7 @@ from train.sampling import SAMPLINGS, Batch, HardestInBatchSampler, MinedSampler
 LOG = logging.getLogger("train")
 
 SELECTIONS = ("fpr95", "matching-score")  # the validation figure that picks best.pt
+LOSSES = ("contrastive", "triplet")
 # Validation photos are warped harder than training (wider rotation and scale, strong perspective, tilts
 # of planes seen up to 66 degrees off their normal) so that checkpoints are compared where descriptors
 # differ, closer to wide-baseline test conditions.
@@ -78,6 +81,10 @@ class TrainConfig:
     )
     sampling: str = field(default="hardest", **_option("batch composition", choices=tuple(SAMPLINGS)))
     select: str = field(default="fpr95", **_option("the validation figure that picks best.pt", choices=SELECTIONS))
+    loss: str = field(
+        default="contrastive",
+        **_option("contrastive (margin 2) or triplet (HardNet's, margin 1; needs --unit-length)", choices=LOSSES),
+    )
     minutes: float = field(default=90.0, **_option("training-time budget (validation not counted)"))
     architecture: Architecture = field(default_factory=Architecture)
     lr: float = field(default=1e-3, **_option("peak learning rate (cosine decay over the budget)"))
@@ -98,6 +105,9 @@ class TrainConfig:
     seed: int = field(default=0, **_option("fixes initialisation, batches and validation subsets"))
     max_steps: int | None = field(default=None, **_option("stop after this many steps (default: the budget only)"))
     init: str | None = field(default=None, **_option("start from this checkpoint's weights (same architecture)"))
+    init_partial: bool = field(
+        default=False, **_option("with --init: take the tensors that fit a changed architecture, the rest afresh")
+    )
 
 
 def scene_info(folder: str | Path, option: str = "--scenes") -> SceneInfo:
@@ -180,9 +190,15 @@ def scene_fpr95(model: MRDescNet, scene, device: str) -> float | None:
 
 
 def batch_loss(
-    model: torch.nn.Module, store: PatchStore, batch: Batch, rng: np.random.Generator, sampling: str, device: str
+    model: torch.nn.Module,
+    store: PatchStore,
+    batch: Batch,
+    rng: np.random.Generator,
+    sampling: str,
+    device: str,
+    loss: str = "contrastive",
 ) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
-    """Contrastive loss of one batch; also the (P,) matching and (Q,) non-matching distances (for the sampler)."""
+    """The ``loss`` of one batch; also the (P,) matching and (Q,) non-matching distances (for the sampler)."""
     a_side = np.concatenate([batch.matching[:, 0], batch.non_matching[:, 0]])
     b_side = np.concatenate([batch.matching[:, 1], batch.non_matching[:, 1]])
     anchors, where = np.unique(a_side, return_inverse=True)
@@ -195,8 +211,11 @@ def batch_loss(
         a, b = batch.matching[:, 0], batch.matching[:, 1]
         allowed = store.may_pair(a[:, None], a[None]) & store.may_pair(a[:, None], b[None])
         negative = hardest_negatives(da, db, torch.from_numpy(allowed).to(device))
-    loss = contrastive_loss(positive, negative[torch.isfinite(negative)])
-    return loss, positive.detach().cpu().numpy(), negative.detach().cpu().numpy()
+    if loss == "triplet":
+        value = triplet_margin_loss(positive, negative.view(3, -1).min(dim=0).values)
+    else:
+        value = contrastive_loss(positive, negative[torch.isfinite(negative)])
+    return value, positive.detach().cpu().numpy(), negative.detach().cpu().numpy()
 
 
 def _atomic_save(obj: dict, path: Path) -> None:
@@ -224,6 +243,15 @@ def check_options(config: TrainConfig) -> None:
         raise ValueError("--scenes: no training scenes given")
     if not 0.0 <= config.multiview_share <= 1.0:
         raise ValueError(f"--multiview-share must be within [0, 1], got {config.multiview_share}")
+    if config.loss not in LOSSES:
+        raise ValueError(f"unknown loss {config.loss!r}: one of {LOSSES}")
+    if (config.loss == "triplet") != config.architecture.unit_length:  # margin 2 is out of reach of unit vectors
+        needed = "--unit-length" if config.loss == "triplet" else "--no-unit-length"
+        raise ValueError(f"--loss {config.loss} needs {needed}")
+    if config.loss == "triplet" and config.sampling != "hardest":
+        raise ValueError("--loss triplet needs --sampling hardest (its negatives are the hardest in the batch)")
+    if config.init_partial and not config.init:
+        raise ValueError("--init-partial needs --init")
 
 
 # what a resumed run may change: where it runs and how long, never what or how it trains
@@ -234,7 +262,9 @@ _PATHS = ("scenes", "val_scene", "val_photos", "init")
 def _comparable(config: dict, ignore: tuple[str, ...] = RUN_CONTROL) -> dict:
     """A config as plain JSON data (tuples as lists), paths resolved, the ``ignore`` fields left out."""
     defaults = asdict(TrainConfig(out="", scenes=[]))
-    plain = json.loads(json.dumps({**defaults, **config}))  # fields newer than a checkpoint: their defaults
+    merged = {**defaults, **config}  # fields newer than a checkpoint: their defaults
+    merged["architecture"] = {**defaults["architecture"], **(config.get("architecture") or {})}
+    plain = json.loads(json.dumps(merged))
     for key in _PATHS:
         value = plain.get(key)
         if value is not None:
@@ -259,6 +289,21 @@ def _check_weights(weights: dict, architecture: Architecture, path: Path, option
         raise ValueError(
             f"{option}: {path}: its weights do not fit the architecture {architecture.to_dict()} ({first})"
         ) from None
+
+
+def fitting_weights(weights: dict, model: torch.nn.Module) -> tuple[dict, list[str]]:
+    """The tensors of ``weights`` that fit ``model`` by name and shape, and the names of the model's others."""
+    own = model.state_dict()
+    fit = {k: v for k, v in weights.items() if k in own and tuple(v.shape) == tuple(own[k].shape)}
+    return fit, [k for k in own if k not in fit]
+
+
+def _check_init(config: TrainConfig) -> None:
+    weights = load_weights(config.init, keys=("model",))["model"]
+    if not config.init_partial:
+        _check_weights(weights, config.architecture, Path(config.init), "--init")
+    elif not fitting_weights(weights, MRDescNet(config.architecture))[0]:
+        raise ValueError(f"--init: {config.init}: no tensor fits the architecture {config.architecture.to_dict()}")
 
 
 def check_resumable(last: Path, geometry: tuple[float, float], config: TrainConfig | None = None) -> None:
@@ -336,8 +381,7 @@ def check_inputs(config: TrainConfig, overwrite: bool = False) -> None:
         list_images(config.val_photos)  # a clear error for a missing folder
     check_output_folder(config, overwrite)
     if config.init:
-        weights = load_weights(config.init, keys=("model",))["model"]
-        _check_weights(weights, config.architecture, Path(config.init), "--init")
+        _check_init(config)
     check_resumable(Path(config.out) / "last.pt", geometry, config)
 
 
@@ -423,7 +467,10 @@ def set_up(config: TrainConfig) -> Run:
         )
     model = MRDescNet(config.architecture).to(device)
     if config.init:
-        model.load_state_dict(load_weights(config.init, device, keys=("model",))["model"])
+        weights, fresh = fitting_weights(load_weights(config.init, device, keys=("model",))["model"], model)
+        model.load_state_dict(weights, strict=not config.init_partial)
+        if fresh and rank == 0:
+            LOG.info("--init-partial: %s start afresh", ", ".join(fresh))
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     state = {"step": 0, "epoch": 0, "elapsed": 0.0, "best_val": math.inf, "best_step": -1, "history": [], "loss": []}
     rng = np.random.default_rng([config.seed, rank])
@@ -549,7 +596,7 @@ def step(run: Run, batch: Batch) -> float:
     for group in run.optimizer.param_groups:  # cosine decay over the time budget
         group["lr"] = config.lr * 0.5 * (1 + math.cos(math.pi * progress))
     run.net.train()
-    loss, d_pos, d_neg = batch_loss(run.net, run.store, batch, run.rng, config.sampling, run.device)
+    loss, d_pos, d_neg = batch_loss(run.net, run.store, batch, run.rng, config.sampling, run.device, config.loss)
     run.optimizer.zero_grad(set_to_none=True)
     loss.backward()
     run.optimizer.step()

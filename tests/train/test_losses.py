@@ -1,6 +1,6 @@
 import torch
 
-from train.losses import contrastive_loss, hardest_negatives, pairwise_distance
+from train.losses import contrastive_loss, hardest_negatives, pairwise_distance, triplet_margin_loss
 
 
 def test_contrastive_loss_known_values():
@@ -27,3 +27,9 @@ def test_negatives_carry_gradient():
     loss = contrastive_loss((a - b).norm(dim=1), hardest_negatives(a, b, ~torch.eye(4, dtype=torch.bool)))
     loss.backward()
     assert torch.isfinite(a.grad).all() and a.grad.abs().sum() > 0
+
+
+def test_triplet_margin_loss_known_values_and_no_partner_adds_nothing():
+    positive = torch.tensor([0.2, 0.5, 0.1])
+    hardest = torch.tensor([1.5, 0.9, torch.inf])  # margin 1: 0 (satisfied), 0.6, 0 (no partner)
+    assert torch.isclose(triplet_margin_loss(positive, hardest), torch.tensor(0.6 / 3))

@@ -50,3 +50,17 @@ def test_banks_share_weights_and_head_sees_4096_features():
 def test_forward_rejects_bad_shapes(shape):
     with pytest.raises(ValueError, match="patches must be"):
         MRDescNet()(torch.zeros(shape))
+
+
+def test_unit_length_descriptors_and_their_architecture_round_trip():
+    from train.model import Architecture, from_architecture
+
+    spec = Architecture(unit_length=True)
+    assert spec.to_dict()["unit_length"] is True and from_architecture(spec.to_dict()).spec == spec
+    assert Architecture().unit_length is False  # the shipped network's
+    net = from_architecture(spec.to_dict()).eval()
+    with torch.no_grad():
+        norms = net(torch.rand(5, 1, 96, 96) * 255).norm(dim=1)
+        plain = MRDescNet().eval()(torch.rand(5, 1, 96, 96) * 255).norm(dim=1)
+    torch.testing.assert_close(norms, torch.ones(5))
+    assert not torch.allclose(plain, torch.ones(5), atol=0.05)  # only the option makes them unit length

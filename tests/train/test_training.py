@@ -13,7 +13,7 @@ from cvmrdesc.patches import PatchSampler, to_gray_float
 from tests.helpers import REPO
 from train.data.ps import PSScene, to_uint8, track_pairs, write_ps
 from train.data.sfm import labelled_test_pairs
-from train.model import MRDescNet
+from train.model import Architecture, MRDescNet
 from train.training import TrainConfig, train
 
 SUPPORT = 9.0
@@ -225,8 +225,6 @@ def test_resume_refuses_a_last_pt_of_other_settings_naming_them(tmp_path, scenes
 
 
 def test_weights_of_another_architecture_are_refused_naming_the_file(tmp_path, scenes):
-    from train.model import Architecture
-
     init = tmp_path / "small.pt"
     torch.save({"model": MRDescNet(Architecture(bank_channels=(8, 16, 16))).state_dict()}, init)
     with pytest.raises(ValueError, match="small.pt.*do not fit"):
@@ -237,6 +235,65 @@ def test_weights_of_another_architecture_are_refused_naming_the_file(tmp_path, s
     torch.save({**ckpt, "model": torch.load(init, weights_only=True)["model"]}, last)
     with pytest.raises(ValueError, match="last.pt.*do not fit"):
         train(config(tmp_path / "run", scenes, max_steps=2, in_batch_pairs=16))
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"loss": "triplet"}, "--loss triplet needs --unit-length"),
+        ({"architecture": Architecture(unit_length=True)}, "--loss contrastive needs --no-unit-length"),
+        ({"loss": "triplet", "architecture": Architecture(unit_length=True), "sampling": "mined"}, "--sampling"),
+        ({"init_partial": True}, "--init-partial needs --init"),
+        ({"loss": "hinge"}, "unknown loss"),
+    ],
+)
+def test_loss_and_init_options_that_do_not_fit_are_refused_before_training(tmp_path, scenes, change, message):
+    with pytest.raises(ValueError, match=message):
+        train(config(tmp_path / "run", scenes, max_steps=1, **change))
+    assert not (tmp_path / "run").exists()
+
+
+def test_triplet_loss_trains_unit_length_descriptors(tmp_path, scenes):
+    run = config(tmp_path / "run", scenes, loss="triplet", architecture=Architecture(unit_length=True))
+    run.in_batch_pairs, run.max_steps = 32, 3
+    state = train(run)
+    assert state["step"] == 3 and 0 < state["history"][-1]["val_fpr95"] < 1
+    net = MRDescNet(Architecture(unit_length=True)).eval()
+    net.load_state_dict(torch.load(tmp_path / "run" / "last.pt", weights_only=True)["model"])
+    with torch.no_grad():
+        torch.testing.assert_close(net(torch.rand(4, 1, 96, 96)).norm(dim=1), torch.ones(4))
+
+
+def test_partial_init_takes_the_tensors_that_fit_a_changed_head(tmp_path, scenes, caplog):
+    init = tmp_path / "full.pt"
+    source = MRDescNet()
+    torch.save({"model": source.state_dict()}, init)
+    lean = Architecture(head_kernels=(1, 1))
+    with pytest.raises(ValueError, match="full.pt.*do not fit"):  # a changed architecture needs the flag
+        train(config(tmp_path / "strict", scenes, max_steps=1, init=str(init), architecture=lean))
+    with caplog.at_level("INFO", logger="train"):
+        train(config(tmp_path / "run", scenes, max_steps=0, init=str(init), architecture=lean, init_partial=True))
+    assert "head.3.weight start afresh" in caplog.text
+    trained = torch.load(tmp_path / "run" / "last.pt", weights_only=True)["model"]
+    torch.testing.assert_close(trained["bank.0.weight"], source.state_dict()["bank.0.weight"])
+    assert trained["head.3.weight"].shape == (64, 128, 1, 1)
+    unrelated = tmp_path / "unrelated.pt"
+    torch.save({"model": {"other.weight": torch.zeros(3)}}, unrelated)
+    with pytest.raises(ValueError, match="unrelated.pt: no tensor fits"):
+        train(config(tmp_path / "none", scenes, max_steps=1, init=str(unrelated), init_partial=True))
+
+
+def test_a_config_recorded_before_the_loss_and_unit_length_options_compares_equal_to_their_defaults(tmp_path):
+    from dataclasses import asdict
+
+    from train.training import differing_fields
+
+    now = TrainConfig(out=str(tmp_path), scenes=[str(tmp_path)])
+    recorded = json.loads(json.dumps(asdict(now)))
+    del recorded["loss"], recorded["init_partial"], recorded["architecture"]["unit_length"]
+    assert differing_fields(recorded, now) == {}
+    changed = TrainConfig(out=str(tmp_path), scenes=[str(tmp_path)], architecture=Architecture(unit_length=True))
+    assert set(differing_fields(recorded, changed)) == {"architecture"}
 
 
 def test_train_never_overwrites_an_input_or_another_run_without_overwrite(tmp_path, scenes, capsys):
