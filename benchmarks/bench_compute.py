@@ -1,12 +1,14 @@
 """compute() throughput and memory of MRDesc against SIFT's, VGG's and TFeat's, measured in one run.
 
     python -m benchmarks.bench_compute [IMAGE] [--keypoints 2000 8000] [--precisions fp32 int8]
-        [--weights-dir DIR] [--sweep] [--memory-keypoints 100000] [--json out.json]
+        [--weights-dir DIR] [--model NAME=FILE.onnx ...] [--sweep] [--memory-keypoints 100000]
+        [--json out.json [--overwrite]]
 
 For each keypoint count: descriptors/s and ms per image of every describer (MRDesc in each precision,
 SIFT, VGG, and TFeat in torch when ``--weights-dir`` has its weights), MRDesc's ratio to each, and its
 time split into image conversion, patch sampling (the affine shape estimation within it shown apart) and
-inference. ``--sweep`` also times inference alone over batch sizes and thread counts. Peak memory is
+inference. ``--model`` adds MRDesc with another ONNX file (a candidate network, ``mrdesc-NAME``) to the
+timings and the split. ``--sweep`` also times inference alone over batch sizes and thread counts. Peak memory is
 measured in a fresh process for MRDesc in each precision and for SIFT (resident-set high-water mark
 while describing ``--memory-keypoints`` keypoints, and the mark before, after loading). The machine is
 whatever this runs on: compare figures within one run only.
@@ -25,6 +27,7 @@ import numpy as np
 
 from benchmarks.machine import cpu_description
 from cvmrdesc import MRDescExtractor
+from cvmrdesc.files import atomic_file, check_output
 from cvmrdesc.patches import keypoint_geometry, to_gray_float
 
 # VmHWM (Linux) is the resident high-water mark of this process image; ru_maxrss would also count the
@@ -125,17 +128,30 @@ def peak_memory(name: str, count: int, threads: int) -> dict:
     return {"loaded_mib": before, "peak_mib": after, "increase_mib": after - before, "described": described}
 
 
-def mrdesc_names(args) -> list[str]:
+def shipped_names(args) -> list[str]:
     """``mrdesc-PRECISION`` for onnxruntime, ``mrdesc-openvino-PRECISION`` for OpenVINO."""
     return [f"mrdesc-{p}" for p in args.precisions] + [f"mrdesc-openvino-{p}" for p in args.openvino]
 
 
+def candidate_models(values: list[str]) -> dict[str, str]:
+    """``{"mrdesc-NAME": FILE}`` from ``--model NAME=FILE`` values; a SystemExit naming a bad one."""
+    models = {}
+    for value in values:
+        name, _, path = value.partition("=")
+        if not name or not path:
+            raise SystemExit(f"--model {value}: expected NAME=FILE.onnx")
+        models[f"mrdesc-{name}"] = path
+    return models
+
+
 def describers(args) -> dict:
     found = {}
-    for name in mrdesc_names(args):
+    for name in shipped_names(args):
         *backend, precision = name.split("-")[1:]
         backend = (backend or ["onnxruntime"])[0]
         found[name] = MRDescExtractor.create(precision=precision, num_threads=args.threads, backend=backend)
+    for name, path in candidate_models(args.model).items():
+        found[name] = MRDescExtractor(model_path=path, num_threads=args.threads)
     found["sift"] = cv2.SIFT_create()
     found["vgg"] = cv2.xfeatures2d.VGG_create()
     if args.weights_dir:
@@ -164,17 +180,24 @@ def main() -> None:
         "--openvino", nargs="*", default=[], choices=["auto", "fp32", "int8"], help="also MRDesc on OpenVINO"
     )
     parser.add_argument("--weights-dir", help="folder with tfeat-liberty.params (TFeat in torch; needs [train])")
+    parser.add_argument(
+        "--model", action="append", default=[], metavar="NAME=FILE", help="also MRDesc with this ONNX file"
+    )
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--threads", type=int, default=0, help="onnxruntime and OpenCV threads (0 = all cores)")
     parser.add_argument("--sweep", action="store_true", help="also time inference over batch sizes and threads")
     parser.add_argument("--memory-keypoints", type=int, default=100_000, help="0 skips the memory probe")
     parser.add_argument("--json", help="write every figure here")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
     args = parser.parse_args()
+    if args.json:
+        check_output(args.json, overwrite=args.overwrite)
     if args.threads:
         cv2.setNumThreads(args.threads)
     image = load_image(args.image)
     found = describers(args)
-    first = found[mrdesc_names(args)[0]]
+    mrdesc = [name for name in found if name.startswith("mrdesc")]
+    first = found[mrdesc[0]]
     report = {
         "machine": cpu_description(),
         "image_shape": list(image.shape),
@@ -194,7 +217,7 @@ def main() -> None:
         print(f"{len(keypoints)} keypoints:")
         for name, value in rate.items():
             print(f"  {name:21s} {value:9,.0f} descriptors/s  {row[name]['ms_per_image']:7.1f} ms/image")
-        for name in mrdesc_names(args):
+        for name in mrdesc:
             ratios = {other: rate[name] / rate[other] for other in rate if not other.startswith("mrdesc")}
             stages = stage_split(found[name], image, keypoints, args.repeat)
             total = stages["conversion_s"] + stages["sampling_s"] + stages["inference_s"]
@@ -210,15 +233,16 @@ def main() -> None:
         report["sweep"] = {p: sweep(image, keypoints, p, args.repeat) for p in args.precisions}
     if args.memory_keypoints:
         report["memory"] = {}
-        for name in [*mrdesc_names(args), "sift"]:
+        for name in [*shipped_names(args), "sift"]:
             report["memory"][name] = memory = peak_memory(name, args.memory_keypoints, args.threads)
             print(
                 f"memory, {memory['described']:,} keypoints, {name}: peak {memory['peak_mib']:.0f} MiB "
                 f"(loaded {memory['loaded_mib']:.0f} MiB, +{memory['increase_mib']:.0f} MiB while describing)"
             )
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(report, f, indent=1)
+        with atomic_file(args.json, overwrite=args.overwrite) as partial:
+            partial.write_text(json.dumps(report, indent=1))
+        print(f"wrote {args.json}")
 
 
 if __name__ == "__main__":

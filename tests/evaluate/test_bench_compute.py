@@ -1,0 +1,33 @@
+"""The compute() benchmark: a candidate model beside the shipped one, and its figures file never overwritten."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cvmrdesc
+from tests.helpers import REPO
+
+SHIPPED = Path(cvmrdesc.__file__).parent / "models" / "mrdesc.onnx"
+
+
+def bench(*argv) -> subprocess.CompletedProcess:
+    command = [sys.executable, "-m", "benchmarks.bench_compute", "--keypoints", "40", "--repeat", "1"]
+    command += ["--precisions", "fp32", "--memory-keypoints", "0", "--threads", "1", *map(str, argv)]
+    return subprocess.run(command, cwd=REPO, capture_output=True, text=True)
+
+
+def test_a_candidate_model_is_timed_beside_the_shipped_one_and_the_json_is_not_overwritten(tmp_path):
+    out = tmp_path / "figures.json"
+    done = bench("--model", f"same={SHIPPED}", "--json", out)
+    assert done.returncode == 0, done.stderr
+    row = json.loads(out.read_text())["runs"][0]
+    assert row["keypoints"] == 40
+    for name in ("mrdesc-fp32", "mrdesc-same"):
+        assert row[name]["descriptors_per_s"] > 0 and row[name]["ratios"]["to_sift"] > 0
+        assert "inference_s" in row[name]["stages"]
+    before = out.read_text()
+    refused = bench("--json", out)
+    assert refused.returncode != 0 and "--overwrite" in refused.stderr and out.read_text() == before
+    assert bench("--model", "nameless", "--json", tmp_path / "other.json").returncode != 0
+    assert not (tmp_path / "other.json").exists()
