@@ -38,7 +38,7 @@ from cvmrdesc.patches import PATCH_SIZE, PatchSampler, keypoint_geometry, to_gra
 from cvmrdesc.runtime import META_PREFIX
 from train.checkpoint import CheckpointError, load_weights
 from train.data.ps import read_ps
-from train.losses import MARGIN
+from train.losses import MARGINS
 from train.model import DESCRIPTOR_SIZE, MRDescNet, from_architecture
 from train.recipes import RECIPES, Recipe
 from train.sampling import SAMPLINGS
@@ -190,6 +190,7 @@ def model_metadata(ckpt: dict, model: MRDescNet, support: float | None = None, r
     config = ckpt["config"]
     training_support = ckpt.get("support", config.get("support"))
     sampling = config.get("sampling", config.get("recipe", ""))  # "recipe" in checkpoints from before
+    loss = config.get("loss", "contrastive")  # the only loss before the option
     return {
         "version": recipe.version if recipe else f"{cvmrdesc.__version__}+dev",
         "patch_size": PATCH_SIZE,
@@ -208,7 +209,8 @@ def model_metadata(ckpt: dict, model: MRDescNet, support: float | None = None, r
         "validation_fpr95": ckpt.get("val_fpr95"),
         "validation_matching_score": ckpt.get("val_matching_score"),
         "sampling": SAMPLINGS.get(sampling, sampling),
-        "margin": MARGIN,
+        "loss": loss,
+        "margin": MARGINS[loss],
     }
 
 

@@ -7,6 +7,7 @@ import torch
 
 MARGIN = 2.0
 TRIPLET_MARGIN = 1.0
+MARGINS = {"contrastive": MARGIN, "triplet": TRIPLET_MARGIN}  # by ``TrainConfig.loss``
 
 
 def contrastive_loss(positive: torch.Tensor, negative: torch.Tensor, margin: float = MARGIN) -> torch.Tensor:

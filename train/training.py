@@ -49,7 +49,7 @@ from train.data.ps import PSScene, SceneInfo, read_ps
 from train.data.single_image import holdout_split, list_images, load_gray, photometric_noise
 from train.describe import TorchDescriber, describe_patches
 from train.geometry import random_homography
-from train.losses import contrastive_loss, hardest_negatives, triplet_margin_loss
+from train.losses import MARGINS, contrastive_loss, hardest_negatives, triplet_margin_loss
 from train.metrics import fpr_at_recall, match_pair, pair_distances
 from train.model import Architecture, MRDescNet
 from train.sampling import SAMPLINGS, Batch, HardestInBatchSampler, MinedSampler, PatchStore, perturb, perturb_free
@@ -57,7 +57,7 @@ from train.sampling import SAMPLINGS, Batch, HardestInBatchSampler, MinedSampler
 LOG = logging.getLogger("train")
 
 SELECTIONS = ("fpr95", "matching-score")  # the validation figure that picks best.pt
-LOSSES = ("contrastive", "triplet")
+LOSSES = tuple(MARGINS)
 # Validation photos are warped harder than training (wider rotation and scale, strong perspective, tilts
 # of planes seen up to 66 degrees off their normal) so that checkpoints are compared where descriptors
 # differ, closer to wide-baseline test conditions.

@@ -201,3 +201,20 @@ def test_export_with_a_recipe_refuses_a_checkpoint_trained_otherwise(tmp_path, m
     err = capsys.readouterr().err
     assert exit_info.value.code == 2 and "training scenes" in err and "validation scene" in err
     assert not (tmp_path / "models").exists()
+
+
+def test_a_triplet_trained_network_exports_unit_length_descriptors_and_records_its_loss(tmp_path):
+    torch.manual_seed(0)
+    spec = Architecture(unit_length=True)
+    model = MRDescNet(spec).eval()
+    ckpt = {"config": {"architecture": spec.to_dict(), "sampling": "hardest", "loss": "triplet"}, "support": 9.0}
+    path = tmp_path / "m.onnx"
+    export(model, path, model_metadata(ckpt, model))
+    info = DescriptorSession(path).info
+    assert info.metadata["loss"] == "triplet" and info.metadata["margin"] == 1.0
+    assert info.metadata["architecture"]["unit_length"] is True
+    patches = real_patches(9.0, 8)
+    np.testing.assert_allclose(np.linalg.norm(DescriptorSession(path).run(patches), axis=1), 1.0, atol=1e-5)
+    assert parity(model, path, patches) < 1e-4
+    older = model_metadata({"config": {"architecture": Architecture().to_dict()}}, MRDescNet())
+    assert older["loss"] == "contrastive" and older["margin"] == 2.0  # checkpoints from before the option
