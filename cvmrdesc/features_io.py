@@ -34,7 +34,7 @@ import cv2
 import h5py
 import numpy as np
 
-from cvmrdesc.files import OutputExistsError, atomic_file
+from cvmrdesc.files import OutputExistsError, OutputLock, atomic_file
 
 CONFIG_ATTR = "cvmrdesc_config"
 STAMP_ATTR = "cvmrdesc_stamp"
@@ -214,10 +214,20 @@ class ResumableH5:
 
     Raises:
         OutputExistsError: the file or its parts were made with another configuration.
+        OutputBusyError: another run is writing the file now (:class:`cvmrdesc.files.OutputLock`); the
+            lock is held from here until :meth:`close` or the end of a ``with`` block.
     """
 
     def __init__(self, path: str | Path, config: dict, overwrite: bool = False):
         self.path = Path(path)
+        self._lock = OutputLock(self.path)
+        try:
+            self._begin(config, overwrite)
+        except BaseException:
+            self._lock.release()
+            raise
+
+    def _begin(self, config: dict, overwrite: bool) -> None:
         self.parts = _parts_folder(self.path)
         self.config = json.dumps(config, sort_keys=True)
         recorded = _parts_record(self.path)
@@ -289,7 +299,13 @@ class ResumableH5:
         self.stamps.update((key, stamp) for key, _, stamp in groups)
 
     def close(self) -> None:
-        """Merge the parts into the file (replaced whole) and remove them; nothing to do without parts."""
+        """Merge the parts into the file (replaced whole) and remove them, and let the file go to other runs."""
+        try:
+            self._merge()
+        finally:
+            self._lock.release()
+
+    def _merge(self) -> None:
         if not self.parts.exists():
             return
         with atomic_file(self.path, overwrite=True) as partial:
@@ -312,4 +328,6 @@ class ResumableH5:
 
     def __exit__(self, kind, error, trace) -> None:
         if kind is None:
-            self.close()  # after an error the parts stay, for the next run to resume from
+            self.close()
+        else:
+            self._lock.release()  # the parts stay, for the next run to resume from

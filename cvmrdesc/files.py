@@ -7,6 +7,7 @@
   complete (:func:`atomic_file`, :func:`atomic_dir`), so a target is never half written.
 - An existing output is replaced only with ``overwrite=True``, and never when it is, or holds, an
   input (:func:`check_output`).
+- An output built over several calls is held by one run at a time (:class:`OutputLock`).
 """
 
 from __future__ import annotations
@@ -21,6 +22,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+try:
+    import fcntl
+except ImportError:  # Windows: no advisory locks, so concurrent runs on one output are not detected
+    fcntl = None
+
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".ppm", ".pgm", ".pbm", ".tif", ".tiff", ".webp")
 
 
@@ -34,6 +40,51 @@ class ImageReadError(ValueError):
 
 class OutputExistsError(FileExistsError):
     """An output already exists (pass ``overwrite``), or would replace an input (never allowed)."""
+
+
+class OutputBusyError(OSError):
+    """Another run (another process, or another writer in this one) is writing the same output now."""
+
+
+class OutputLock:
+    """Holds ``path`` for one writer until :meth:`release`: an exclusive lock on the file ``.<name>.lock``
+    beside it, which the system also releases when the process ends, killed or not. The lock file is
+    removed on release.
+
+    Raises:
+        OutputBusyError: another writer holds it; the message names the output and the lock file.
+    """
+
+    def __init__(self, path: str | Path):
+        path = Path(path)
+        self.file = path.with_name(f".{path.name}.lock")
+        while True:
+            self._handle = open(self.file, "a")
+            if fcntl is None:
+                return
+            try:
+                fcntl.flock(self._handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                self._handle.close()
+                raise OutputBusyError(
+                    f"{path} is being written by another run now (it holds {self.file}): wait for it, "
+                    "or choose another output"
+                ) from None
+            if self._is_current():
+                return
+            self._handle.close()  # locked a lock file its holder removed on release: take the new one
+
+    def _is_current(self) -> bool:
+        try:
+            return os.stat(self.file).st_ino == os.fstat(self._handle.fileno()).st_ino
+        except FileNotFoundError:
+            return False
+
+    def release(self) -> None:
+        """Remove the lock file and let the output go (again: nothing)."""
+        if not self._handle.closed:
+            self.file.unlink(missing_ok=True)
+            self._handle.close()
 
 
 def _jpeg_is_whole(data: bytes) -> bool | None:

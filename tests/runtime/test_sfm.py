@@ -2,6 +2,8 @@
 
 import json
 import shutil
+import subprocess
+import sys
 
 import cv2
 import h5py
@@ -22,9 +24,9 @@ from cvmrdesc.features_io import (
     read_features,
     read_matches,
 )
-from cvmrdesc.files import OutputExistsError
+from cvmrdesc.files import OutputBusyError, OutputExistsError
 from cvmrdesc.matching import mutual_nearest
-from tests.helpers import render_corner_scene
+from tests.helpers import REPO, render_corner_scene
 
 FEW = {"extract": {"num_keypoints": 800}}
 
@@ -65,12 +67,28 @@ def test_matches_layout_and_either_order(tmp_path):
     assert np.array_equal(read_matches(tmp_path / "m.h5", "b.png", "a/x.png"), [[0, 4], [1, 2], [3, 0]])
 
 
+CRASHING_RUN = """
+import os, sys, json, numpy as np
+from cvmrdesc.features_io import ResumableH5
+store = ResumableH5(sys.argv[1], json.loads(sys.argv[2]), overwrite=sys.argv[4] == "overwrite")
+for groups in json.loads(sys.argv[3]):
+    store.add([(key, {"x": np.arange(n)}, stamp) for key, n, stamp in groups])
+os._exit(3)  # killed before close: the lock goes with the process, the parts stay
+"""
+
+
+def crashing_run(path, config: dict, batches: list, overwrite: bool = False) -> None:
+    """A run in another process that adds ``batches`` of ``(key, length, stamp)`` groups, then dies."""
+    argv = [str(path), json.dumps(config), json.dumps(batches), "overwrite" if overwrite else "resume"]
+    done = subprocess.run([sys.executable, "-c", CRASHING_RUN, *argv], cwd=REPO, capture_output=True, text=True)
+    assert done.returncode == 3, done.stderr
+
+
 def test_store_resumes_after_a_crash_and_refuses_other_settings(tmp_path):
     path = tmp_path / "f.h5"
-    store = ResumableH5(path, {"keypoints": 100})
-    store.add([("one", {"x": np.arange(3)}, "s1")])
-    store.add([("two", {"x": np.arange(4)}, "s2"), ("2b", {"x": np.arange(2)}, "s2b")])  # then the process dies
-    (store.parts / ".half.partial-x.npz").write_bytes(b"cut")  # a part that was being written
+    crashing_run(path, {"keypoints": 100}, [[["one", 3, "s1"]], [["two", 4, "s2"], ["2b", 2, "s2b"]]])
+    parts = tmp_path / "f.h5.parts"
+    (parts / ".half.partial-x.npz").write_bytes(b"cut")  # a part that was being written
     assert not path.exists()
     resumed = ResumableH5(path, {"keypoints": 100})
     assert resumed.stamps == {"one": "s1", "two": "s2", "2b": "s2b"}
@@ -78,18 +96,44 @@ def test_store_resumes_after_a_crash_and_refuses_other_settings(tmp_path):
     resumed.close()
     with h5py.File(path) as f:
         assert sorted(f) == ["2b", "one", "three", "two"] and list(f["three"]["x"]) == list(range(5))
-    assert not store.parts.exists()
-    assert ResumableH5(path, {"keypoints": 100}).stamps["three"] == "s3"
+    assert not parts.exists()
+    with ResumableH5(path, {"keypoints": 100}) as store:
+        assert store.stamps["three"] == "s3"
     with pytest.raises(OutputExistsError, match="other settings"):
         ResumableH5(path, {"keypoints": 200})
-    fresh = ResumableH5(path, {"keypoints": 200}, overwrite=True)
-    assert "one" not in fresh
-    fresh.add([("four", {"x": np.arange(1)}, "")])  # then this fresh run dies too
-    again = ResumableH5(path, {"keypoints": 200})  # and is resumed without --overwrite
+    with ResumableH5(path, {"keypoints": 200}, overwrite=True) as fresh:
+        assert "one" not in fresh
+    crashing_run(path, {"keypoints": 200}, [[["four", 1, ""]]], overwrite=True)  # a fresh run that dies too
+    again = ResumableH5(path, {"keypoints": 200})  # is resumed without --overwrite
     assert set(again.stamps) == {"four"}
     again.close()
     with h5py.File(path) as f:
         assert sorted(f) == ["four"]
+
+
+def test_one_writer_at_a_time_and_the_file_is_free_again_after_close_or_an_error(tmp_path):
+    path = tmp_path / "f.h5"
+    first = ResumableH5(path, {"keypoints": 100})
+    with pytest.raises(OutputBusyError, match="f.h5 is being written by another run"):
+        ResumableH5(path, {"keypoints": 100})
+    other = subprocess.run(
+        [sys.executable, "-c", f"from cvmrdesc.features_io import ResumableH5; ResumableH5({str(path)!r}, {{}})"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+    )
+    assert other.returncode != 0 and "OutputBusyError" in other.stderr  # another process too
+    first.add([("one", {"x": np.arange(3)}, "")])
+    first.close()
+    with pytest.raises(RuntimeError), ResumableH5(path, {"keypoints": 100}) as store:
+        store.add([("two", {"x": np.arange(2)}, "")])
+        raise RuntimeError("the run fails")
+    with ResumableH5(path, {"keypoints": 100}) as store:  # free again, and resumes the failed run's part
+        assert set(store.stamps) == {"one", "two"} and (tmp_path / ".f.h5.lock").is_file()
+    assert not (tmp_path / ".f.h5.lock").exists()  # no lock file left beside the output
+    with pytest.raises(OutputExistsError):
+        ResumableH5(path, {"keypoints": 200})  # refused at the start: the lock goes with the refusal
+    ResumableH5(path, {"keypoints": 100}).close()
 
 
 def test_a_failed_start_leaves_nothing_that_blocks_other_settings(tmp_path):
