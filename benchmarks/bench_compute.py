@@ -21,6 +21,7 @@ import json
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -133,24 +134,29 @@ def shipped_names(args) -> list[str]:
     return [f"mrdesc-{p}" for p in args.precisions] + [f"mrdesc-openvino-{p}" for p in args.openvino]
 
 
-def candidate_models(values: list[str]) -> dict[str, str]:
-    """``{"mrdesc-NAME": FILE}`` from ``--model NAME=FILE`` values; a SystemExit naming a bad one."""
-    models = {}
+def candidate_models(values: list[str], taken: list[str]) -> dict[str, str]:
+    """``{"mrdesc-NAME": FILE}`` from ``--model NAME=FILE`` values; a SystemExit naming a value that is
+    malformed, names a missing file, or repeats a name (of ``taken``, the shipped ones, or another)."""
+    models: dict[str, str] = {}
     for value in values:
         name, _, path = value.partition("=")
         if not name or not path:
             raise SystemExit(f"--model {value}: expected NAME=FILE.onnx")
+        if f"mrdesc-{name}" in [*taken, *models]:
+            raise SystemExit(f"--model {value}: the name {name!r} is taken; choose another")
+        if not Path(path).is_file():
+            raise SystemExit(f"--model {value}: no such file {path}")
         models[f"mrdesc-{name}"] = path
     return models
 
 
-def describers(args) -> dict:
+def describers(args, candidates: dict[str, str]) -> dict:
     found = {}
     for name in shipped_names(args):
         *backend, precision = name.split("-")[1:]
         backend = (backend or ["onnxruntime"])[0]
         found[name] = MRDescExtractor.create(precision=precision, num_threads=args.threads, backend=backend)
-    for name, path in candidate_models(args.model).items():
+    for name, path in candidates.items():
         found[name] = MRDescExtractor(model_path=path, num_threads=args.threads)
     found["sift"] = cv2.SIFT_create()
     found["vgg"] = cv2.xfeatures2d.VGG_create()
@@ -194,14 +200,18 @@ def main() -> None:
         check_output(args.json, overwrite=args.overwrite)
     if args.threads:
         cv2.setNumThreads(args.threads)
+    candidates = candidate_models(args.model, shipped_names(args))
     image = load_image(args.image)
-    found = describers(args)
+    found = describers(args, candidates)
     mrdesc = [name for name in found if name.startswith("mrdesc")]
     first = found[mrdesc[0]]
     report = {
         "machine": cpu_description(),
         "image_shape": list(image.shape),
         "model": first.model_info.version,
+        "candidates": {
+            name: {"file": file, "version": found[name].model_info.version} for name, file in candidates.items()
+        },
         "providers": first.providers,
         "runs": [],
     }

@@ -18,6 +18,7 @@ import tempfile
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import IO
 
 import cv2
 import numpy as np
@@ -48,41 +49,48 @@ class OutputBusyError(OSError):
 
 class OutputLock:
     """Holds ``path`` for one writer until :meth:`release`: an exclusive lock on the file ``.<name>.lock``
-    beside it, which the system also releases when the process ends, killed or not. The lock file is
-    removed on release.
+    beside it (its folder created), which the system also releases when the process ends, killed or not.
+    The lock file is removed on release. Where the system has no ``fcntl`` (Windows) nothing is locked.
 
     Raises:
         OutputBusyError: another writer holds it; the message names the output and the lock file.
+        OSError: the lock cannot be taken (e.g. a file system without locks), naming the output.
     """
 
     def __init__(self, path: str | Path):
         path = Path(path)
         self.file = path.with_name(f".{path.name}.lock")
-        while True:
-            self._handle = open(self.file, "a")
-            if fcntl is None:
-                return
+        self._handle: IO | None = None
+        if fcntl is None:
+            return
+        path.parent.mkdir(parents=True, exist_ok=True)
+        while self._handle is None:
+            handle = open(self.file, "a")
             try:
-                fcntl.flock(self._handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                self._handle.close()
-                raise OutputBusyError(
-                    f"{path} is being written by another run now (it holds {self.file}): wait for it, "
-                    "or choose another output"
-                ) from None
-            if self._is_current():
-                return
-            self._handle.close()  # locked a lock file its holder removed on release: take the new one
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as error:
+                handle.close()
+                if isinstance(error, BlockingIOError):
+                    raise OutputBusyError(
+                        f"{path} is being written by another run now (it holds {self.file}): wait for it, "
+                        "or choose another output"
+                    ) from None
+                raise OSError(f"{path}: cannot lock {self.file} against other runs ({error})") from error
+            if self._is_current(handle):
+                self._handle = handle
+            else:  # locked a lock file its holder removed on release: take the new one
+                handle.close()
 
-    def _is_current(self) -> bool:
+    def _is_current(self, handle: IO) -> bool:
         try:
-            return os.stat(self.file).st_ino == os.fstat(self._handle.fileno()).st_ino
+            return os.stat(self.file).st_ino == os.fstat(handle.fileno()).st_ino
         except FileNotFoundError:
             return False
 
     def release(self) -> None:
-        """Remove the lock file and let the output go (again: nothing)."""
-        if not self._handle.closed:
+        """Remove the lock file and let the output go (again: nothing). Removed while still locked, so
+        that a writer which opened it meanwhile sees, by its inode, that it is no longer current."""
+        if self._handle is not None and not self._handle.closed:
             self.file.unlink(missing_ok=True)
             self._handle.close()
 

@@ -38,7 +38,7 @@ from cvmrdesc.patches import PATCH_SIZE, PatchSampler, keypoint_geometry, to_gra
 from cvmrdesc.runtime import META_PREFIX
 from train.checkpoint import CheckpointError, load_weights
 from train.data.ps import read_ps
-from train.losses import MARGINS
+from train.losses import DEFAULT_LOSS, MARGINS
 from train.model import DESCRIPTOR_SIZE, MRDescNet, from_architecture
 from train.recipes import RECIPES, Recipe
 from train.sampling import SAMPLINGS
@@ -190,7 +190,7 @@ def model_metadata(ckpt: dict, model: MRDescNet, support: float | None = None, r
     config = ckpt["config"]
     training_support = ckpt.get("support", config.get("support"))
     sampling = config.get("sampling", config.get("recipe", ""))  # "recipe" in checkpoints from before
-    loss = config.get("loss", "contrastive")  # the only loss before the option
+    loss = config.get("loss", DEFAULT_LOSS)
     return {
         "version": recipe.version if recipe else f"{cvmrdesc.__version__}+dev",
         "patch_size": PATCH_SIZE,

@@ -8,6 +8,7 @@ import torch
 MARGIN = 2.0
 TRIPLET_MARGIN = 1.0
 MARGINS = {"contrastive": MARGIN, "triplet": TRIPLET_MARGIN}  # by ``TrainConfig.loss``
+DEFAULT_LOSS = "contrastive"  # the paper's, and the only loss of checkpoints from before the choice
 
 
 def contrastive_loss(positive: torch.Tensor, negative: torch.Tensor, margin: float = MARGIN) -> torch.Tensor:
@@ -21,14 +22,23 @@ def contrastive_loss(positive: torch.Tensor, negative: torch.Tensor, margin: flo
     return terms.mean()
 
 
-def triplet_margin_loss(positive: torch.Tensor, hardest: torch.Tensor, margin: float = TRIPLET_MARGIN) -> torch.Tensor:
-    """Mean over matching pairs of ``max(0, margin + d_i - n_i)`` (HardNet's loss).
+def triplet_margin_loss(
+    positive: torch.Tensor, negatives: torch.Tensor, margin: float = TRIPLET_MARGIN
+) -> torch.Tensor:
+    """Mean over matching pairs of ``max(0, margin + d_i - n_i)``, ``n_i`` the nearest of pair i's three
+    non-matching partners from :func:`hardest_negatives`. HardNet's loss takes the nearest of the two
+    anchor-positive kinds; the anchor-anchor kind is kept here, as in the contrastive recipe.
 
     Args:
         positive: (P,) distances of matching pairs.
-        hardest: (P,) distance of each pair's hardest non-matching partner; +inf (none) adds nothing.
+        negatives: (3P,) :func:`hardest_negatives`' distances; a pair whose three are +inf (no allowed
+            partner) is left out of the mean.
     """
-    return (margin + positive - hardest).clamp(min=0).mean()
+    if negatives.shape != (3 * len(positive),):
+        raise ValueError(f"negatives must be (3P,) = ({3 * len(positive)},), got {tuple(negatives.shape)}")
+    nearest = negatives.view(3, -1).min(dim=0).values
+    paired = torch.isfinite(nearest)
+    return (margin + positive[paired] - nearest[paired]).clamp(min=0).mean()
 
 
 def pairwise_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:

@@ -78,7 +78,11 @@ class Architecture:
     def __post_init__(self):
         for f in fields(self):  # tuples whatever was given (lists from JSON and checkpoints)
             value = getattr(self, f.name)
-            object.__setattr__(self, f.name, bool(value) if isinstance(f.default, bool) else tuple(map(int, value)))
+            if isinstance(f.default, bool):
+                if not isinstance(value, bool):
+                    raise ValueError(f"{f.name} must be true or false, got {value!r}")
+            else:
+                object.__setattr__(self, f.name, tuple(int(v) for v in value))
         if len(set(self.pool_after)) != 2 or not set(self.pool_after) <= {1, 2, 3}:
             raise ValueError(f"pool_after must name two of the bank convolutions 1, 2, 3; got {self.pool_after}")
 

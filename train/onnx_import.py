@@ -21,6 +21,7 @@ from onnx import numpy_helper
 from cvmrdesc.files import atomic_file, check_output
 from cvmrdesc.runtime import DescriptorSession
 from train.export import calibration_patches
+from train.losses import DEFAULT_LOSS
 from train.model import MRDescNet, from_architecture
 
 PARITY = 1e-4  # largest relative difference to onnxruntime accepted
@@ -109,7 +110,12 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     info = DescriptorSession(args.model, num_threads=1).info
     patches = calibration_patches(args.calibration, info.support, info.max_anisotropy, count=2048)
     net = network_from_onnx(args.model, patches)
-    config = {"architecture": net.architecture(), "support": info.support, "max_anisotropy": info.max_anisotropy}
+    config = {
+        "architecture": net.architecture(),
+        "support": info.support,
+        "max_anisotropy": info.max_anisotropy,
+        "loss": info.metadata.get("loss", DEFAULT_LOSS),  # what a fine-tune and a re-export carry on with
+    }
     with atomic_file(args.out, args.overwrite) as partial:
         source = f"{args.model.name} {info.version}"
         torch.save({"model": net.state_dict(), "config": config, "source": source}, partial)

@@ -49,7 +49,7 @@ from train.data.ps import PSScene, SceneInfo, read_ps
 from train.data.single_image import holdout_split, list_images, load_gray, photometric_noise
 from train.describe import TorchDescriber, describe_patches
 from train.geometry import random_homography
-from train.losses import MARGINS, contrastive_loss, hardest_negatives, triplet_margin_loss
+from train.losses import DEFAULT_LOSS, MARGINS, contrastive_loss, hardest_negatives, triplet_margin_loss
 from train.metrics import fpr_at_recall, match_pair, pair_distances
 from train.model import Architecture, MRDescNet
 from train.sampling import SAMPLINGS, Batch, HardestInBatchSampler, MinedSampler, PatchStore, perturb, perturb_free
@@ -82,7 +82,7 @@ class TrainConfig:
     sampling: str = field(default="hardest", **_option("batch composition", choices=tuple(SAMPLINGS)))
     select: str = field(default="fpr95", **_option("the validation figure that picks best.pt", choices=SELECTIONS))
     loss: str = field(
-        default="contrastive",
+        default=DEFAULT_LOSS,
         **_option("contrastive (margin 2) or triplet (HardNet's, margin 1; needs --unit-length)", choices=LOSSES),
     )
     minutes: float = field(default=90.0, **_option("training-time budget (validation not counted)"))
@@ -104,7 +104,9 @@ class TrainConfig:
     device: str = field(default="auto", **_option("auto (CUDA when present), cpu or cuda"))
     seed: int = field(default=0, **_option("fixes initialisation, batches and validation subsets"))
     max_steps: int | None = field(default=None, **_option("stop after this many steps (default: the budget only)"))
-    init: str | None = field(default=None, **_option("start from this checkpoint's weights (same architecture)"))
+    init: str | None = field(
+        default=None, **_option("start from this checkpoint's weights (same architecture, unless --init-partial)")
+    )
     init_partial: bool = field(
         default=False, **_option("with --init: take the tensors that fit a changed architecture, the rest afresh")
     )
@@ -196,7 +198,7 @@ def batch_loss(
     rng: np.random.Generator,
     sampling: str,
     device: str,
-    loss: str = "contrastive",
+    loss: str = DEFAULT_LOSS,
 ) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
     """The ``loss`` of one batch; also the (P,) matching and (Q,) non-matching distances (for the sampler)."""
     a_side = np.concatenate([batch.matching[:, 0], batch.non_matching[:, 0]])
@@ -212,7 +214,9 @@ def batch_loss(
         allowed = store.may_pair(a[:, None], a[None]) & store.may_pair(a[:, None], b[None])
         negative = hardest_negatives(da, db, torch.from_numpy(allowed).to(device))
     if loss == "triplet":
-        value = triplet_margin_loss(positive, negative.view(3, -1).min(dim=0).values)
+        if sampling != "hardest":
+            raise ValueError("the triplet loss needs the hardest in-batch partners (sampling 'hardest')")
+        value = triplet_margin_loss(positive, negative)
     else:
         value = contrastive_loss(positive, negative[torch.isfinite(negative)])
     return value, positive.detach().cpu().numpy(), negative.detach().cpu().numpy()
@@ -292,9 +296,17 @@ def _check_weights(weights: dict, architecture: Architecture, path: Path, option
 
 
 def fitting_weights(weights: dict, model: torch.nn.Module) -> tuple[dict, list[str]]:
-    """The tensors of ``weights`` that fit ``model`` by name and shape, and the names of the model's others."""
+    """The tensors of ``weights`` that fit ``model`` by name and shape, and the names of the model's others.
+    A batch norm behind a convolution that starts afresh starts afresh too: its statistics were another's."""
     own = model.state_dict()
     fit = {k: v for k, v in weights.items() if k in own and tuple(v.shape) == tuple(own[k].shape)}
+    fresh_conv = False
+    for name, module in model.named_modules():  # definition order: each batch norm follows its conv
+        if isinstance(module, torch.nn.Conv2d):
+            fresh_conv = f"{name}.weight" not in fit
+        elif isinstance(module, torch.nn.BatchNorm2d) and fresh_conv:
+            for key in [k for k in fit if k.startswith(f"{name}.")]:
+                del fit[key]
     return fit, [k for k in own if k not in fit]
 
 
@@ -302,7 +314,7 @@ def _check_init(config: TrainConfig) -> None:
     weights = load_weights(config.init, keys=("model",))["model"]
     if not config.init_partial:
         _check_weights(weights, config.architecture, Path(config.init), "--init")
-    elif not fitting_weights(weights, MRDescNet(config.architecture))[0]:
+    elif not any(v.ndim for v in fitting_weights(weights, MRDescNet(config.architecture))[0].values()):
         raise ValueError(f"--init: {config.init}: no tensor fits the architecture {config.architecture.to_dict()}")
 
 

@@ -21,7 +21,9 @@ def test_a_candidate_model_is_timed_beside_the_shipped_one_and_the_json_is_not_o
     out = tmp_path / "figures.json"
     done = bench("--model", f"same={SHIPPED}", "--json", out)
     assert done.returncode == 0, done.stderr
-    row = json.loads(out.read_text())["runs"][0]
+    report = json.loads(out.read_text())
+    assert report["candidates"]["mrdesc-same"]["file"] == str(SHIPPED)
+    row = report["runs"][0]
     assert row["keypoints"] == 40
     for name in ("mrdesc-fp32", "mrdesc-same"):
         assert row[name]["descriptors_per_s"] > 0 and row[name]["ratios"]["to_sift"] > 0
@@ -29,5 +31,8 @@ def test_a_candidate_model_is_timed_beside_the_shipped_one_and_the_json_is_not_o
     before = out.read_text()
     refused = bench("--json", out)
     assert refused.returncode != 0 and "--overwrite" in refused.stderr and out.read_text() == before
-    assert bench("--model", "nameless", "--json", tmp_path / "other.json").returncode != 0
+    bad = (("nameless", "expected NAME=FILE"), (f"fp32={SHIPPED}", "is taken"), ("x=no.onnx", "no such"))
+    for value, message in bad:
+        refused = bench("--model", value, "--json", tmp_path / "other.json")
+        assert refused.returncode != 0 and message in refused.stderr
     assert not (tmp_path / "other.json").exists()

@@ -145,3 +145,38 @@ def test_write_image(tmp_path):
     with pytest.raises(OSError, match="OpenCV could not write"):
         write_image(tmp_path / "b.png", np.zeros((4, 4, 7), np.uint8))  # 7 channels: PNG cannot hold them
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.png"]
+
+
+def test_output_lock_creates_its_folder_and_takes_over_a_lock_file_removed_under_it(tmp_path, monkeypatch):
+    from cvmrdesc import files
+
+    target = tmp_path / "new" / "f.h5"
+    real_flock = files.fcntl.flock
+    calls = []
+
+    def flock_after_the_holder_released(handle, flags):  # the holder removes the file between open and lock
+        calls.append(flags)
+        if len(calls) == 1:
+            (tmp_path / "new" / ".f.h5.lock").unlink()
+        return real_flock(handle, flags)
+
+    monkeypatch.setattr(files.fcntl, "flock", flock_after_the_holder_released)
+    lock = files.OutputLock(target)
+    monkeypatch.setattr(files.fcntl, "flock", real_flock)
+    assert len(calls) == 2 and lock.file.is_file()  # it locked the current lock file, the second time
+    with pytest.raises(files.OutputBusyError, match="f.h5 is being written"):
+        files.OutputLock(target)
+    lock.release()
+    lock.release()  # again: nothing
+    assert not lock.file.exists()
+    files.OutputLock(target).release()
+
+
+def test_output_lock_without_fcntl_writes_no_lock_file(tmp_path, monkeypatch):
+    from cvmrdesc import files
+
+    monkeypatch.setattr(files, "fcntl", None)
+    first, second = files.OutputLock(tmp_path / "f.h5"), files.OutputLock(tmp_path / "f.h5")
+    assert not first.file.exists()
+    first.release()
+    second.release()

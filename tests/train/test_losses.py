@@ -1,3 +1,4 @@
+import pytest
 import torch
 
 from train.losses import contrastive_loss, hardest_negatives, pairwise_distance, triplet_margin_loss
@@ -29,7 +30,12 @@ def test_negatives_carry_gradient():
     assert torch.isfinite(a.grad).all() and a.grad.abs().sum() > 0
 
 
-def test_triplet_margin_loss_known_values_and_no_partner_adds_nothing():
+def test_triplet_margin_loss_takes_each_pairs_nearest_partner_and_leaves_out_pairs_without_one():
     positive = torch.tensor([0.2, 0.5, 0.1])
-    hardest = torch.tensor([1.5, 0.9, torch.inf])  # margin 1: 0 (satisfied), 0.6, 0 (no partner)
-    assert torch.isclose(triplet_margin_loss(positive, hardest), torch.tensor(0.6 / 3))
+    inf = torch.inf
+    # hardest_negatives' layout: the three kinds one after another, pair by pair within each kind
+    negatives = torch.tensor([1.5, 2.0, inf, 1.7, 0.9, inf, 3.0, 1.1, inf])
+    # nearest partners 1.5, 0.9 and none: terms max(0, 1 + 0.2 - 1.5) = 0 and 1 + 0.5 - 0.9 = 0.6
+    assert torch.isclose(triplet_margin_loss(positive, negatives), torch.tensor(0.6 / 2))
+    with pytest.raises(ValueError, match=r"\(3P,\) = \(9,\)"):
+        triplet_margin_loss(positive, negatives[:6])

@@ -58,6 +58,8 @@ def test_unit_length_descriptors_and_their_architecture_round_trip():
     spec = Architecture(unit_length=True)
     assert spec.to_dict()["unit_length"] is True and from_architecture(spec.to_dict()).spec == spec
     assert Architecture().unit_length is False  # the shipped network's
+    with pytest.raises(ValueError, match="unit_length must be true or false"):
+        Architecture(unit_length="false")
     net = from_architecture(spec.to_dict()).eval()
     with torch.no_grad():
         norms = net(torch.rand(5, 1, 96, 96) * 255).norm(dim=1)

@@ -33,3 +33,26 @@ def test_cli_writes_a_checkpoint_for_init_and_refuses_to_replace_it(tmp_path, ca
     with pytest.raises(SystemExit):
         main(["import-onnx", str(default_model_path()), "--out", str(out)])
     assert "--overwrite" in capsys.readouterr().err
+
+
+def test_a_unit_length_triplet_model_is_rebuilt_with_its_normalisation_and_loss(tmp_path):
+    from train.export import export, model_metadata
+    from train.model import Architecture
+
+    torch.manual_seed(0)
+    spec = Architecture(unit_length=True)
+    model = MRDescNet(spec)
+    patches = real_patches(9.0, 256, 3.0)
+    with torch.no_grad():  # batch norms with real statistics, which the import must rebuild
+        model.train()(torch.from_numpy(patches[:, None]))
+    ckpt = {"config": {"architecture": spec.to_dict(), "loss": "triplet"}, "support": 9.0, "max_anisotropy": 3.0}
+    path = tmp_path / "unit.onnx"
+    export(model.eval(), path, model_metadata(ckpt, model))
+    net = network_from_onnx(path, patches)
+    reference = DescriptorSession(path, num_threads=1).run(patches[:16])
+    with torch.no_grad():
+        ours = net.eval()(torch.from_numpy(patches[:16, None])).numpy()
+    assert net.spec.unit_length and np.abs(ours - reference).max() < 1e-4
+    main(["import-onnx", str(path), "--out", str(tmp_path / "unit.pt")])
+    config = load_weights(tmp_path / "unit.pt", keys=("config",))["config"]
+    assert config["loss"] == "triplet" and config["architecture"]["unit_length"] is True

@@ -267,20 +267,26 @@ def test_triplet_loss_trains_unit_length_descriptors(tmp_path, scenes):
 def test_partial_init_takes_the_tensors_that_fit_a_changed_head(tmp_path, scenes, caplog):
     init = tmp_path / "full.pt"
     source = MRDescNet()
+    with torch.no_grad():  # batch-norm statistics of its own, unlike a fresh network's zeros and ones
+        source.train()(torch.rand(8, 1, 96, 96))
+    assert source.state_dict()["head.4.running_mean"].abs().max() > 0
     torch.save({"model": source.state_dict()}, init)
     lean = Architecture(head_kernels=(1, 1))
     with pytest.raises(ValueError, match="full.pt.*do not fit"):  # a changed architecture needs the flag
         train(config(tmp_path / "strict", scenes, max_steps=1, init=str(init), architecture=lean))
     with caplog.at_level("INFO", logger="train"):
         train(config(tmp_path / "run", scenes, max_steps=0, init=str(init), architecture=lean, init_partial=True))
-    assert "head.3.weight start afresh" in caplog.text
+    assert "head.3.weight, head.4.weight, head.4.bias, head.4.running_mean" in caplog.text  # its norm too
     trained = torch.load(tmp_path / "run" / "last.pt", weights_only=True)["model"]
-    torch.testing.assert_close(trained["bank.0.weight"], source.state_dict()["bank.0.weight"])
+    for kept in ("bank.0.weight", "bank.1.running_var", "head.0.weight", "head.1.running_mean", "fc.weight"):
+        torch.testing.assert_close(trained[kept], source.state_dict()[kept])
     assert trained["head.3.weight"].shape == (64, 128, 1, 1)
-    unrelated = tmp_path / "unrelated.pt"
-    torch.save({"model": {"other.weight": torch.zeros(3)}}, unrelated)
-    with pytest.raises(ValueError, match="unrelated.pt: no tensor fits"):
-        train(config(tmp_path / "none", scenes, max_steps=1, init=str(unrelated), init_partial=True))
+    assert torch.equal(trained["head.4.running_mean"], torch.zeros(64))  # not the 3x3 conv's statistics
+    counter = {"bank.1.num_batches_tracked": torch.tensor(5)}  # fits any network, but is no weight
+    for name, weights in (("unrelated", {"other.weight": torch.zeros(3)}), ("counter", counter)):
+        torch.save({"model": weights}, tmp_path / f"{name}.pt")
+        with pytest.raises(ValueError, match=f"{name}.pt: no tensor fits"):
+            train(config(tmp_path / "none", scenes, max_steps=1, init=str(tmp_path / f"{name}.pt"), init_partial=True))
 
 
 def test_a_config_recorded_before_the_loss_and_unit_length_options_compares_equal_to_their_defaults(tmp_path):
