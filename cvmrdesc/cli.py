@@ -12,14 +12,15 @@ import logging
 import sys
 
 from cvmrdesc import __version__
+from cvmrdesc.sfm_defaults import DEFAULT_CONF
 
 # OSError covers missing inputs and refused outputs; RuntimeError a failed Ray worker
 STEP_ERRORS = (ValueError, TypeError, KeyError, OSError, RuntimeError)
 
 
 def _conf(args: argparse.Namespace, defaults: dict) -> dict:
-    """The options given on the command line, as overrides of ``defaults`` (:data:`cvmrdesc.sfm.DEFAULT_CONF`,
-    whose keys are the options' names)."""
+    """The options given on the command line, as overrides of ``defaults`` (:data:`DEFAULT_CONF`, whose
+    keys are the options' names)."""
     return {
         step: {key: getattr(args, key) for key in values if getattr(args, key, None) is not None}
         for step, values in defaults.items()
@@ -34,25 +35,37 @@ def _parser() -> argparse.ArgumentParser:
     engine.add_argument("--ray-address", help="with --engine ray: the cluster to join (default: start one here)")
     engine.add_argument("--overwrite", action="store_true", help="replace an existing output instead of resuming")
     engine.add_argument("--quiet", action="store_true", help="no progress bars")
+    extract_default, match_default, map_default = (DEFAULT_CONF[step] for step in ("extract", "match", "reconstruct"))
     extract = argparse.ArgumentParser(add_help=False)
     extract.add_argument(
         "--num-keypoints",
         type=int,
-        help="keypoints per image (default 8192; colmap-sift exceeds it as COLMAP does: whole octaves, 2 orientations)",
+        help=f"keypoints per image (default {extract_default['num_keypoints']}; colmap-sift exceeds it as COLMAP "
+        "does: whole octaves, 2 orientations)",
     )
     extract.add_argument(
         "--contrast-threshold",
         type=float,
-        help="SIFT's contrast threshold in OpenCV's convention (default 0.01, half COLMAP's)",
+        help=f"SIFT's contrast threshold in OpenCV's convention (default {extract_default['contrast_threshold']}; "
+        "COLMAP's own is 0.02)",
     )
     extract.add_argument(
         "--detector",
-        help="keypoint detector: colmap-sift (default: COLMAP's own SIFT keypoints), sift (OpenCV's) or orb",
+        help=f"keypoint detector (default {extract_default['detector']}): colmap-sift (COLMAP's own SIFT "
+        "keypoints), sift (OpenCV's) or orb",
     )
-    extract.add_argument("--precision", choices=("auto", "fp32", "fp16", "int8"), help="shipped model to run")
-    extract.add_argument("--batch-size", type=int, help="patches per inference call")
+    extract.add_argument(
+        "--precision",
+        choices=("auto", "fp32", "fp16", "int8"),
+        help=f"shipped model to run (default {extract_default['precision']})",
+    )
+    extract.add_argument(
+        "--batch-size", type=int, help=f"patches per inference call (default {extract_default['batch_size']})"
+    )
     match = argparse.ArgumentParser(add_help=False)
-    match.add_argument("--pairs", help="exhaustive (default), sequential:N, or a file of 'name0 name1' lines")
+    match.add_argument(
+        "--pairs", help=f"exhaustive, sequential:N, or a file of 'name0 name1' lines (default {match_default['pairs']})"
+    )
     match.add_argument("--ratio", type=float, help="also apply Lowe's ratio test at this ratio (e.g. 0.8)")
 
     parser = argparse.ArgumentParser(
@@ -69,10 +82,13 @@ def _parser() -> argparse.ArgumentParser:
     p = steps.add_parser("reconstruct", parents=[extract, match, engine], help="extract, match and map with COLMAP")
     p.add_argument("images", help="folder of images (searched recursively)")
     p.add_argument("--out", required=True, help="output folder: features.h5, matches.h5, database.db, sparse/0")
-    p.add_argument("--camera-model", help="COLMAP camera model (default SIMPLE_RADIAL)")
-    p.add_argument("--camera-mode", help="per_image (default: one camera per image) or single (one for all)")
-    p.add_argument("--mapper", help="incremental (default) or global mapping")
-    p.add_argument("--seed", type=int, help="seed of COLMAP's RANSAC and mapper")
+    p.add_argument("--camera-model", help=f"COLMAP camera model (default {map_default['camera_model']})")
+    p.add_argument(
+        "--camera-mode",
+        help=f"per_image (one camera per image) or single (one for all) (default {map_default['camera_mode']})",
+    )
+    p.add_argument("--mapper", help=f"incremental or global mapping (default {map_default['mapper']})")
+    p.add_argument("--seed", type=int, help=f"seed of COLMAP's RANSAC and mapper (default {map_default['seed']})")
     return parser
 
 
@@ -90,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
         pycolmap.logging.minloglevel = 2  # COLMAP's own INFO lines too: warnings and errors only
     common = {"engine": args.engine, "ray_address": args.ray_address, "overwrite": args.overwrite}
     try:
-        conf = sfm.merge_conf(_conf(args, sfm.DEFAULT_CONF))
+        conf = sfm.merge_conf(_conf(args, DEFAULT_CONF))
         if args.step == "extract":
             names, skipped = sfm.extract(args.images, args.out, conf, progress=not args.quiet, **common)
             print(f"wrote {args.out}: {len(names)} images in the file, {len(skipped)} unreadable ones skipped")

@@ -400,3 +400,20 @@ def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+def test_help_shows_the_pipeline_defaults_without_pycolmap_installed():
+    code = (
+        "import sys; sys.modules['pycolmap'] = None\n"  # an import of pycolmap now fails
+        "from cvmrdesc.cli import _parser\n"
+        "for step in ('extract', 'match', 'reconstruct'):\n"
+        "    try:\n"
+        "        _parser().parse_args([step, '--help'])\n"
+        "    except SystemExit:\n"
+        "        pass\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    shown, conf = " ".join(done.stdout.split()), sfm.DEFAULT_CONF
+    for value in (*conf["extract"].values(), *conf["match"].values(), *conf["reconstruct"].values()):
+        assert value is None or f"(default {value}" in shown

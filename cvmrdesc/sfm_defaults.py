@@ -1,0 +1,18 @@
+"""The defaults of the reconstruction pipeline (:mod:`cvmrdesc.sfm`): a leaf module, so that the command
+line can show them without pycolmap installed. Each step's keys are its option names."""
+
+DEFAULT_CONF = {
+    # chosen on training-side sets (docs/RESULTS.md): COLMAP's own keypoints gave more 3D points than
+    # OpenCV's SIFT (sceaux-castle 11,807 against 9,664; temple-ring 8,003 against 7,395), and half
+    # COLMAP's contrast threshold (0.01 in OpenCV's convention, COLMAP's peak threshold 0.02 / 3 = 0.0067
+    # becomes 0.0033) more again (14,015; 10,122), as MRDesc still matches the fainter blobs
+    "extract": {
+        "num_keypoints": 8192,
+        "detector": "colmap-sift",
+        "contrast_threshold": 0.01,
+        "precision": "auto",
+        "batch_size": 32,
+    },
+    "match": {"pairs": "exhaustive", "ratio": None},
+    "reconstruct": {"camera_model": "SIMPLE_RADIAL", "camera_mode": "per_image", "mapper": "incremental", "seed": 0},
+}
