@@ -39,12 +39,13 @@ def test_every_train_config_field_can_be_set_from_the_command_line():
     argv += ["--multiview-share", "0.75", "--holdout-every", "13", "--max-side", "320", "--val-pairs", "3"]
     argv += ["--val-test-pairs", "17", "--val-keypoints", "19", "--checkpoint-minutes", "0.5", "--log-every", "5"]
     argv += ["--threads", "2", "--device", "cpu", "--seed", "23", "--max-steps", "29", "--init", "i.pt"]
+    argv += ["--loss", "triplet", "--unit-length", "--init-partial"]
     config = dataclass_from_arguments(TrainConfig, p.parse_args(argv))
     defaults = TrainConfig(out="x", scenes=["y"])
     # every field differs from its default: none is left out of the command line, none restated
     changed = {f.name for f in dataclasses.fields(TrainConfig) if getattr(config, f.name) != getattr(defaults, f.name)}
     assert changed == {f.name for f in dataclasses.fields(TrainConfig)}
-    assert config.architecture == Architecture((8, 16, 32), (2, 3), (64, 32), (3, 3))
+    assert config.architecture == Architecture((8, 16, 32), (2, 3), (64, 32), (3, 3), unit_length=True)
     assert config.scenes == ["a", "b"] and config.max_steps == 29 and config.lr == 0.5
 
 
@@ -100,7 +101,8 @@ def test_train_defaults_are_the_shipped_models():
     shipped = onnx.load(str(default_model_path()))
     metadata = {p.key.removeprefix("cvmrdesc."): json.loads(p.value) for p in shipped.metadata_props}
     assert MRDescNet().architecture() == TrainConfig(out="x", scenes=["y"]).architecture.to_dict()
-    assert MRDescNet().architecture() == metadata["architecture"]
+    # the shipped metadata predates unit_length; read with its default, it is the default network
+    assert Architecture(**metadata["architecture"]) == MRDescNet().spec
     recipe = RECIPES[f"mrdesc-{cvmrdesc.__version__}"]  # the shipped version has its recipe
     assert recipe.version == metadata["version"] == cvmrdesc.__version__
     # the recipe's last training stage trains on the scenes, and validates on the one, the model records
