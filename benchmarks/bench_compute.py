@@ -69,21 +69,11 @@ def load_image(path: str | None) -> np.ndarray:
     return cv2.resize(cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2GRAY), (1024, 1024))
 
 
-def best_time(fn, repeat: int) -> float:
-    fn()  # warm-up: session start, allocations
-    times = []
-    for _ in range(repeat):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return min(times)
-
-
 def interleaved_best_times(fns: dict, repeat: int) -> dict[str, float]:
     """Least seconds of each function over ``repeat`` rounds that run every function once in turn, so
     a load that comes and goes (another process, a noisy neighbour) weighs on every describer alike."""
     for fn in fns.values():
-        fn()  # warm-up
+        fn()  # warm-up: session start, allocations
     best = dict.fromkeys(fns, float("inf"))
     for _ in range(repeat):
         for name, fn in fns.items():
@@ -91,6 +81,11 @@ def interleaved_best_times(fns: dict, repeat: int) -> dict[str, float]:
             fn()
             best[name] = min(best[name], time.perf_counter() - start)
     return best
+
+
+def best_time(fn, repeat: int) -> float:
+    """Least seconds of ``fn`` over ``repeat`` runs, after a warm-up."""
+    return interleaved_best_times({"fn": fn}, repeat)["fn"]
 
 
 def stage_split(extractor: MRDescExtractor, image: np.ndarray, keypoints, repeat: int) -> dict:
