@@ -7,8 +7,10 @@
 For each keypoint count: descriptors/s and ms per image of every describer (MRDesc in each precision,
 SIFT, VGG, and TFeat in torch when ``--weights-dir`` has its weights), MRDesc's ratio to each, and its
 time split into image conversion, patch sampling (the affine shape estimation within it shown apart) and
-inference. ``--model`` adds MRDesc with another ONNX file (a candidate network, ``mrdesc-NAME``) to the
-timings and the split. ``--sweep`` also times inference alone over batch sizes and thread counts. Peak memory is
+inference, each stage timed alone: with onnxruntime both run on one core, and compute() runs as many
+chunks of keypoints at once as it has cores, so the shares are of its CPU time. ``--model`` adds MRDesc
+with another ONNX file (a candidate network, ``mrdesc-NAME``) to the timings and the split. ``--sweep``
+also times compute() over batch sizes and thread counts. Peak memory is
 measured in a fresh process for MRDesc in each precision and for SIFT (resident-set high-water mark
 while describing ``--memory-keypoints`` keypoints, and the mark before, after loading). The machine is
 whatever this runs on: compare figures within one run only.
@@ -89,8 +91,9 @@ def best_time(fn, repeat: int) -> float:
 
 
 def stage_split(extractor: MRDescExtractor, image: np.ndarray, keypoints, repeat: int) -> dict:
-    """Seconds for each stage of compute(), run the way compute() runs them; ``shape_s`` is the part of
-    ``sampling_s`` spent estimating affine shapes."""
+    """Seconds for each stage of compute(), each alone on the threads one of compute()'s workers has
+    (onnxruntime: one core; OpenVINO: its own); ``shape_s`` is the part of ``sampling_s`` spent estimating
+    affine shapes."""
     geometry = keypoint_geometry(keypoints)
     gray = to_gray_float(image)
     patches = extractor.patch_sampler(gray)(geometry)
@@ -103,15 +106,15 @@ def stage_split(extractor: MRDescExtractor, image: np.ndarray, keypoints, repeat
 
 
 def sweep(image: np.ndarray, keypoints, precision: str, repeat: int) -> list[dict]:
-    """Inference-only patches/s over batch sizes and thread counts."""
+    """compute() descriptors/s over batch sizes and thread counts."""
     rows = []
     for threads in (1, 2):
-        extractor = MRDescExtractor.create(precision=precision, num_threads=threads)
-        patches = extractor.patch_sampler(to_gray_float(image))(keypoint_geometry(keypoints))
-        for batch in (32, 64, 128, 256, 512, 1024):
-            seconds = best_time(lambda e=extractor, p=patches, b=batch: e.session.run_batched(p, b), repeat)
-            rows.append({"threads": threads, "batch_size": batch, "patches_per_s": len(patches) / seconds})
-            print(f"  sweep {precision}: threads {threads}, batch {batch:4d}: {len(patches) / seconds:,.0f} patches/s")
+        for batch in (16, 32, 64, 128, 256):
+            extractor = MRDescExtractor.create(precision=precision, num_threads=threads, batch_size=batch)
+            seconds = best_time(lambda e=extractor: e.compute(image, keypoints), repeat)
+            rate = len(keypoints) / seconds
+            rows.append({"threads": threads, "batch_size": batch, "descriptors_per_s": rate})
+            print(f"  sweep {precision}: threads {threads}, batch {batch:4d}: {rate:,.0f} descriptors/s")
     return rows
 
 
@@ -186,7 +189,7 @@ def main() -> None:
     )
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--threads", type=int, default=0, help="onnxruntime and OpenCV threads (0 = all cores)")
-    parser.add_argument("--sweep", action="store_true", help="also time inference over batch sizes and threads")
+    parser.add_argument("--sweep", action="store_true", help="also time compute() over batch sizes and threads")
     parser.add_argument("--memory-keypoints", type=int, default=100_000, help="0 skips the memory probe")
     parser.add_argument("--json", help="write every figure here")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --json file")

@@ -3,13 +3,18 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
-from cvmrdesc.runtime import DescriptorSession, check_integer, check_real, open_session
+from cvmrdesc.runtime import DescriptorSession, available_cores, check_integer, check_real, check_threads, open_session
+
+# keypoints per unit of work of compute() (a multiple of the batch size): each chunk's affine shapes are
+# estimated in one vectorised pass, then its batches sampled and described (128 to 1,024 measured alike)
+CHUNK_KEYPOINTS = 256
 
 
 class MRDescExtractor:
@@ -35,7 +40,12 @@ class MRDescExtractor:
             shape is then measured at that size too.
         batch_size: patches per inference call; bounds memory for any number of keypoints. 32 measured
             fastest on 2 CPU cores (benchmarks/bench_compute.py --sweep).
-        num_threads: onnxruntime intra-op threads; 0 = one per core.
+        num_threads: cores :meth:`compute` runs on; 0 = all (more than there are is clamped to them,
+            with a warning). compute() samples and describes that many chunks of keypoints at once,
+            each on one onnxruntime thread (OpenVINO: one stream each): onnxruntime's own threads
+            scale 1.4x on 2 cores and patch sampling is serial, so this measured 1.2x faster than one
+            session on 2 threads at 2,000 keypoints and more (OpenVINO 1.1-1.3x), with the same descriptors;
+            calls of about 200 keypoints measured a few percent slower.
         providers: onnxruntime execution providers; CUDA when available, else CPU, when None.
         detector: Feature2D used by :meth:`detect` and :meth:`detectAndCompute`; ``cv2.SIFT_create()``
             when None.
@@ -77,7 +87,10 @@ class MRDescExtractor:
             max_anisotropy = check_real("max_anisotropy", max_anisotropy, ">= 1", lambda v: v >= 1)
         if detector is not None and not callable(getattr(detector, "detect", None)):
             raise TypeError(f"detector must be a cv2.Feature2D such as cv2.SIFT_create(), got {detector!r}")
-        self._session = open_session(backend, model_path, providers, num_threads, precision, self.batch_size)
+        self.workers = check_threads(num_threads) or available_cores()
+        self._session = open_session(
+            backend, model_path, providers, self.workers, precision, self.batch_size, self.workers
+        )
         info = self._session.info
         self.support = support if support is not None else info.support
         self.max_anisotropy = max_anisotropy if max_anisotropy is not None else info.max_anisotropy
@@ -166,10 +179,23 @@ class MRDescExtractor:
         shown = sampler.describable(geometry)
         out[~shown] = 0.0  # regions that show none of the image: SIFT's zero rows, far from real ones
         rows = np.flatnonzero(shown)
-        shapes = sampler.affine_shapes(geometry[rows])  # once: vectorised over all keypoints, small per keypoint
-        for start in range(0, len(rows), self.batch_size):
-            batch = rows[start : start + self.batch_size]
-            out[batch] = self._session.run(sampler(geometry[batch], shapes[start : start + self.batch_size]))
+        # whole batches, up to CHUNK_KEYPOINTS, and at least one chunk per worker where there are enough
+        batches = -(-len(rows) // (self.workers * self.batch_size))
+        step = self.batch_size * max(1, min(CHUNK_KEYPOINTS // self.batch_size, batches))
+        chunks = [rows[start : start + step] for start in range(0, len(rows), step)]
+
+        def describe(chunk: np.ndarray) -> None:
+            shapes = sampler.affine_shapes(geometry[chunk])  # each row on its own: any chunking gives the same
+            for start in range(0, len(chunk), self.batch_size):
+                batch = chunk[start : start + self.batch_size]
+                out[batch] = self._session.run(sampler(geometry[batch], shapes[start : start + self.batch_size]))
+
+        if self.workers == 1 or len(chunks) < 2:
+            for chunk in chunks:
+                describe(chunk)
+        else:  # OpenCV and onnxruntime release the GIL: the chunks run on all the cores
+            with ThreadPoolExecutor(min(self.workers, len(chunks))) as pool:
+                list(pool.map(describe, chunks))  # list: re-raises a chunk's error here
         return keypoints, out
 
     def patch_sampler(self, gray: np.ndarray) -> PatchSampler:

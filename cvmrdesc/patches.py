@@ -32,6 +32,7 @@ statistics plausible where a support region crosses the border instead of adding
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Sequence
 
 import cv2
@@ -170,6 +171,9 @@ def _gaussian_kernels(sigma: float, radius: int) -> tuple[np.ndarray, np.ndarray
 class PatchSampler:
     """Cuts rectified support regions from one image; the pyramid is built once and grown on demand.
 
+    One sampler may be called from several threads at once (:meth:`MRDescExtractor.compute` samples
+    chunks of keypoints in parallel): the pyramid grows under a lock, and nothing else is shared.
+
     Args:
         gray: (H, W) float32 grey image (see :func:`to_gray_float`).
         support: side of the support region in units of ``kp.size``.
@@ -205,6 +209,7 @@ class PatchSampler:
         self.max_anisotropy = float(max_anisotropy)
         self.shape_iterations = shape_iterations
         self._levels = [gray]
+        self._levels_lock = threading.Lock()
         self._max_level = max(0, int(np.log2(max(1, min(gray.shape) // 8))))
 
     def describable(self, geometry: np.ndarray) -> np.ndarray:
@@ -231,9 +236,10 @@ class PatchSampler:
         return meets & (self.support * size / self.patch_size <= max(height, width))
 
     def _level(self, index: int) -> np.ndarray:
-        while len(self._levels) <= index:
-            self._levels.append(cv2.pyrDown(self._levels[-1]))
-        return self._levels[index]
+        with self._levels_lock:  # two threads growing it at once would append a level twice
+            while len(self._levels) <= index:
+                self._levels.append(cv2.pyrDown(self._levels[-1]))
+            return self._levels[index]
 
     def _warp(self, x: np.ndarray, y: np.ndarray, linear: np.ndarray, side: int, finer: int = 0) -> np.ndarray:
         """Sample ``side`` x ``side`` grids: grid pixel (u, v) -> (x, y) + linear @ (u - c, v - c).

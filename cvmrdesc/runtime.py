@@ -295,9 +295,11 @@ class OpenVINOSession(DescriptorSession):
 
     The file is opened and checked by onnxruntime first (metadata, shapes), then compiled by OpenVINO
     for a static batch of ``batch_size`` (the network's view reshape needs a fixed batch; shorter
-    batches are padded). With ``precision="auto"`` OpenVINO picks its own arithmetic: bfloat16 on CPUs
-    with AMX or AVX-512 BF16 (measured 1.75x onnxruntime fp32 on a 2-core Sapphire Rapids, relative
-    error 1.2e-2, about int8's), float32 elsewhere; ``precision="fp32"`` asks for float32 throughout.
+    batches are padded). With ``streams`` > 1 OpenVINO runs that many inferences at once, one for each
+    thread that calls :meth:`run` (each thread gets its own infer request). With ``precision="auto"``
+    OpenVINO picks its own arithmetic: bfloat16 on CPUs with AMX or AVX-512 BF16 (inference measured
+    1.75x onnxruntime fp32 on a 2-core Sapphire Rapids, relative error 1.2e-2, about int8's), float32
+    elsewhere; ``precision="fp32"`` asks for float32 throughout.
     :attr:`precision` says what runs (``bf16``, ``fp32``, ``fp16`` or ``int8``).
 
     Raises:
@@ -312,6 +314,7 @@ class OpenVINOSession(DescriptorSession):
         num_threads: int = 0,
         precision: str = "auto",
         batch_size: int = 32,
+        streams: int = 1,
     ):
         import openvino
 
@@ -324,7 +327,10 @@ class OpenVINOSession(DescriptorSession):
         core = openvino.Core()
         model = core.read_model(str(self.path))
         model.reshape([self.batch_size, 1, self.info.patch_size, self.info.patch_size])
+        streams = check_integer("streams", streams, minimum=1)
         config = {"PERFORMANCE_HINT": "LATENCY"}
+        if streams > 1:
+            config = {"PERFORMANCE_HINT": "THROUGHPUT", "NUM_STREAMS": streams}
         if threads:
             config["INFERENCE_NUM_THREADS"] = threads
         if precision == "fp32":
@@ -332,9 +338,8 @@ class OpenVINOSession(DescriptorSession):
         compiled = core.compile_model(model, "CPU", config)
         if self.precision == "fp32" and compiled.get_property("INFERENCE_PRECISION_HINT").get_type_name() == "bf16":
             self.precision = "bf16"
-        self._request = compiled.create_infer_request()
-        self._output = compiled.output(0)
-        self._pad = np.zeros((self.batch_size, 1, self.info.patch_size, self.info.patch_size), np.float32)
+        self._compiled, self._output = compiled, compiled.output(0)
+        self._per_thread = threading.local()  # an infer request and its padded input, for each calling thread
 
     @property
     def providers(self) -> list[str]:
@@ -342,12 +347,16 @@ class OpenVINOSession(DescriptorSession):
 
     def run(self, patches: np.ndarray) -> np.ndarray:
         """(B, P, P) float32 patches -> (B, D) float32 descriptors, in static batches of ``batch_size``."""
+        mine = self._per_thread
+        if not hasattr(mine, "request"):
+            mine.request = self._compiled.create_infer_request()
+            mine.pad = np.zeros((self.batch_size, 1, self.info.patch_size, self.info.patch_size), np.float32)
         out = np.empty((len(patches), self.info.descriptor_size), np.float32)
         for start in range(0, len(patches), self.batch_size):
             chunk = patches[start : start + self.batch_size]
-            self._pad[: len(chunk), 0] = chunk
-            self._pad[len(chunk) :] = 0.0
-            out[start : start + len(chunk)] = self._request.infer({0: self._pad})[self._output][: len(chunk)]
+            mine.pad[: len(chunk), 0] = chunk
+            mine.pad[len(chunk) :] = 0.0
+            out[start : start + len(chunk)] = mine.request.infer({0: mine.pad})[self._output][: len(chunk)]
         return out
 
 
@@ -358,13 +367,16 @@ def open_session(
     num_threads: int,
     precision: str,
     batch_size: int,
+    workers: int = 1,
 ) -> DescriptorSession:
-    """A session of ``backend`` (``onnxruntime`` or ``openvino``) over the model."""
+    """A session of ``backend`` (``onnxruntime`` or ``openvino``) over the model, for ``workers`` threads
+    that call it at once: onnxruntime then runs each call on its caller's thread alone (``num_threads``
+    is ignored), OpenVINO on as many streams over its ``num_threads``."""
     if backend == "onnxruntime":
-        return DescriptorSession(model_path, providers, num_threads, precision)
+        return DescriptorSession(model_path, providers, 1 if workers > 1 else num_threads, precision)
     if backend == "openvino":
         try:
-            return OpenVINOSession(model_path, providers, num_threads, precision, batch_size)
+            return OpenVINOSession(model_path, providers, num_threads, precision, batch_size, workers)
         except ImportError as error:
             raise ValueError("backend='openvino' needs OpenVINO: pip install 'cvmrdesc[openvino]'") from error
     raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")

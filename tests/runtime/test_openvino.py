@@ -47,3 +47,11 @@ def test_onnxruntime_options_are_refused():
         MRDescExtractor.create(backend="openvino", providers=["CPUExecutionProvider"])
     with pytest.raises(ValueError, match="backend must be one of"):
         MRDescExtractor.create(backend="tensorrt")
+
+
+def test_streams_in_threads_give_the_rows_of_one(photo):
+    keypoints = cv2.SIFT_create(1500).detect(photo, None)
+    parallel = MRDescExtractor.create(backend="openvino", precision="fp32", num_threads=2)
+    single = MRDescExtractor.create(backend="openvino", precision="fp32", num_threads=1)
+    assert parallel.workers == 2 and len(keypoints) > 2 * 256
+    np.testing.assert_array_equal(parallel.compute(photo, keypoints)[1], single.compute(photo, keypoints)[1])
