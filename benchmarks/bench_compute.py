@@ -188,7 +188,7 @@ def main() -> None:
         "--model", action="append", default=[], metavar="NAME=FILE", help="also MRDesc with this ONNX file"
     )
     parser.add_argument("--repeat", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=0, help="onnxruntime and OpenCV threads (0 = all cores)")
+    parser.add_argument("--threads", type=int, default=0, help="MRDesc's and OpenCV's threads (0 = all cores)")
     parser.add_argument("--sweep", action="store_true", help="also time compute() over batch sizes and threads")
     parser.add_argument("--memory-keypoints", type=int, default=100_000, help="0 skips the memory probe")
     parser.add_argument("--json", help="write every figure here")

@@ -5,7 +5,7 @@
 
 SCENE_DIR holds its images in ``images/``. Each Ray run starts a fresh local instance with
 ``num_cpus`` = workers (one extractor actor, or one matching task, per CPU, each single-threaded); the
-local engine runs one image at a time with onnxruntime on every core. Prints seconds per stage, the
+local engine runs one image at a time, its keypoints described in chunks on every core. Prints seconds per stage, the
 speed-up of W workers over 1, and the CPU named.
 """
 

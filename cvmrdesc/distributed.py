@@ -1,7 +1,7 @@
 """Engines that run the per-image and per-pair work of :mod:`cvmrdesc.sfm`.
 
-- ``local``: in this process, one image (or chunk of pairs) after another; onnxruntime already uses
-  every core for each batch of patches.
+- ``local``: in this process, one image (or chunk of pairs) after another; the extractor already
+  describes chunks of each image's keypoints on every core.
 - ``ray``: on Ray (extra ``cvmrdesc[ray]``). Extraction is a Ray Data pipeline over the image names,
   mapped by an actor pool in which each actor holds one extractor (one model load per worker, one
   CPU each); matching is one Ray task per chunk of pairs. ``ray_address`` joins an existing

@@ -91,6 +91,8 @@ class MRDescExtractor:
         self._session = open_session(
             backend, model_path, providers, self.workers, precision, self.batch_size, self.workers
         )
+        if backend == "onnxruntime" and self._session.providers[0] != "CPUExecutionProvider":
+            self.workers = 1  # one GPU session fed from several threads is untested: keep one caller
         info = self._session.info
         self.support = support if support is not None else info.support
         self.max_anisotropy = max_anisotropy if max_anisotropy is not None else info.max_anisotropy
@@ -111,7 +113,8 @@ class MRDescExtractor:
 
     @property
     def session(self) -> DescriptorSession:
-        """The onnxruntime session: ``session.run(patches)`` is the inference stage of :meth:`compute`."""
+        """The onnxruntime session: ``session.run(patches)`` is the inference stage of :meth:`compute`,
+        on one thread when :attr:`workers` > 1 (compute() calls it from that many threads at once)."""
         return self._session
 
     @property

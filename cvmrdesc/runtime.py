@@ -7,9 +7,10 @@ The package ships the network three times, all with float32 input and output: ``
 (fp32), ``mrdesc-fp16.onnx`` (fp16 weights and arithmetic, for GPUs) and ``mrdesc-int8.onnx``
 (statically quantized, QDQ). ``precision="auto"`` takes fp16 under the CUDA provider; under the CPU
 provider it times fp32 and int8 on this machine once per process and takes int8 only where it is
-clearly faster (:func:`fastest_cpu_precision`; at 2 threads on the development machines int8 was
-slower, at 1 thread it once measured 1.22x faster). :class:`OpenVINOSession` runs the same files on
-OpenVINO (optional).
+clearly faster (:func:`fastest_cpu_precision`). The extractor's sessions run one thread per call, so
+that is the timing that counts: at 1 thread int8 once measured 1.22x faster on a development machine,
+so the default can be int8 there (the same graf score, 0.456); on the AMX machine it kept fp32.
+:class:`OpenVINOSession` runs the same files on OpenVINO (optional).
 """
 
 from __future__ import annotations

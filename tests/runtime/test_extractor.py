@@ -1,9 +1,13 @@
+import threading
+import time
+
 import cv2
 import numpy as np
 import onnx
 import pytest
 
 from cvmrdesc import MRDescExtractor
+from cvmrdesc.patches import keypoint_geometry, to_gray_float
 from cvmrdesc.runtime import default_model_path
 from tests.helpers import warp_about_centre
 from train.geometry import corner_error
@@ -140,31 +144,39 @@ def test_too_many_threads_are_clamped_with_a_warning(monkeypatch):
 
 
 @pytest.mark.parametrize("num_threads, workers", [(1, 1), (2, 2)])
-def test_threads_are_workers_each_with_one_onnxruntime_thread(num_threads, workers):
+def test_threads_are_workers_each_with_one_onnxruntime_thread(num_threads, workers, monkeypatch):
+    monkeypatch.setattr("cvmrdesc.runtime.available_cores", lambda: 2)
     extractor = MRDescExtractor.create(num_threads=num_threads)
     assert extractor.workers == workers
     assert extractor.session.session.get_session_options().intra_op_num_threads == 1
 
 
 @pytest.mark.parametrize("count", [100, 1500])
-def test_chunks_described_in_parallel_give_the_sequential_rows(photo, count):
+def test_chunks_described_in_parallel_give_the_sequential_rows(photo, count, monkeypatch):
     # keypoints of mixed sizes, reading different pyramid levels at once: 100 make two chunks of
     # whole batches, the 1,105 found of 1,500 five of 256
+    monkeypatch.setattr("cvmrdesc.runtime.available_cores", lambda: 2)
     keypoints = sift_keypoints(photo, count)
     parallel = MRDescExtractor.create(num_threads=2, batch_size=16)
     sequential = MRDescExtractor.create(num_threads=1, batch_size=16)
     assert parallel.workers == 2 and len(keypoints) >= min(count, 1000)
     _, rows = parallel.compute(photo, keypoints)
     assert np.array_equal(rows, sequential.compute(photo, keypoints)[1])
+    geometry = keypoint_geometry(keypoints)  # and the rows of one pass over all keypoints, no chunks
+    assert np.array_equal(
+        rows, sequential.session.run_batched(sequential.patch_sampler(to_gray_float(photo))(geometry), 16)
+    )
     assert np.array_equal(rows[::-1], parallel.compute(photo, keypoints[::-1])[1])
 
 
 def test_an_error_in_a_parallel_chunk_reaches_the_caller(photo, monkeypatch):
+    monkeypatch.setattr("cvmrdesc.runtime.available_cores", lambda: 2)
     extractor = MRDescExtractor.create(num_threads=2)
     calls = []
 
     def failing(patches):
-        calls.append(len(patches))
+        calls.append(threading.get_ident())
+        time.sleep(0.01)  # both workers are in a chunk before the failure
         if len(calls) == 3:
             raise RuntimeError("inference failed")
         return np.zeros((len(patches), 128), np.float32)
@@ -172,6 +184,7 @@ def test_an_error_in_a_parallel_chunk_reaches_the_caller(photo, monkeypatch):
     monkeypatch.setattr(extractor.session, "run", failing)
     with pytest.raises(RuntimeError, match="inference failed"):
         extractor.compute(photo, sift_keypoints(photo, 1000))
+    assert len(set(calls)) == 2 and threading.get_ident() not in calls
 
 
 def test_missing_model_file(tmp_path):
