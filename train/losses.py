@@ -1,5 +1,6 @@
-"""The training losses on in-batch distances: contrastive (Hadsell et al.; margin 2 as in Mitra et al.) and
-HardNet's triplet margin loss (Mishchuk et al.; margin 1 on unit-length descriptors)."""
+"""The training losses on in-batch distances: contrastive (Hadsell et al.; margin 2 as in Mitra et al.),
+HardNet's triplet margin loss (Mishchuk et al.; margin 1 on unit-length descriptors) and SOSNet's
+second-order similarity regularisation beside it (Tian et al.)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ MARGIN = 2.0
 TRIPLET_MARGIN = 1.0
 MARGINS = {"contrastive": MARGIN, "triplet": TRIPLET_MARGIN}  # by ``TrainConfig.loss``
 DEFAULT_LOSS = "contrastive"  # the paper's, and the only loss of checkpoints from before the choice
+SOS_NEIGHBOURS = 8  # SOSNet's k
 
 
 def contrastive_loss(positive: torch.Tensor, negative: torch.Tensor, margin: float = MARGIN) -> torch.Tensor:
@@ -66,3 +68,28 @@ def hardest_negatives(anchor: torch.Tensor, positive: torch.Tensor, allowed: tor
         masked = torch.where(allowed, d, torch.full_like(d, torch.inf))
         out.append(masked.min(dim=1).values)
     return torch.cat(out)
+
+
+def second_order_regulariser(
+    anchor: torch.Tensor, positive: torch.Tensor, allowed: torch.Tensor, neighbours: int = SOS_NEIGHBOURS
+) -> torch.Tensor:
+    """SOSNet's second-order similarity term: the mean over pairs i of
+    ``sqrt(sum_j (|a_i - a_j| - |b_i - b_j|)^2)``, j over the ``neighbours`` nearest anchors of a_i and
+    nearest positives of b_i that ``allowed[i, j]`` permits. Zero when the positives are placed among
+    themselves as the anchors are among theirs.
+
+    Args:
+        anchor, positive: (P, D) descriptors of the two sides of P matching pairs.
+        allowed: (P, P) bool; the diagonal must be False.
+    """
+    da, db = pairwise_distance(anchor, anchor), pairwise_distance(positive, positive)
+    k = min(neighbours, len(anchor) - 1)
+    near = torch.zeros_like(allowed)
+    if k > 0:
+        with torch.no_grad():  # which j count is a choice, not a function to differentiate
+            for d in (da, db):
+                masked = torch.where(allowed, d, torch.full_like(d, torch.inf))
+                near.scatter_(1, masked.topk(k, dim=1, largest=False).indices, True)
+        near &= allowed  # rows with fewer than k allowed partners picked some barred ones
+    gap = torch.where(near, da - db, torch.zeros_like(da))
+    return gap.pow(2).sum(1).add(1e-12).sqrt().mean()

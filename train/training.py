@@ -49,7 +49,14 @@ from train.data.ps import PSScene, SceneInfo, read_ps
 from train.data.single_image import holdout_split, list_images, load_gray, photometric_noise
 from train.describe import TorchDescriber, describe_patches
 from train.geometry import random_homography
-from train.losses import DEFAULT_LOSS, MARGINS, contrastive_loss, hardest_negatives, triplet_margin_loss
+from train.losses import (
+    DEFAULT_LOSS,
+    MARGINS,
+    contrastive_loss,
+    hardest_negatives,
+    second_order_regulariser,
+    triplet_margin_loss,
+)
 from train.metrics import fpr_at_recall, match_pair, pair_distances
 from train.model import Architecture, MRDescNet
 from train.sampling import SAMPLINGS, Batch, HardestInBatchSampler, MinedSampler, PatchStore, perturb, perturb_free
@@ -84,6 +91,9 @@ class TrainConfig:
     loss: str = field(
         default=DEFAULT_LOSS,
         **_option("contrastive (margin 2) or triplet (HardNet's, margin 1; needs --unit-length)", choices=LOSSES),
+    )
+    sos_weight: float = field(
+        default=0.0, **_option("weight of SOSNet's second-order regularisation beside the triplet loss (0 = off)")
     )
     minutes: float = field(default=90.0, **_option("training-time budget (validation not counted)"))
     architecture: Architecture = field(default_factory=Architecture)
@@ -199,8 +209,10 @@ def batch_loss(
     sampling: str,
     device: str,
     loss: str = DEFAULT_LOSS,
+    sos_weight: float = 0.0,
 ) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
-    """The ``loss`` of one batch; also the (P,) matching and (Q,) non-matching distances (for the sampler)."""
+    """The ``loss`` of one batch (plus ``sos_weight`` times the second-order term, with the triplet loss);
+    also the (P,) matching and (Q,) non-matching distances (for the sampler)."""
     a_side = np.concatenate([batch.matching[:, 0], batch.non_matching[:, 0]])
     b_side = np.concatenate([batch.matching[:, 1], batch.non_matching[:, 1]])
     anchors, where = np.unique(a_side, return_inverse=True)
@@ -211,12 +223,14 @@ def batch_loss(
     positive, negative = d[: len(batch.matching)], d[len(batch.matching) :]
     if sampling == "hardest":
         a, b = batch.matching[:, 0], batch.matching[:, 1]
-        allowed = store.may_pair(a[:, None], a[None]) & store.may_pair(a[:, None], b[None])
-        negative = hardest_negatives(da, db, torch.from_numpy(allowed).to(device))
+        allowed = torch.from_numpy(store.may_pair(a[:, None], a[None]) & store.may_pair(a[:, None], b[None]))
+        negative = hardest_negatives(da, db, allowed.to(device))
     if loss == "triplet":
         if sampling != "hardest":
             raise ValueError("the triplet loss needs the hardest in-batch partners (sampling 'hardest')")
         value = triplet_margin_loss(positive, negative)
+        if sos_weight:
+            value = value + sos_weight * second_order_regulariser(da, db, allowed.to(device))
     else:
         value = contrastive_loss(positive, negative[torch.isfinite(negative)])
     return value, positive.detach().cpu().numpy(), negative.detach().cpu().numpy()
@@ -256,6 +270,10 @@ def check_options(config: TrainConfig) -> None:
         raise ValueError("--loss triplet needs --sampling hardest (its negatives are the hardest in the batch)")
     if config.init_partial and not config.init:
         raise ValueError("--init-partial needs --init")
+    if not (math.isfinite(config.sos_weight) and config.sos_weight >= 0):
+        raise ValueError(f"--sos-weight must be finite and >= 0, got {config.sos_weight}")
+    if config.sos_weight and config.loss != "triplet":
+        raise ValueError("--sos-weight needs --loss triplet (SOSNet's term regularises its unit-length descriptors)")
 
 
 # what a resumed run may change: where it runs and how long, never what or how it trains
@@ -608,7 +626,9 @@ def step(run: Run, batch: Batch) -> float:
     for group in run.optimizer.param_groups:  # cosine decay over the time budget
         group["lr"] = config.lr * 0.5 * (1 + math.cos(math.pi * progress))
     run.net.train()
-    loss, d_pos, d_neg = batch_loss(run.net, run.store, batch, run.rng, config.sampling, run.device, config.loss)
+    loss, d_pos, d_neg = batch_loss(
+        run.net, run.store, batch, run.rng, config.sampling, run.device, config.loss, config.sos_weight
+    )
     run.optimizer.zero_grad(set_to_none=True)
     loss.backward()
     run.optimizer.step()

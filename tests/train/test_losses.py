@@ -1,7 +1,13 @@
 import pytest
 import torch
 
-from train.losses import contrastive_loss, hardest_negatives, pairwise_distance, triplet_margin_loss
+from train.losses import (
+    contrastive_loss,
+    hardest_negatives,
+    pairwise_distance,
+    second_order_regulariser,
+    triplet_margin_loss,
+)
 
 
 def test_contrastive_loss_known_values():
@@ -39,3 +45,32 @@ def test_triplet_margin_loss_takes_each_pairs_nearest_partner_and_leaves_out_pai
     assert torch.isclose(triplet_margin_loss(positive, negatives), torch.tensor(0.6 / 2))
     with pytest.raises(ValueError, match=r"\(3P,\) = \(9,\)"):
         triplet_margin_loss(positive, negatives[:6])
+
+
+def test_second_order_term_by_hand_and_zero_for_a_rigid_copy():
+    a = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 2.0]])
+    allowed = ~torch.eye(3, dtype=torch.bool)
+    moved = a @ torch.tensor([[0.0, -1.0], [1.0, 0.0]]) + torch.tensor([5.0, 5.0])  # rotated and shifted
+    assert second_order_regulariser(a, moved, allowed).item() == pytest.approx(0.0, abs=1e-5)
+    b = torch.tensor([[0.0, 0.0], [2.0, 0.0], [0.0, 2.0]])  # b_1 one unit further from b_0 and b_2
+    # row 0: |a0-a1| - |b0-b1| = 1 - 2; row 1: that and |a1-a2| - |b1-b2| = sqrt(5) - sqrt(8); row 2: the latter
+    d12 = 5**0.5 - 8**0.5
+    rows = [1.0, (1 + d12**2) ** 0.5, abs(d12)]
+    assert second_order_regulariser(a, b, allowed).item() == pytest.approx(sum(rows) / 3, rel=1e-5)
+
+
+def test_second_order_term_counts_only_allowed_near_neighbours():
+    a = torch.tensor([[0.0], [1.0], [10.0]])
+    b = torch.tensor([[0.0], [1.0], [30.0]])  # only the far point moved
+    allowed = ~torch.eye(3, dtype=torch.bool)
+    assert second_order_regulariser(a, b, allowed, neighbours=1).item() == pytest.approx(20 / 3, rel=1e-5)
+    allowed[2, :] = False  # the far pair may not pair with anyone: rows 0 and 1 see only each other
+    allowed[:, 2] = False
+    assert second_order_regulariser(a, b, allowed, neighbours=2).item() == pytest.approx(0.0, abs=1e-5)
+
+
+def test_second_order_term_carries_gradient():
+    a = torch.randn(16, 8, requires_grad=True)
+    b = torch.randn(16, 8)
+    second_order_regulariser(a, b, ~torch.eye(16, dtype=torch.bool)).backward()
+    assert torch.isfinite(a.grad).all() and a.grad.abs().sum() > 0

@@ -245,6 +245,8 @@ def test_weights_of_another_architecture_are_refused_naming_the_file(tmp_path, s
         ({"loss": "triplet", "architecture": Architecture(unit_length=True), "sampling": "mined"}, "--sampling"),
         ({"init_partial": True}, "--init-partial needs --init"),
         ({"loss": "hinge"}, "unknown loss"),
+        ({"sos_weight": 1.0}, "--sos-weight needs --loss triplet"),
+        ({"loss": "triplet", "architecture": Architecture(unit_length=True), "sos_weight": -1.0}, "finite and >= 0"),
     ],
 )
 def test_loss_and_init_options_that_do_not_fit_are_refused_before_training(tmp_path, scenes, change, message):
@@ -262,6 +264,15 @@ def test_triplet_loss_trains_unit_length_descriptors(tmp_path, scenes):
     net.load_state_dict(torch.load(tmp_path / "run" / "last.pt", weights_only=True)["model"])
     with torch.no_grad():
         torch.testing.assert_close(net(torch.rand(4, 1, 96, 96)).norm(dim=1), torch.ones(4))
+
+
+def test_second_order_term_adds_to_the_first_steps_loss(tmp_path, scenes):
+    first = {}
+    for weight in (0.0, 1.0):
+        run = config(tmp_path / f"sos{weight}", scenes, loss="triplet", architecture=Architecture(unit_length=True))
+        run.in_batch_pairs, run.max_steps, run.log_every, run.sos_weight = 32, 1, 1, weight
+        first[weight] = train(run)["loss"][0][1]  # the same batch and weights: only the term differs
+    assert first[1.0] > first[0.0] > 0
 
 
 def test_partial_init_takes_the_tensors_that_fit_a_changed_head(tmp_path, scenes, caplog):
