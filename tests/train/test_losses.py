@@ -74,3 +74,13 @@ def test_second_order_term_carries_gradient():
     b = torch.randn(16, 8)
     second_order_regulariser(a, b, ~torch.eye(16, dtype=torch.bool)).backward()
     assert torch.isfinite(a.grad).all() and a.grad.abs().sum() > 0
+
+
+def test_pairwise_distance_agrees_with_the_difference_form_and_has_finite_gradient_at_zero():
+    x = torch.nn.functional.normalize(torch.randn(64, 128), dim=1).requires_grad_()
+    y = torch.cat([x.detach()[:8], torch.nn.functional.normalize(torch.randn(56, 128), dim=1)])  # 8 at distance 0
+    d = pairwise_distance(x, y)
+    torch.testing.assert_close(d, torch.cdist(x.detach(), y), atol=1e-3, rtol=1e-5)
+    assert d.diagonal()[:8].max() < 1e-3
+    d.sum().backward()
+    assert torch.isfinite(x.grad).all()
