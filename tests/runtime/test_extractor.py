@@ -177,7 +177,7 @@ def test_an_error_in_a_parallel_chunk_reaches_the_caller(photo, monkeypatch):
     def failing(patches):
         calls.append(threading.get_ident())
         time.sleep(0.01)  # both workers are in a chunk before the failure
-        if len(calls) == 3:
+        if len(calls) >= 3:  # two threads may append before either checks
             raise RuntimeError("inference failed")
         return np.zeros((len(patches), 128), np.float32)
 
