@@ -48,10 +48,17 @@ def pairwise_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
 
     From ``|x|^2 + |y|^2 - 2 x.y``: one matrix product instead of an (N, M, D) difference tensor, 60-90x
     faster forward and backward for 1,024 x 1,024 pairs of 128-D rows on one CPU thread (the
-    difference form took 2 s, a third of a training step's time); within 4e-7 of it for unit rows.
+    difference form took 2 s, a third of a training step's time). It cancels for rows close together
+    (5e-4 off for unit rows 1e-3 apart, 8e-3 for rows of norm 6-10), so the losses only choose partners
+    with it and take the chosen distances from :func:`gathered_distance`.
     """
     squared = (x * x).sum(1)[:, None] + (y * y).sum(1)[None] - 2 * x @ y.T
     return squared.clamp(min=0).add(1e-12).sqrt()
+
+
+def gathered_distance(x: torch.Tensor, y: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """(N, K) exact distances ``|x_i - y_index[i, k]|`` for (N, D) ``x``, (M, D) ``y`` and (N, K) ``index``."""
+    return (x[:, None, :] - y[index]).pow(2).sum(-1).add(1e-12).sqrt()
 
 
 def hardest_negatives(anchor: torch.Tensor, positive: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
@@ -70,9 +77,11 @@ def hardest_negatives(anchor: torch.Tensor, positive: torch.Tensor, allowed: tor
     """
     out = []
     for x, y in ((anchor, positive), (positive, anchor), (anchor, anchor)):
-        d = pairwise_distance(x, y)
-        masked = torch.where(allowed, d, torch.full_like(d, torch.inf))
-        out.append(masked.min(dim=1).values)
+        with torch.no_grad():  # the choice; the chosen distance is then taken exactly
+            d = pairwise_distance(x, y)
+            nearest, index = torch.where(allowed, d, torch.full_like(d, torch.inf)).min(dim=1)
+        exact = gathered_distance(x, y, index[:, None])[:, 0]
+        out.append(torch.where(torch.isfinite(nearest), exact, nearest))
     return torch.cat(out)
 
 
@@ -88,14 +97,16 @@ def second_order_regulariser(
         anchor, positive: (P, D) descriptors of the two sides of P matching pairs.
         allowed: (P, P) bool; the diagonal must be False.
     """
-    da, db = pairwise_distance(anchor, anchor), pairwise_distance(positive, positive)
     k = min(neighbours, len(anchor) - 1)
-    near = torch.zeros_like(allowed)
-    if k > 0:
-        with torch.no_grad():  # which j count is a choice, not a function to differentiate
-            for d in (da, db):
-                masked = torch.where(allowed, d, torch.full_like(d, torch.inf))
-                near.scatter_(1, masked.topk(k, dim=1, largest=False).indices, True)
-        near &= allowed  # rows with fewer than k allowed partners picked some barred ones
-    gap = torch.where(near, da - db, torch.zeros_like(da))
-    return gap.pow(2).sum(1).add(1e-12).sqrt().mean()
+    if k < 1:
+        return anchor.new_zeros(())
+    with torch.no_grad():  # which j count is a choice, not a function to differentiate
+        chosen = []
+        for x in (anchor, positive):
+            d = torch.where(allowed, pairwise_distance(x, x), torch.inf)
+            chosen.append(d.topk(k, dim=1, largest=False).indices)
+        index = torch.cat(chosen, dim=1)  # (P, 2k): a_i's nearest anchors, then b_i's nearest positives
+        counted = allowed.gather(1, index)  # rows with fewer than k allowed partners picked barred ones
+        counted[:, k:] &= ~(chosen[1][:, :, None] == chosen[0][:, None, :]).any(-1)  # each j once
+    gap = gathered_distance(anchor, anchor, index) - gathered_distance(positive, positive, index)
+    return (gap * counted).pow(2).sum(1).add(1e-12).sqrt().mean()

@@ -76,6 +76,17 @@ def test_second_order_term_carries_gradient():
     assert torch.isfinite(a.grad).all() and a.grad.abs().sum() > 0
 
 
+def test_chosen_distances_are_exact_with_bounded_gradients_for_close_large_rows():
+    # rows of norm 6 (contrastive descriptors) 1e-3 apart, where |x|^2 + |y|^2 - 2xy cancels
+    x = (6 * torch.nn.functional.normalize(torch.randn(32, 128), dim=1)).requires_grad_()
+    y = x.detach() + 1e-3 * torch.nn.functional.normalize(torch.randn(32, 128), dim=1)
+    allowed = torch.ones(32, 32, dtype=torch.bool)  # let every pair count, so each row chooses its twin
+    chosen = hardest_negatives(x, y, allowed)[:32]
+    torch.testing.assert_close(chosen, torch.full((32,), 1e-3), rtol=1e-3, atol=0)
+    chosen.sum().backward()
+    assert x.grad.norm(dim=1).max() < 1.01  # a distance's gradient is a unit vector
+
+
 def test_pairwise_distance_agrees_with_the_difference_form_and_has_finite_gradient_at_zero():
     x = torch.nn.functional.normalize(torch.randn(64, 128), dim=1).requires_grad_()
     y = torch.cat([x.detach()[:8], torch.nn.functional.normalize(torch.randn(56, 128), dim=1)])  # 8 at distance 0

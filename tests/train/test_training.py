@@ -272,7 +272,7 @@ def test_second_order_term_adds_to_the_first_steps_loss(tmp_path, scenes):
         run = config(tmp_path / f"sos{weight}", scenes, loss="triplet", architecture=Architecture(unit_length=True))
         run.in_batch_pairs, run.max_steps, run.log_every, run.sos_weight = 32, 1, 1, weight
         first[weight] = train(run)["loss"][0][1]  # the same batch and weights: only the term differs
-    assert first[1.0] > first[0.0] > 0
+    assert first[1.0] - first[0.0] > 1e-2 and first[0.0] > 0  # far above the term's 1e-6 floor
 
 
 def test_partial_init_takes_the_tensors_that_fit_a_changed_head(tmp_path, scenes, caplog):
