@@ -12,6 +12,7 @@ import logging
 import sys
 
 from cvmrdesc import __version__
+from cvmrdesc.runtime import PRECISIONS
 from cvmrdesc.sfm_defaults import DEFAULT_CONF
 
 # OSError covers missing inputs and refused outputs; RuntimeError a failed Ray worker
@@ -56,7 +57,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     extract.add_argument(
         "--precision",
-        choices=("auto", "fp32", "fp16", "int8"),
+        choices=PRECISIONS,
         help=f"shipped model to run (default {extract_default['precision']})",
     )
     extract.add_argument(
