@@ -56,6 +56,13 @@ def pairwise_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return squared.clamp(min=0).add(1e-12).sqrt()
 
 
+def allowed_distance(x: torch.Tensor, y: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
+    """:func:`pairwise_distance` with +inf where ``allowed`` bars the pair, without gradient: for choosing
+    partners, whose distances :func:`gathered_distance` then takes exactly."""
+    with torch.no_grad():
+        return torch.where(allowed, pairwise_distance(x, y), torch.inf)
+
+
 def gathered_distance(x: torch.Tensor, y: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     """(N, K) exact distances ``|x_i - y_index[i, k]|`` for (N, D) ``x``, (M, D) ``y`` and (N, K) ``index``."""
     return (x[:, None, :] - y[index]).pow(2).sum(-1).add(1e-12).sqrt()
@@ -77,9 +84,7 @@ def hardest_negatives(anchor: torch.Tensor, positive: torch.Tensor, allowed: tor
     """
     out = []
     for x, y in ((anchor, positive), (positive, anchor), (anchor, anchor)):
-        with torch.no_grad():  # the choice; the chosen distance is then taken exactly
-            d = pairwise_distance(x, y)
-            nearest, index = torch.where(allowed, d, torch.full_like(d, torch.inf)).min(dim=1)
+        nearest, index = allowed_distance(x, y, allowed).min(dim=1)
         exact = gathered_distance(x, y, index[:, None])[:, 0]
         out.append(torch.where(torch.isfinite(nearest), exact, nearest))
     return torch.cat(out)
@@ -100,13 +105,9 @@ def second_order_regulariser(
     k = min(neighbours, len(anchor) - 1)
     if k < 1:
         return anchor.new_zeros(())
-    with torch.no_grad():  # which j count is a choice, not a function to differentiate
-        chosen = []
-        for x in (anchor, positive):
-            d = torch.where(allowed, pairwise_distance(x, x), torch.inf)
-            chosen.append(d.topk(k, dim=1, largest=False).indices)
-        index = torch.cat(chosen, dim=1)  # (P, 2k): a_i's nearest anchors, then b_i's nearest positives
-        counted = allowed.gather(1, index)  # rows with fewer than k allowed partners picked barred ones
-        counted[:, k:] &= ~(chosen[1][:, :, None] == chosen[0][:, None, :]).any(-1)  # each j once
+    chosen = [allowed_distance(x, x, allowed).topk(k, dim=1, largest=False).indices for x in (anchor, positive)]
+    index = torch.cat(chosen, dim=1)  # (P, 2k): a_i's nearest anchors, then b_i's nearest positives
+    counted = allowed.gather(1, index)  # rows with fewer than k allowed partners picked barred ones
+    counted[:, k:] &= ~(chosen[1][:, :, None] == chosen[0][:, None, :]).any(-1)  # each j once
     gap = gathered_distance(anchor, anchor, index) - gathered_distance(positive, positive, index)
     return (gap * counted).pow(2).sum(1).add(1e-12).sqrt().mean()

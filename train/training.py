@@ -223,14 +223,14 @@ def batch_loss(
     positive, negative = d[: len(batch.matching)], d[len(batch.matching) :]
     if sampling == "hardest":
         a, b = batch.matching[:, 0], batch.matching[:, 1]
-        allowed = torch.from_numpy(store.may_pair(a[:, None], a[None]) & store.may_pair(a[:, None], b[None]))
-        negative = hardest_negatives(da, db, allowed.to(device))
+        allowed = torch.from_numpy(store.may_pair(a[:, None], a[None]) & store.may_pair(a[:, None], b[None])).to(device)
+        negative = hardest_negatives(da, db, allowed)
     if loss == "triplet":
         if sampling != "hardest":
             raise ValueError("the triplet loss needs the hardest in-batch partners (sampling 'hardest')")
         value = triplet_margin_loss(positive, negative)
         if sos_weight:
-            value = value + sos_weight * second_order_regulariser(da, db, allowed.to(device))
+            value = value + sos_weight * second_order_regulariser(da, db, allowed)
     else:
         value = contrastive_loss(positive, negative[torch.isfinite(negative)])
     return value, positive.detach().cpu().numpy(), negative.detach().cpu().numpy()
