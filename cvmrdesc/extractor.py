@@ -183,8 +183,8 @@ class MRDescExtractor:
         out[~shown] = 0.0  # regions that show none of the image: SIFT's zero rows, far from real ones
         rows = np.flatnonzero(shown)
         # whole batches, up to CHUNK_KEYPOINTS, and at least one chunk per worker where there are enough
-        batches = -(-len(rows) // (self.workers * self.batch_size))
-        step = self.batch_size * max(1, min(CHUNK_KEYPOINTS // self.batch_size, batches))
+        batches_per_worker = -(-len(rows) // (self.workers * self.batch_size))
+        step = self.batch_size * max(1, min(CHUNK_KEYPOINTS // self.batch_size, batches_per_worker))
         chunks = [rows[start : start + step] for start in range(0, len(rows), step)]
 
         def describe(chunk: np.ndarray) -> None:
