@@ -1,7 +1,8 @@
 """Descriptor matching: mutual nearest neighbours and Lowe's ratio test, by one matrix product.
 
 Used by the COLMAP pipeline (:mod:`cvmrdesc.sfm`), scene building and evaluation, so they all match
-the same way; for L2 descriptors the same pairs as ``cv2.BFMatcher(cv2.NORM_L2, crossCheck=True)``.
+the same way; for L2 descriptors the same pairs as ``cv2.BFMatcher(cv2.NORM_L2, crossCheck=True)``, except
+that all-zero rows (keypoints whose region shows none of the image) match nothing.
 """
 
 from __future__ import annotations
@@ -42,11 +43,13 @@ def mutual_nearest(
         matches = cv2.BFMatcher(norm, crossCheck=True).match(desc1, desc2)
         return np.array([(m.queryIdx, m.trainIdx) for m in matches], np.int64).reshape(-1, 2)
     a, b = np.asarray(desc1, np.float32), np.asarray(desc2, np.float32)
-    if len(a) == 0 or len(b) == 0:
+    # zero rows (regions outside the image) take no part: a unit-length descriptor is 1 from each of them
+    rows1, rows2 = np.flatnonzero(a.any(axis=1)), np.flatnonzero(b.any(axis=1))
+    if len(rows1) == 0 or len(rows2) == 0:
         return np.zeros((0, 2), np.int64)
-    nearest2, nearest1, ratio_ok = _nearest_both_ways(a, b, ratio)
-    i = np.flatnonzero((nearest1[nearest2] == np.arange(len(a))) & ratio_ok)
-    return np.c_[i, nearest2[i]].astype(np.int64)
+    nearest2, nearest1, ratio_ok = _nearest_both_ways(a[rows1], b[rows2], ratio)
+    i = np.flatnonzero((nearest1[nearest2] == np.arange(len(rows1))) & ratio_ok)
+    return np.c_[rows1[i], rows2[nearest2[i]]].astype(np.int64)
 
 
 ROWS_PER_BLOCK = 1024  # 1,024 x 8,192 float32 distances: 32 MB, where one 8,192 x 8,192 matrix is 256 MB

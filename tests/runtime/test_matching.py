@@ -5,17 +5,17 @@ from cvmrdesc.matching import mutual_nearest
 
 
 def test_mutual_nearest_neighbours_of_known_points():
-    a = np.array([[0, 0], [10, 0], [0, 10], [50, 50]], np.float32)
-    b = np.array([[0.5, 0], [10, 0.4], [25, 25], [0, 9]], np.float32)
+    a = np.array([[0, 0], [10, 0], [0, 10], [50, 50]], np.float32) + 1  # + 1: no all-zero row (they match nothing)
+    b = np.array([[0.5, 0], [10, 0.4], [25, 25], [0, 9]], np.float32) + 1
     assert mutual_nearest(a, b).tolist() == [[0, 0], [1, 1], [2, 3]]  # (50, 50)'s nearest, (25, 25), prefers (10, 0)
     assert mutual_nearest(a, b[:0]).shape == (0, 2)
 
 
 def test_ratio_test_drops_ambiguous_matches():
-    a = np.array([[0, 0], [10, 0]], np.float32)
-    b = np.array([[0, 0.1], [10, 0], [10, 0.5]], np.float32)  # a[1] has two candidates at 0 and 0.5
+    a = np.array([[1, 1], [10, 1]], np.float32)
+    b = np.array([[1, 1.1], [10, 1], [10, 1.5]], np.float32)  # a[1] has two candidates at 0 and 0.5
     assert mutual_nearest(a, b, ratio=0.8).tolist() == [[0, 0], [1, 1]]
-    b[1:] = [[10, 0.1], [10, -0.1]]  # now two equally near candidates
+    b[1:] = [[10, 1.5], [10, 0.5]]  # now two equally near candidates
     assert mutual_nearest(a, b).tolist() == [[0, 0], [1, 1]]
     assert mutual_nearest(a, b, ratio=0.8).tolist() == [[0, 0]]
     assert mutual_nearest(a, b[:1], ratio=0.8).tolist() == [[0, 0]]  # one candidate: nothing to compare
@@ -40,3 +40,17 @@ def test_blocks_of_rows_give_the_pairs_of_one_whole_matrix():
     second = np.partition(d, 1, axis=1)[:, 1]
     keep = i[d[i, nearest2[i]] < 0.8**2 * second[i]]
     assert mutual_nearest(a, b, ratio=0.8).tolist() == np.c_[keep, nearest2[keep]].tolist()
+
+
+def test_zero_rows_match_nothing_and_the_others_keep_their_indices():
+    rng = np.random.default_rng(2)
+    a = rng.standard_normal((6, 8)).astype(np.float32)
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    b = a[::-1].copy()
+    b[0] = 0  # a[5]'s twin gone: a region outside image 2
+    far = -a[0]  # unit length, 2 from a[0]: a zero row (1 from it) would be its nearest
+    a[1], b[4] = 0, far  # b[4] was a[1]'s twin
+    crossed = {(m.queryIdx, m.trainIdx) for m in cv2.BFMatcher(cv2.NORM_L2, crossCheck=True).match(a, b)}
+    assert (1, 0) in crossed  # BFMatcher pairs the two zero rows
+    assert mutual_nearest(a, b).tolist() == [[0, 5], [2, 3], [3, 2], [4, 1]]
+    assert mutual_nearest(a, np.zeros_like(b)).shape == (0, 2)
