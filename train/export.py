@@ -269,8 +269,11 @@ def sibling_paths(out: Path) -> dict[str, Path]:
     }
 
 
-# fp16 rounds every activation; int8 quantizes them: looser, but still a check of the graphs
-TOLERANCES = {"fp16": 1e-2, "int8": 0.1}
+# fp16 rounds every activation; int8 quantizes them: looser, but still a check of the graphs (a broken
+# one is off by about 1), while graf and FPR95 check the quality. Unit-length descriptors (0.5.0) read
+# higher on this scale: 0.5.0's int8 is 0.113 off at worst, 0.029 on average per descriptor (0.4.0's
+# 0.018 and 0.016), with graf level with its fp32.
+TOLERANCES = {"fp16": 1e-2, "int8": 0.15}
 
 
 def write_models(

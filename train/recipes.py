@@ -8,8 +8,11 @@ stage resumes from its ``last.pt``); ``--dry-run`` prints it. ``DATA`` is the sh
 and its stages as written here, with the placeholders ``{data}`` and ``{work}`` (no machine's paths).
 
 The chains are those docs/MODEL.md describes (0.2.0 from scratch, 0.3.0 and 0.4.0 fine-tunes of their
-predecessors). A rerun matches them in recipe and data, not bit for bit: 0.2.0's validation predates the
-tilt in ``train.training.VALIDATION_WARP`` and its run was stopped and resumed a few times.
+predecessors, 0.5.0 from scratch again). A rerun matches them in recipe and data, not bit for bit: 0.2.0's
+validation predates the tilt in ``train.training.VALIDATION_WARP`` and its run was stopped and resumed a
+few times; 0.5.0's run trained its first 30.5 minutes under a 600-minute cosine budget, then resumed
+under this 120-minute one. 0.4.0 recuts its ``-aa3`` scenes from 0.2.0's and 0.5.0 builds them directly
+under the same names, so the two chains need separate ``WORK`` folders (a build refuses an existing scene).
 A stage is complete when its outputs exist and record that they were made by the stage as written now:
 a scene's ``scene.json`` its build options, a run's ``result.json`` its whole training config, the
 three models the recipe's name and the SHA-256 of the checkpoint they were exported from.
@@ -83,10 +86,11 @@ def _scene(name: str) -> str:
     return "{work}/scenes/" + name
 
 
-def sfm_scene(name: str, options: str = "") -> Stage:
-    """A multi-view scene of ``DATA/train/multiview/NAME``."""
-    command = ("scene", "sfm", "{data}/train/multiview/" + name, "--out", _scene(name), "--support", "9")
-    return Stage(command + tuple(shlex.split(options)), (_scene(name) + "/scene.json",))
+def sfm_scene(name: str, options: str = "", suffix: str = "") -> Stage:
+    """A multi-view scene of ``DATA/train/multiview/NAME`` in ``WORK/scenes/NAME + suffix``."""
+    out = _scene(name + suffix)
+    command = ("scene", "sfm", "{data}/train/multiview/" + name, "--out", out, "--support", "9")
+    return Stage(command + tuple(shlex.split(options)), (out + "/scene.json",))
 
 
 def photo_scene(name: str, options: str = "") -> Stage:
@@ -139,9 +143,10 @@ TRAIN_030 = (
         f"{FINE_TUNE} --threads 2 --epoch-batches 400 --minutes 45 --init {{work}}/runs/tilt256/best.pt",
     ),
 )
+PHOTOS_TILT_AA3 = photo_scene("photos-tilt-aa3", "--max-tilt 2.5 --max-anisotropy 3 --processes 2")
 SCENES_040 = (
     *(recut(name, "-aa3", "--max-anisotropy 3") for name in (*MULTIVIEW, VALIDATION)),
-    photo_scene("photos-tilt-aa3", "--max-tilt 2.5 --max-anisotropy 3 --processes 2"),
+    PHOTOS_TILT_AA3,
 )
 TRAIN_040 = (
     training(
@@ -156,6 +161,21 @@ TRAIN_040 = (
         VALIDATION + "-aa3",
         f"{FINE_TUNE} --threads 2 --epoch-batches 250 --minutes 40 --init {{work}}/runs/aa3/best.pt",
     ),
+)
+
+# 0.5.0 from scratch: the multi-view scenes built affine-normalised by SfM directly (not recut from
+# 0.2.0's), five of the eight (lund, temple-ring and dino-sparse-ring were not built in time)
+MULTIVIEW_050 = ("castle-P30", "et", "fern", "kermit", "monstree")
+SCENES_050 = (
+    *(sfm_scene(name, "--max-anisotropy 3", "-aa3") for name in (*MULTIVIEW_050, VALIDATION)),
+    PHOTOS_TILT_AA3,
+)
+TRAIN_050 = training(
+    "triplet-scratch",
+    ["photos-tilt-aa3", *(name + "-aa3" for name in MULTIVIEW_050)],
+    VALIDATION + "-aa3",
+    "--loss triplet --unit-length --in-batch-pairs 1024 --lr 1e-3 --select matching-score --val-pairs 48"
+    " --threads 2 --epoch-batches 200 --minutes 120",
 )
 
 RECIPES = {
@@ -181,6 +201,12 @@ RECIPES = {
                 export("mrdesc-0.4.0", "main-aa3", "photos-tilt-aa3"),
             ),
             "0.3.0 fine-tuned 25 + 40 minutes on affine-shape-normalised patches (cap 3)",
+        ),
+        Recipe(
+            "mrdesc-0.5.0",
+            "0.5.0",
+            (*SCENES_050, TRAIN_050, export("mrdesc-0.5.0", "triplet-scratch", "photos-tilt-aa3")),
+            "HardNet's triplet loss on unit-length descriptors, 1,024-pair batches, 120 minutes from scratch",
         ),
     )
 }

@@ -17,7 +17,7 @@ from train.__main__ import parser, run_recipe, stage_complete
 from train.cli import add_dataclass_arguments, dataclass_from_arguments
 from train.model import Architecture, MRDescNet
 from train.recipes import MULTIVIEW, RECIPES, VALIDATION
-from train.training import TrainConfig
+from train.training import TrainConfig, check_options
 
 COMMANDS = ("scene", "recut", "train", "export", "evaluate", "bench", "recipe")
 
@@ -101,12 +101,13 @@ def test_train_defaults_are_the_shipped_models():
     shipped = onnx.load(str(default_model_path()))
     metadata = {p.key.removeprefix("cvmrdesc."): json.loads(p.value) for p in shipped.metadata_props}
     assert MRDescNet().architecture() == TrainConfig(out="x", scenes=["y"]).architecture.to_dict()
-    # the shipped metadata predates unit_length; read with its default, it is the default network
-    assert Architecture(**metadata["architecture"]) == MRDescNet().spec
     recipe = RECIPES[f"mrdesc-{cvmrdesc.__version__}"]  # the shipped version has its recipe
     assert recipe.version == metadata["version"] == cvmrdesc.__version__
+    last = recipe.last_training.command
+    # the default network, with unit-length output where the recipe's loss asks for it
+    unit_length = "--unit-length" in last
+    assert Architecture(**metadata["architecture"]) == dataclasses.replace(MRDescNet().spec, unit_length=unit_length)
     # the recipe's last training stage trains on the scenes, and validates on the one, the model records
-    last = [s for s in recipe.stages if s.command[0] == "train"][-1].command
     scenes = last[last.index("--scenes") + 1 : last.index("--val-scene")]
     assert [s.rpartition("/")[2] for s in scenes] == metadata["training_scenes"]
     assert last[last.index("--val-scene") + 1].rpartition("/")[2] == metadata["validation_scene"]
@@ -118,11 +119,13 @@ def test_shared_flags_are_declared_once():
         assert len(re.findall(rf'add_argument\(\s*"{flag}"', source)) == 1, flag
 
 
-def test_every_stage_of_every_recipe_parses():
+def test_every_stage_of_every_recipe_parses_and_its_training_options_are_accepted():
     p = parser()
     for recipe in RECIPES.values():
         for stage in recipe.stages:
-            p.parse_args(stage.argv("/data", "/work"))  # a stage the command does not know fails here
+            args = p.parse_args(stage.argv("/data", "/work"))  # a stage the command does not know fails here
+            if stage.command[0] == "train":
+                check_options(dataclass_from_arguments(TrainConfig, args))  # no combination training refuses
 
 
 def recipe_args(name: str, tmp_path, dry_run: bool = False) -> argparse.Namespace:
