@@ -180,7 +180,7 @@ class MRDescExtractor:
             out = np.empty((n, dim), np.float32)
         sampler = self.patch_sampler(gray)
         shown = sampler.describable(geometry)
-        out[~shown] = 0.0  # regions that show none of the image: SIFT's zero rows, far from real ones
+        out[~shown] = 0.0  # regions that show none of the image: SIFT's zero rows, 1 from every unit-length one
         rows = np.flatnonzero(shown)
         # whole batches, up to CHUNK_KEYPOINTS, and at least one chunk per worker where there are enough
         batches_per_worker = -(-len(rows) // (self.workers * self.batch_size))

@@ -9,7 +9,7 @@ The package ships the network three times, all with float32 input and output: ``
 provider it times fp32 and int8 on this machine once per process and takes int8 only where it is
 clearly faster (:func:`fastest_cpu_precision`). The extractor's sessions run one thread per call, so
 that is the timing that counts: at 1 thread int8 once measured 1.22x faster on a development machine,
-so the default can be int8 there (the same graf score, 0.456); on the AMX machine it kept fp32.
+so the default can be int8 there (graf 0.473 against fp32's 0.471 for 0.5.0); on the AMX machine it kept fp32.
 :class:`OpenVINOSession` runs the same files on OpenVINO (optional).
 """
 

@@ -7,6 +7,7 @@ import onnx
 import pytest
 
 from cvmrdesc import MRDescExtractor
+from cvmrdesc.matching import mutual_nearest
 from cvmrdesc.patches import keypoint_geometry, to_gray_float
 from cvmrdesc.runtime import default_model_path
 from tests.helpers import warp_about_centre
@@ -249,9 +250,10 @@ def test_regions_off_the_image_get_zero_rows_that_match_nothing(extractor, photo
     k1, d1 = extractor.compute(photo, list(sift_keypoints(photo, 500)) + off + [edge])
     _, d2 = extractor.compute(warped, sift_keypoints(warped, 500))
     assert not d1[-4:-1].any() and d1[-1].any()
-    nearest_real = np.linalg.norm(d1[-4:-1, None] - d2[None], axis=2).min()
-    assert nearest_real > 2.0  # beyond the contrastive margin that separates matches from non-matches
-    matched = {m.queryIdx for m in cv2.BFMatcher(cv2.NORM_L2, crossCheck=True).match(d1, d2)}
+    # unit-length descriptors: a zero row ties at distance 1 with every real one, so a ratio test rejects it
+    to_real = np.linalg.norm(d1[-4:-1, None] - d2[None], axis=2)
+    np.testing.assert_allclose(to_real, 1.0, atol=1e-5)
+    matched = set(mutual_nearest(d1, d2)[:, 0])  # plain crossCheck can pair a zero row with an outlier
     assert matched.isdisjoint(range(len(k1) - 4, len(k1) - 1))
     assert len(matched) > 100
 

@@ -31,8 +31,13 @@ def test_auto_runs_at_the_precision_it_reports(photo, keypoints, reference):
     extractor = MRDescExtractor.create(backend="openvino", num_threads=1)
     assert extractor.session.precision in ("fp32", "bf16")
     _, desc = extractor.compute(photo, keypoints)
-    error = np.abs(desc - reference).max() / np.abs(reference).max()
-    assert error < (5e-2 if extractor.session.precision == "bf16" else 1e-5)
+    if extractor.session.precision == "fp32":
+        assert np.abs(desc - reference).max() / np.abs(reference).max() < 1e-5
+        return
+    # bf16, per descriptor: 0.5.0 measured 0.016 on average, 0.086 at worst (0.4.0: 0.004, 0.013), graf level
+    # with fp32 (0.472 against 0.471); a wrong graph is off by about 1
+    error = np.linalg.norm(desc - reference, axis=1) / np.linalg.norm(reference, axis=1)
+    assert error.mean() < 0.03 and error.max() < 0.15
 
 
 def test_a_short_last_batch_gives_the_rows_of_a_full_one(photo, keypoints):
