@@ -34,6 +34,9 @@ def mutual_nearest(
         ratio: with L2, also keep only pairs whose nearest distance is below ``ratio`` times the second
             nearest in image 2 (Lowe's test; 0.8 is his value); None keeps every mutual pair.
 
+    With L2, all-zero rows take no part: the pairs are the mutual nearest neighbours among the other rows,
+    with their original indices (so a zero row cannot take a real row's partner either).
+
     Returns:
         (K, 2) int64.
     """

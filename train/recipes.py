@@ -1,6 +1,6 @@
 """Each shipped model as a named chain of stages: scene builds, training runs with their inits, export.
 
-``python -m train recipe mrdesc-0.4.0 --data DATA --work WORK`` runs the chain end to end, skipping every
+``python -m train recipe mrdesc-0.5.0 --data DATA --work WORK`` runs the chain end to end, skipping every
 stage whose output exists complete (so a stopped chain resumes where it stopped; a stopped training
 stage resumes from its ``last.pt``); ``--dry-run`` prints it. ``DATA`` is the shared data root
 (``train/multiview/*``, ``train/photos``); everything is written under ``WORK`` (``scenes/``, ``runs/``,
