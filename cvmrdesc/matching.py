@@ -25,7 +25,7 @@ def squared_distances(a: np.ndarray, b: np.ndarray, b_norms: np.ndarray | None =
 def mutual_nearest(
     desc1: np.ndarray, desc2: np.ndarray, norm: int = cv2.NORM_L2, ratio: float | None = None
 ) -> np.ndarray:
-    """Index pairs (i, j) of mutual nearest neighbours, ordered by i.
+    """Index pairs (i, j) of mutual nearest neighbours, ordered by i (exact ties: the first row).
 
     Args:
         desc1: (N, D) descriptors of image 1 (float, or uint8 for binary descriptors).
@@ -50,46 +50,45 @@ def mutual_nearest(
     rows1, rows2 = np.flatnonzero(a.any(axis=1)), np.flatnonzero(b.any(axis=1))
     if len(rows1) == 0 or len(rows2) == 0:
         return np.zeros((0, 2), np.int64)
-    nearest2, nearest1, ratio_ok = _nearest_both_ways(a[rows1], b[rows2], ratio)
-    i = np.flatnonzero((nearest1[nearest2] == np.arange(len(rows1))) & ratio_ok)
-    return np.c_[rows1[i], rows2[nearest2[i]]].astype(np.int64)
+    i, j = _mutual_rows(a[rows1], b[rows2], ratio)
+    return np.c_[rows1[i], rows2[j]].astype(np.int64)
 
 
 ROWS_PER_BLOCK = 1024  # 1,024 x 8,192 float32 distances: 32 MB, where one 8,192 x 8,192 matrix is 256 MB
 
 
-def _nearest_both_ways(a: np.ndarray, b: np.ndarray, ratio: float | None) -> tuple[np.ndarray, ...]:
-    """Nearest row of ``b`` for each row of ``a``, nearest row of ``a`` for each row of ``b``, and for
-    each row of ``a`` whether it passes the ratio test (all True without one), from blocks of rows:
-    one matrix product each instead of BFMatcher's pairwise loop (50x faster for 4,000 x 4,000 SIFT),
-    in blocks of rows, so that no N x M matrix is ever allocated whole (8,192 x 8,192: 0.61 s instead of
-    0.82 s, 2.1 s on a first call, measured on 2 cores; same pairs)."""
-    b_norms = (b * b).sum(1)
-    nearest2 = np.empty(len(a), np.int64)
+def _mutual_rows(a: np.ndarray, b: np.ndarray, ratio: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """Rows ``i`` of ``a`` and ``j`` of ``b`` that are each other's nearest (and pass the ratio test),
+    ordered by ``i``; of rows tied at a column's best distance, the first.
+
+    One matrix product per block of rows gives minus half the squared distances,
+    ``[a, -|a|^2/2, 1] . [b, 1, -|b|^2/2]``, so no N x M matrix is ever allocated whole and no pass
+    over a block is spent on adding norms. A column's best is kept as a value, not an index: numpy's
+    ``max(axis=0)`` is about 6x faster than ``argmax(axis=0)`` (3.4 against 22 ms for 1,024 x 12,000);
+    a row is mutual when its best value is its column's best."""
+    ones_a, ones_b = np.ones((len(a), 1), np.float32), np.ones((len(b), 1), np.float32)
+    a_aug = np.hstack([a, -0.5 * (a * a).sum(1, keepdims=True), ones_a])
+    b_aug = np.ascontiguousarray(np.hstack([b, ones_b, -0.5 * (b * b).sum(1, keepdims=True)]).T)
+    nearest = np.empty(len(a), np.int64)
+    row_best = np.empty(len(a), np.float32)
+    column_best = np.full(len(b), -np.inf, np.float32)
     ratio_ok = np.ones(len(a), bool)
-    column_best = np.full(len(b), np.inf, np.float32)
-    nearest1 = np.zeros(len(b), np.int64)
     for start in range(0, len(a), ROWS_PER_BLOCK):
-        block = a[start : start + ROWS_PER_BLOCK]
-        d = squared_distances(block, b, b_norms)
-        rows = d.argmin(axis=1)
-        nearest2[start : start + len(block)] = rows
+        half_negative = a_aug[start : start + ROWS_PER_BLOCK] @ b_aug
+        block = slice(start, start + len(half_negative))
+        nearest[block] = half_negative.argmax(axis=1)
+        row_best[block] = half_negative[np.arange(len(half_negative)), nearest[block]]
+        np.maximum(column_best, half_negative.max(axis=0), out=column_best)
         if ratio is not None:
-            ratio_ok[start : start + len(block)] = passes_ratio_test(d, rows, ratio)
-        best_in_block = d.argmin(axis=0)
-        values = d[best_in_block, np.arange(len(b))]
-        better = values < column_best  # strictly: the first row wins ties, as one argmin over all rows
-        column_best[better], nearest1[better] = values[better], best_in_block[better] + start
-    return nearest2, nearest1, ratio_ok
+            half_negative[np.arange(len(half_negative)), nearest[block]] = -np.inf
+            ratio_ok[block] = passes_ratio_test(row_best[block], half_negative.max(axis=1), ratio)
+    i = np.flatnonzero((row_best >= column_best[nearest]) & ratio_ok)
+    _, first = np.unique(nearest[i], return_index=True)  # rows tied at a column's best: the first
+    i = np.sort(i[first])
+    return i, nearest[i]
 
 
-def passes_ratio_test(squared: np.ndarray, nearest: np.ndarray, ratio: float) -> np.ndarray:
-    """(K,) bool: the nearest distance of each row of (K, M) ``squared`` is below ``ratio`` times the
-    second nearest (always True with a single candidate)."""
-    if squared.shape[1] < 2:
-        return np.ones(len(squared), bool)
-    rows = np.arange(len(squared))
-    best = np.maximum(squared[rows, nearest], 0.0)
-    others = squared.copy()
-    others[rows, nearest] = np.inf
-    return best < ratio**2 * np.maximum(others.min(axis=1), 0.0)
+def passes_ratio_test(best: np.ndarray, second: np.ndarray, ratio: float) -> np.ndarray:
+    """(K,) bool: Lowe's test on minus half the squared distances to the nearest and the second nearest
+    (``-inf`` where there is no second, which passes)."""
+    return np.maximum(-2.0 * best, 0.0) < ratio**2 * np.maximum(-2.0 * second, 0.0)

@@ -54,3 +54,10 @@ def test_zero_rows_match_nothing_and_the_others_keep_their_indices():
     assert (1, 0) in crossed  # BFMatcher pairs the two zero rows
     assert mutual_nearest(a, b).tolist() == [[0, 5], [2, 3], [3, 2], [4, 1]]
     assert mutual_nearest(a, np.zeros_like(b)).shape == (0, 2)
+
+
+def test_of_rows_tied_at_a_columns_best_only_the_first_is_matched():
+    a = np.array([[1, 0], [5, 5], [1, 0]], np.float32)  # rows 0 and 2 are twins, both nearest to b[0]
+    b = np.array([[1, 0.1], [5, 5.2]], np.float32)
+    assert mutual_nearest(a, b).tolist() == [[0, 0], [1, 1]]
+    assert mutual_nearest(a[::-1].copy(), b).tolist() == [[0, 0], [1, 1]]
