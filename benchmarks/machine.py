@@ -5,7 +5,9 @@ from __future__ import annotations
 import platform
 from pathlib import Path
 
-FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_tile", "amx_bf16", "amx_int8")
+from cvmrdesc.cpu import cpu_flags
+
+FLAGS = ("avx2", "avx512f", "avx_vnni", "avx512_vnni", "avx512_bf16", "amx_tile", "amx_bf16", "amx_int8")
 
 
 def cpu_description() -> str:
@@ -13,8 +15,7 @@ def cpu_description() -> str:
     info = Path("/proc/cpuinfo")
     if not info.exists():
         return platform.processor() or platform.machine()
-    text = info.read_text()
-    model = next((line.split(":", 1)[1].strip() for line in text.splitlines() if line.startswith("model name")), "?")
-    flags = next((line.split(":", 1)[1].split() for line in text.splitlines() if line.startswith("flags")), [])
-    cores = sum(line.startswith("processor") for line in text.splitlines())
-    return f"{model}, {cores} cores ({', '.join(f for f in FLAGS if f in flags) or 'no AVX2'})"
+    lines = info.read_text().splitlines()
+    model = next((line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")), "?")
+    cores = sum(line.startswith("processor") for line in lines)
+    return f"{model}, {cores} cores ({', '.join(f for f in FLAGS if f in cpu_flags()) or 'no AVX2'})"

@@ -30,6 +30,8 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
+from cvmrdesc.cpu import int8_saturates
+
 MODEL_FILES = {"fp32": "mrdesc.onnx", "fp16": "mrdesc-fp16.onnx", "int8": "mrdesc-int8.onnx"}
 PRECISIONS = ("auto", *MODEL_FILES)
 META_PREFIX = "cvmrdesc."
@@ -122,9 +124,10 @@ def _seconds_per_batch(session: ort.InferenceSession, patches: np.ndarray, repea
 
 def fastest_cpu_precision(options: ort.SessionOptions, providers: list[str]) -> str:
     """``fp32`` or ``int8``: whichever shipped model runs a batch of patches faster here, int8 only when
-    at least :data:`INT8_MARGIN` times faster (fp32 when the int8 file is not installed). Measured once
-    per process for each providers and thread count (about 0.3 s on 2 cores), then remembered."""
-    if not default_model_path("int8").is_file():
+    at least :data:`INT8_MARGIN` times faster. fp32 untimed where the int8 file is not installed or the
+    CPU's int8 kernels saturate (:func:`cvmrdesc.cpu.int8_saturates`). Measured once per process for each
+    providers and thread count (about 0.3 s on 2 cores), then remembered."""
+    if not default_model_path("int8").is_file() or int8_saturates():
         return "fp32"
     key = (tuple(providers), options.intra_op_num_threads)
     with _fastest_lock:
@@ -224,6 +227,14 @@ class DescriptorSession:
             self.session = _open(path, options, providers)
         self.path, self.precision = path, resolved
         self.info = self._read_info()
+        on_cpu = self.providers[0] == "CPUExecutionProvider"
+        if self.info.metadata.get("precision") == "int8" and on_cpu and int8_saturates():
+            warnings.warn(
+                f"{path.name} is an int8 model and this CPU has no VNNI: onnxruntime's int8 kernels saturate "
+                "here, and the descriptors can be far from fp32's (precision='fp32' avoids it)",
+                RuntimeWarning,
+                stacklevel=2,
+            )
         self._input = self.session.get_inputs()[0].name
         self._check_output()
 

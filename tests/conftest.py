@@ -16,4 +16,6 @@ def photo() -> np.ndarray:
 def extractor():
     from cvmrdesc import MRDescExtractor
 
-    return MRDescExtractor.create(num_threads=2)
+    # fp32, not "auto": auto times int8 against fp32, and on a loaded machine may take int8, whose rounding
+    # turns the 1e-5 differences between image types into 4e-3 (seen on a 2-core AMD EPYC)
+    return MRDescExtractor.create(num_threads=2, precision="fp32")

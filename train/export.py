@@ -19,6 +19,7 @@ import contextlib
 import copy
 import hashlib
 import json
+import sys
 import tempfile
 import warnings
 from pathlib import Path
@@ -33,6 +34,7 @@ from onnxruntime.quantization.shape_inference import quant_pre_process
 from torch import nn
 
 import cvmrdesc
+from cvmrdesc.cpu import int8_saturates
 from cvmrdesc.files import atomic_file, check_output
 from cvmrdesc.patches import PATCH_SIZE, PatchSampler, keypoint_geometry, to_gray_float
 from cvmrdesc.runtime import META_PREFIX
@@ -323,7 +325,11 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
         errors = write_models(model, partial, metadata, args.calibration)
         print(json.dumps({"out": str(out), "relative_error": errors, **metadata}, indent=1))
         for precision, error in errors.items():
-            if error > tolerances[precision]:
+            if precision == "int8" and int8_saturates():  # it would measure this CPU's kernels, not the graph
+                print(
+                    f"{targets['int8']} not checked: this CPU has no VNNI (its int8 kernels saturate)", file=sys.stderr
+                )
+            elif error > tolerances[precision]:
                 raise SystemExit(
                     f"{precision}: onnxruntime and torch disagree, relative error {error:.2e}; "
                     f"{', '.join(str(t) for t in targets.values())} left as they were"

@@ -1,3 +1,5 @@
+import warnings
+
 import numpy as np
 import onnx
 import onnxruntime as ort
@@ -50,6 +52,7 @@ def test_auto_on_the_cpu_takes_int8_only_when_measured_clearly_faster(monkeypatc
 
     monkeypatch.setattr(runtime, "_fastest", {})
     monkeypatch.setattr(runtime, "_seconds_per_batch", seconds_per_batch)
+    monkeypatch.setattr(runtime, "int8_saturates", lambda: False)  # as on a CPU with VNNI
     session = DescriptorSession(num_threads=1)
     assert session.precision == expected and session.path.name == MODEL_FILES[expected]
     assert measured == [(64, 1, 96, 96)] * 2
@@ -67,6 +70,19 @@ def test_auto_without_the_int8_file_is_fp32_untimed(monkeypatch, tmp_path):
     monkeypatch.setattr(runtime, "_fastest", {})
     monkeypatch.setattr(runtime, "_seconds_per_batch", lambda *args: pytest.fail("timed without an int8 model"))
     assert DescriptorSession(num_threads=1).precision == "fp32"
+
+
+def test_without_vnni_auto_is_fp32_untimed_and_int8_asked_for_warns(monkeypatch):
+    monkeypatch.setattr(runtime, "_fastest", {})
+    monkeypatch.setattr(runtime, "_seconds_per_batch", lambda *args: pytest.fail("timed on a saturating CPU"))
+    monkeypatch.setattr(runtime, "int8_saturates", lambda: True)
+    assert DescriptorSession(num_threads=1).precision == "fp32"
+    with pytest.warns(RuntimeWarning, match="mrdesc-int8.onnx is an int8 model and this CPU has no VNNI"):
+        DescriptorSession(precision="int8", num_threads=1)
+    monkeypatch.setattr(runtime, "int8_saturates", lambda: False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        DescriptorSession(precision="int8", num_threads=1)
 
 
 def test_auto_is_timed_only_for_the_shipped_models_under_the_cpu_provider(monkeypatch):

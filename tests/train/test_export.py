@@ -2,9 +2,11 @@ import json
 
 import cv2
 import numpy as np
+import pytest
 import torch
 
 from cvmrdesc import MRDescExtractor
+from cvmrdesc.cpu import int8_saturates
 from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
 from cvmrdesc.runtime import DescriptorSession
 from tests.helpers import train_command
@@ -59,9 +61,11 @@ def test_fp16_and_int8_siblings_stay_close_to_fp32(tmp_path):
     export(model, tmp_path / "m16.onnx", metadata, half=True)
     quantize_int8(tmp_path / "m.onnx", tmp_path / "m8.onnx", patches, {**metadata, "precision": "int8"})
     assert parity(model, tmp_path / "m16.onnx", patches) < 5e-3
-    assert parity(model, tmp_path / "m8.onnx", patches) < 0.1
     int8 = DescriptorSession(tmp_path / "m8.onnx").info
     assert int8.metadata["precision"] == "int8" and int8.max_anisotropy == 1.0  # no entry: square regions
+    if int8_saturates():
+        pytest.skip("this CPU has no VNNI: onnxruntime's int8 kernels saturate here (0.43 off, seen on AVX2)")
+    assert parity(model, tmp_path / "m8.onnx", patches) < 0.1
 
 
 def training_checkpoint(path, **extra) -> None:
@@ -78,8 +82,6 @@ def training_checkpoint(path, **extra) -> None:
 
 
 def test_crafted_checkpoint_is_refused_and_not_run(tmp_path, capsys):
-    import pytest
-
     from tests.helpers import crafted_torch_file
     from train.checkpoint import CheckpointError
     from train.export import load_checkpoint
@@ -104,8 +106,6 @@ def fast_export(monkeypatch) -> None:
 
 
 def test_export_cli_replaces_the_models_only_with_overwrite_and_after_every_check(tmp_path, monkeypatch, capsys):
-    import pytest
-
     import train.export as module
 
     fast_export(monkeypatch)
@@ -121,17 +121,26 @@ def test_export_cli_replaces_the_models_only_with_overwrite_and_after_every_chec
         train_command(command)
     assert exit_info.value.code == 2 and "--overwrite" in capsys.readouterr().err
 
-    # a failing parity check (here of int8) leaves all three models as they were, and no temporary file
-    real_parity = module.parity
+    # a failing parity check (here of int8, checked as on a CPU with VNNI) leaves all three models as they
+    # were, and no temporary file
+    real_parity, real_saturates = module.parity, module.int8_saturates
     monkeypatch.setattr(
         module, "parity", lambda model, path, p: 1.0 if "int8" in str(path) else real_parity(model, path, p)
     )
+    monkeypatch.setattr(module, "int8_saturates", lambda: False)
     with pytest.raises(SystemExit, match="int8"):
         train_command([*command, "--overwrite"])
     assert {name: (models / name).read_bytes() for name in names} == before
     assert sorted(p.name for p in models.iterdir()) == sorted(names)
 
+    # without VNNI the int8 check would measure the CPU's saturating kernels: skipped, and said so
+    monkeypatch.setattr(module, "int8_saturates", lambda: True)
+    train_command([*command, "--overwrite"])
+    assert "m-int8.onnx not checked: this CPU has no VNNI" in capsys.readouterr().err
+    assert {name: (models / name).read_bytes() for name in names} != before
+
     monkeypatch.setattr(module, "parity", real_parity)
+    monkeypatch.setattr(module, "int8_saturates", real_saturates)
     train_command([*command, "--overwrite"])
     assert sorted(p.name for p in models.iterdir()) == sorted(names)
     for name, precision in zip(names, ("fp32", "fp16", "int8")):
@@ -181,8 +190,6 @@ def test_0_1_0_checkpoint_with_bank_channels_alone_still_exports(tmp_path):
 
 
 def test_export_with_a_recipe_refuses_a_checkpoint_trained_otherwise(tmp_path, monkeypatch, capsys):
-    import pytest
-
     from train.export import check_recipe, load_checkpoint
 
     recipe = RECIPES["mrdesc-0.4.0"]
