@@ -7,7 +7,8 @@ The package ships the network three times, all with float32 input and output: ``
 (fp32), ``mrdesc-fp16.onnx`` (fp16 weights and arithmetic, for GPUs) and ``mrdesc-int8.onnx``
 (statically quantized, QDQ). ``precision="auto"`` takes fp16 under the CUDA provider; under the CPU
 provider it times fp32 and int8 on this machine once per process and takes int8 only where it is
-clearly faster (:func:`fastest_cpu_precision`). The extractor's sessions run one thread per call, so
+clearly faster (:func:`fastest_cpu_precision`), and never on x86 CPUs without VNNI, where onnxruntime's
+int8 kernels saturate (:func:`cvmrdesc.cpu.int8_saturates`). The extractor's sessions run one thread per call, so
 that is the timing that counts: at 1 thread int8 once measured 1.22x faster on a development machine,
 so the default can be int8 there (graf 0.473 against fp32's 0.471 for 0.5.0); on the AMX machine it kept fp32.
 :class:`OpenVINOSession` runs the same files on OpenVINO (optional).
@@ -95,7 +96,7 @@ def default_model_path(precision: str = "fp32") -> Path:
 
 def resolve_precision(precision: str, providers: list[str]) -> str:
     """``auto`` -> fp16 when the CUDA provider leads ``providers``, else fp32 (which the CPU provider then
-    times against int8, :func:`fastest_cpu_precision`); other values pass through."""
+    may time against int8, :func:`fastest_cpu_precision`); other values pass through."""
     if not isinstance(precision, str) or precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     if precision != "auto":

@@ -276,6 +276,9 @@ def sibling_paths(out: Path) -> dict[str, Path]:
 # higher on this scale: 0.5.0's int8 is 0.113 off at worst, 0.029 on average per descriptor (0.4.0's
 # 0.018 and 0.016), with graf level with its fp32.
 TOLERANCES = {"fp16": 1e-2, "int8": 0.15}
+# On x86 CPUs without VNNI onnxruntime's int8 kernels saturate (cvmrdesc.cpu.int8_saturates): 0.5.0's int8
+# read 0.19 there and the export test's network 0.43 (AMD EPYC, AVX2), so the check only catches a broken graph
+SATURATED_INT8_TOLERANCE = 0.7
 
 
 def write_models(
@@ -319,17 +322,19 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     metadata = model_metadata(ckpt, model, args.support, RECIPES.get(args.recipe))
     metadata["checkpoint_sha256"] = file_sha256(args.checkpoint)
     tolerances = {"fp32": args.tolerance, **TOLERANCES}
+    if int8_saturates():
+        tolerances["int8"] = SATURATED_INT8_TOLERANCE
+        print(
+            f"int8 checked to {SATURATED_INT8_TOLERANCE} only: this CPU has no VNNI (its int8 kernels saturate)",
+            file=sys.stderr,
+        )
     # all three are written beside their targets under temporary names and moved in only when every check passed
     with contextlib.ExitStack() as stack:
         partial = {k: stack.enter_context(atomic_file(t, args.overwrite)) for k, t in targets.items()}
         errors = write_models(model, partial, metadata, args.calibration)
         print(json.dumps({"out": str(out), "relative_error": errors, **metadata}, indent=1))
         for precision, error in errors.items():
-            if precision == "int8" and int8_saturates():  # it would measure this CPU's kernels, not the graph
-                print(
-                    f"{targets['int8']} not checked: this CPU has no VNNI (its int8 kernels saturate)", file=sys.stderr
-                )
-            elif error > tolerances[precision]:
+            if error > tolerances[precision]:
                 raise SystemExit(
                     f"{precision}: onnxruntime and torch disagree, relative error {error:.2e}; "
                     f"{', '.join(str(t) for t in targets.values())} left as they were"

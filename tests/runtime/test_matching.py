@@ -1,5 +1,6 @@
 import cv2
 import numpy as np
+import pytest
 
 from cvmrdesc.matching import mutual_nearest
 
@@ -57,7 +58,29 @@ def test_zero_rows_match_nothing_and_the_others_keep_their_indices():
 
 
 def test_of_rows_tied_at_a_columns_best_only_the_first_is_matched():
-    a = np.array([[1, 0], [5, 5], [1, 0]], np.float32)  # rows 0 and 2 are twins, both nearest to b[0]
+    a = np.array([[5, 5], [1, 0], [1, 0]], np.float32)  # rows 1 and 2 are twins, both nearest to b[0]
     b = np.array([[1, 0.1], [5, 5.2]], np.float32)
-    assert mutual_nearest(a, b).tolist() == [[0, 0], [1, 1]]
-    assert mutual_nearest(a[::-1].copy(), b).tolist() == [[0, 0], [1, 1]]
+    assert mutual_nearest(a, b).tolist() == [[0, 1], [1, 0]]
+    assert mutual_nearest(a[[1, 2, 0]], b).tolist() == [[0, 0], [2, 1]]
+    # rows 0 and 1 are both 1 from b[0]; row 0 fails the ratio test (b[1] is 1.05 from it): b[0] stays
+    # unmatched, as with one argmin over all rows, instead of going to row 1
+    a = np.array([[1, 1], [-1, 1]], np.float32)
+    b = np.array([[0, 1], [2.05, 1]], np.float32)
+    assert mutual_nearest(a, b).tolist() == [[0, 0]]
+    assert mutual_nearest(a, b, ratio=0.8).tolist() == []
+
+
+def test_rows_that_are_not_finite_match_nothing_and_spoil_no_other_pair():
+    rng = np.random.default_rng(3)
+    a = rng.standard_normal((50, 8)).astype(np.float32)
+    b = a + 0.01
+    a[7, 2], b[9, 0] = np.nan, np.inf
+    expected = [[i, i] for i in range(50) if i not in (7, 9)]
+    assert mutual_nearest(a, b).tolist() == expected
+
+
+def test_a_ratio_outside_0_1_is_refused():
+    a = np.ones((2, 4), np.float32)
+    for ratio in (0, -0.5, 1.5):
+        with pytest.raises(ValueError, match="ratio must be in"):
+            mutual_nearest(a, a, ratio=ratio)

@@ -10,7 +10,7 @@ from cvmrdesc.cpu import int8_saturates
 from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
 from cvmrdesc.runtime import DescriptorSession
 from tests.helpers import train_command
-from train.export import export, model_metadata, parity, quantize_int8, real_patches
+from train.export import SATURATED_INT8_TOLERANCE, export, model_metadata, parity, quantize_int8, real_patches
 from train.model import Architecture, MRDescNet
 from train.recipes import RECIPES
 
@@ -63,9 +63,8 @@ def test_fp16_and_int8_siblings_stay_close_to_fp32(tmp_path):
     assert parity(model, tmp_path / "m16.onnx", patches) < 5e-3
     int8 = DescriptorSession(tmp_path / "m8.onnx").info
     assert int8.metadata["precision"] == "int8" and int8.max_anisotropy == 1.0  # no entry: square regions
-    if int8_saturates():
-        pytest.skip("this CPU has no VNNI: onnxruntime's int8 kernels saturate here (0.43 off, seen on AVX2)")
-    assert parity(model, tmp_path / "m8.onnx", patches) < 0.1
+    # without VNNI onnxruntime's int8 kernels saturate: 0.43 on an AVX2 AMD EPYC, against about 1 for a broken graph
+    assert parity(model, tmp_path / "m8.onnx", patches) < (SATURATED_INT8_TOLERANCE if int8_saturates() else 0.1)
 
 
 def training_checkpoint(path, **extra) -> None:
@@ -133,10 +132,15 @@ def test_export_cli_replaces_the_models_only_with_overwrite_and_after_every_chec
     assert {name: (models / name).read_bytes() for name in names} == before
     assert sorted(p.name for p in models.iterdir()) == sorted(names)
 
-    # without VNNI the int8 check would measure the CPU's saturating kernels: skipped, and said so
+    # without VNNI the int8 kernels saturate: a looser check, said so, which still catches a broken graph
     monkeypatch.setattr(module, "int8_saturates", lambda: True)
+    with pytest.raises(SystemExit, match="int8"):
+        train_command([*command, "--overwrite"])
+    assert "int8 checked to 0.7 only: this CPU has no VNNI" in capsys.readouterr().err
+    monkeypatch.setattr(
+        module, "parity", lambda model, path, p: 0.5 if "int8" in str(path) else real_parity(model, path, p)
+    )
     train_command([*command, "--overwrite"])
-    assert "m-int8.onnx not checked: this CPU has no VNNI" in capsys.readouterr().err
     assert {name: (models / name).read_bytes() for name in names} != before
 
     monkeypatch.setattr(module, "parity", real_parity)
