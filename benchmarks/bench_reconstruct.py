@@ -6,8 +6,9 @@ Each SCENE_DIR holds its images in ``images/``. Both pipelines map incrementally
 image (SIMPLE_RADIAL); COLMAP's side is pycolmap's defaults otherwise: its SIFT (8,192 features),
 exhaustive matching with its verification. ``mrdesc-colmap-keypoints`` runs MRDesc on COLMAP's
 keypoints (its detector at its own threshold, on OpenCV's grey image, so the counts differ slightly
-from COLMAP's own run). Prints keypoints per image, registered images, 3D
-points, track length, reprojection error and the seconds of each stage, with the CPU named.
+from COLMAP's own run); ``colmap-sift-as-many`` is COLMAP's pipeline with ``cvmrdesc reconstruct``'s
+cap on features (at COLMAP's own threshold). Prints keypoints per image, registered images, 3D points, track
+length, reprojection error and the seconds of each stage, with the CPU named.
 """
 
 from __future__ import annotations
@@ -21,17 +22,28 @@ import pycolmap
 from benchmarks.machine import cpu_description
 from cvmrdesc import sfm
 from cvmrdesc.files import list_images
+from cvmrdesc.sfm_defaults import DEFAULT_CONF
 
 
-def colmap_sift(image_dir: Path, out: Path) -> sfm.Summary:
-    """pycolmap's default SIFT extraction, exhaustive matching and incremental mapping."""
+def colmap_sift(image_dir: Path, out: Path, max_num_features: int | None = None) -> sfm.Summary:
+    """pycolmap's default SIFT extraction (or up to ``max_num_features`` blobs), exhaustive matching and
+    incremental mapping."""
     out.mkdir(parents=True)
     database = out / "database.db"
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "SIMPLE_RADIAL"
+    extraction = pycolmap.FeatureExtractionOptions()
+    if max_num_features is not None:
+        extraction.sift.max_num_features = max_num_features
     seconds = {}
     start = time.perf_counter()
-    pycolmap.extract_features(database, image_dir, camera_mode=pycolmap.CameraMode.PER_IMAGE, reader_options=reader)
+    pycolmap.extract_features(
+        database,
+        image_dir,
+        camera_mode=pycolmap.CameraMode.PER_IMAGE,
+        reader_options=reader,
+        extraction_options=extraction,
+    )
     seconds["extract"] = time.perf_counter() - start
     start = time.perf_counter()
     pycolmap.match_exhaustive(database)
@@ -52,17 +64,34 @@ def mrdesc_on_colmaps_keypoints(image_dir: Path, out: Path) -> sfm.Summary:
     """MRDesc on the keypoints of COLMAP's pipeline (its detector at its own threshold): nearly only the
     descriptor differs."""
     options = pycolmap.SiftExtractionOptions()
+    threshold = options.peak_threshold * options.octave_resolution
     conf = {
-        "extract": {"detector": "colmap-sift", "contrast_threshold": options.peak_threshold * options.octave_resolution}
+        "extract": {
+            "detector": "colmap-sift",
+            "contrast_threshold": threshold,
+            "num_keypoints": options.max_num_features,
+        }
     }
     return sfm.reconstruct(image_dir, out, conf, progress=False)[1]
 
 
-PIPELINES = {"mrdesc": mrdesc, "mrdesc-colmap-keypoints": mrdesc_on_colmaps_keypoints, "colmap-sift": colmap_sift}
+def colmap_sift_as_many(image_dir: Path, out: Path) -> sfm.Summary:
+    """COLMAP's pipeline with ``cvmrdesc reconstruct``'s default cap on blobs (at COLMAP's own threshold):
+    what the cap alone gives COLMAP."""
+    return colmap_sift(image_dir, out, DEFAULT_CONF["extract"]["num_keypoints"])
+
+
+PIPELINES = {
+    "mrdesc": mrdesc,
+    "mrdesc-colmap-keypoints": mrdesc_on_colmaps_keypoints,
+    "colmap-sift": colmap_sift,
+    "colmap-sift-as-many": colmap_sift_as_many,
+}
 LABELS = {
     "mrdesc": "MRDesc (cvmrdesc reconstruct)",
     "mrdesc-colmap-keypoints": "MRDesc on COLMAP's keypoints",
     "colmap-sift": "COLMAP SIFT",
+    "colmap-sift-as-many": f"COLMAP SIFT, {DEFAULT_CONF['extract']['num_keypoints']:,} features",
 }
 
 
