@@ -5,9 +5,12 @@ DEFAULT_CONF = {
     # chosen on training-side sets (docs/RESULTS.md): COLMAP's own keypoints gave more 3D points than
     # OpenCV's SIFT (sceaux-castle 11,807 against 9,664; temple-ring 8,003 against 7,395), and half
     # COLMAP's contrast threshold (0.01 in OpenCV's convention, COLMAP's peak threshold 0.02 / 3 = 0.0067
-    # becomes 0.0033) more again (14,015; 10,122), as MRDesc still matches the fainter blobs
+    # becomes 0.0033) more again (14,015; 10,122), as MRDesc still matches the fainter blobs. 16,384 rather
+    # than COLMAP's 8,192 blobs, as that cap dropped whole fine octaves of sceaux-castle's at this threshold:
+    # 15,437 3D points instead of 14,491 with 0.5.0, and as many with 32,768; kermit, et and temple-ring,
+    # whose images hold fewer blobs, unchanged (2026-12-17)
     "extract": {
-        "num_keypoints": 8192,
+        "num_keypoints": 16384,
         "detector": "colmap-sift",
         "contrast_threshold": 0.01,
         "precision": "auto",
