@@ -88,10 +88,11 @@ def _mutual_rows(a: np.ndarray, b: np.ndarray, ratio: float | None) -> tuple[np.
         half_negative = a_aug[start : start + ROWS_PER_BLOCK] @ b_aug
         block = slice(start, start + len(half_negative))
         nearest[block] = half_negative.argmax(axis=1)
-        row_best[block] = half_negative[np.arange(len(half_negative)), nearest[block]]
+        at_nearest = np.arange(len(half_negative)), nearest[block]
+        row_best[block] = half_negative[at_nearest]
         np.maximum(column_best, half_negative.max(axis=0), out=column_best)
         if ratio is not None:
-            half_negative[np.arange(len(half_negative)), nearest[block]] = -np.inf
+            half_negative[at_nearest] = -np.inf
             ratio_ok[block] = _passes_ratio_test(row_best[block], half_negative.max(axis=1), ratio)
     i = np.flatnonzero(row_best >= column_best[nearest])
     _, first = np.unique(nearest[i], return_index=True)  # rows tied at a column's best: the first
