@@ -208,6 +208,7 @@ def model_metadata(ckpt: dict, model: MRDescNet, support: float | None = None, r
         "training_epochs": ckpt.get("epoch"),
         "training_minutes": ckpt.get("minutes"),
         "validation_scene": Path(config["val_scene"]).name if config.get("val_scene") else None,
+        "teacher": Path(config["teacher"]).name if config.get("teacher") else None,
         "validation_fpr95": ckpt.get("val_fpr95"),
         "validation_matching_score": ckpt.get("val_matching_score"),
         "sampling": SAMPLINGS.get(sampling, sampling),

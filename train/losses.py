@@ -1,6 +1,7 @@
 """The training losses on in-batch distances: contrastive (Hadsell et al.; margin 2 as in Mitra et al.),
 HardNet's triplet margin loss (Mishchuk et al.; margin 1 on unit-length descriptors) and SOSNet's
-second-order similarity regularisation beside it (Tian et al.)."""
+second-order similarity regularisation beside it (Tian et al.), and a distillation term towards a
+teacher's descriptors."""
 
 from __future__ import annotations
 
@@ -41,6 +42,16 @@ def triplet_margin_loss(
     nearest = negatives.view(3, -1).min(dim=0).values
     paired = torch.isfinite(nearest)
     return (margin + positive[paired] - nearest[paired]).clamp(min=0).mean()
+
+
+def distillation_loss(student: torch.Tensor, teacher: torch.Tensor) -> torch.Tensor:
+    """Mean over patches of the squared Euclidean distance from each (N, D) student descriptor to the
+    teacher's of the same patch: the student learns the teacher's whole descriptor space, not only the
+    in-batch ordering the triplet loss sees."""
+    if student.shape != teacher.shape:
+        shapes = f"{tuple(student.shape)} and {tuple(teacher.shape)}"
+        raise ValueError(f"student and teacher descriptors must have one shape, got {shapes}")
+    return (student - teacher).pow(2).sum(1).mean()
 
 
 def pairwise_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:

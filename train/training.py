@@ -7,6 +7,8 @@ matching pairs and bucketed non-matching ones, :class:`train.sampling.MinedSampl
 contrastive loss with margin 2 (``--loss triplet --unit-length``: HardNet's triplet margin loss on the
 hardest partners, with unit-length descriptors) and the paper's rotation/zoom perturbation on one side of
 every pair. ``--init-partial`` starts a changed architecture from the tensors of ``--init`` that fit it.
+``--teacher MODEL.onnx`` adds ``--distill-weight`` times the squared distance to that exported model's
+descriptors of the same patches (:mod:`train.teacher`), to train a leaner network from a larger one.
 
 Bounded by ``--minutes`` of training time (cosine learning-rate decay over it) and ``--max-steps``;
 checkpoints atomically to ``OUT/last.pt`` every ``--checkpoint-minutes`` and after every validation, and
@@ -53,6 +55,7 @@ from train.losses import (
     DEFAULT_LOSS,
     MARGINS,
     contrastive_loss,
+    distillation_loss,
     hardest_negatives,
     second_order_regulariser,
     triplet_margin_loss,
@@ -60,6 +63,7 @@ from train.losses import (
 from train.metrics import fpr_at_recall, match_pair, pair_distances
 from train.model import Architecture, MRDescNet
 from train.sampling import SAMPLINGS, Batch, HardestInBatchSampler, MinedSampler, PatchStore, perturb, perturb_free
+from train.teacher import Teacher
 
 LOG = logging.getLogger("train")
 
@@ -119,6 +123,12 @@ class TrainConfig:
     )
     init_partial: bool = field(
         default=False, **_option("with --init: take the tensors that fit a changed architecture, the rest afresh")
+    )
+    teacher: str | None = field(
+        default=None, **_option("an fp32 cvmrdesc ONNX model whose descriptors the network also learns (distillation)")
+    )
+    distill_weight: float = field(
+        default=1.0, **_option("with --teacher: weight of the squared distance to the teacher's descriptors")
     )
 
 
@@ -210,9 +220,12 @@ def batch_loss(
     device: str,
     loss: str = DEFAULT_LOSS,
     sos_weight: float = 0.0,
+    teacher: Teacher | None = None,
+    distill_weight: float = 1.0,
 ) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
-    """The ``loss`` of one batch (plus ``sos_weight`` times the second-order term, with the triplet loss);
-    also the (P,) matching and (Q,) non-matching distances (for the sampler)."""
+    """The ``loss`` of one batch (plus ``sos_weight`` times the second-order term, with the triplet loss,
+    and ``distill_weight`` times the distance to the ``teacher``'s descriptors of the same patches, perturbed
+    ones included); also the (P,) matching and (Q,) non-matching distances (for the sampler)."""
     a_side = np.concatenate([batch.matching[:, 0], batch.non_matching[:, 0]])
     b_side = np.concatenate([batch.matching[:, 1], batch.non_matching[:, 1]])
     anchors, where = np.unique(a_side, return_inverse=True)
@@ -233,6 +246,8 @@ def batch_loss(
             value = value + sos_weight * second_order_regulariser(da, db, allowed)
     else:
         value = contrastive_loss(positive, negative[torch.isfinite(negative)])
+    if teacher is not None:
+        value = value + distill_weight * distillation_loss(descriptors, teacher.describe(patches, device))
     return value, positive.detach().cpu().numpy(), negative.detach().cpu().numpy()
 
 
@@ -274,11 +289,13 @@ def check_options(config: TrainConfig) -> None:
         raise ValueError(f"--sos-weight must be finite and >= 0, got {config.sos_weight}")
     if config.sos_weight and config.loss != "triplet":
         raise ValueError("--sos-weight needs --loss triplet (SOSNet's term regularises its unit-length descriptors)")
+    if not (math.isfinite(config.distill_weight) and config.distill_weight > 0):
+        raise ValueError(f"--distill-weight must be finite and > 0, got {config.distill_weight}")
 
 
 # what a resumed run may change: where it runs and how long, never what or how it trains
 RUN_CONTROL = ("out", "minutes", "max_steps", "checkpoint_minutes", "threads", "device", "log_every")
-_PATHS = ("scenes", "val_scene", "val_photos", "init")
+_PATHS = ("scenes", "val_scene", "val_photos", "init", "teacher")
 
 
 def _comparable(config: dict, ignore: tuple[str, ...] = RUN_CONTROL) -> dict:
@@ -376,7 +393,7 @@ def check_output_folder(config: TrainConfig, overwrite: bool = False) -> None:
     out = Path(config.out)
     if out.exists() and not out.is_dir():
         raise NotADirectoryError(f"--out: not a folder: {out}")
-    inputs = [*config.scenes, config.val_scene, config.val_photos, config.init]
+    inputs = [*config.scenes, config.val_scene, config.val_photos, config.init, config.teacher]
     try:
         check_output(out, [item for item in inputs if item], overwrite=True)
     except OutputExistsError as error:
@@ -412,6 +429,8 @@ def check_inputs(config: TrainConfig, overwrite: bool = False) -> None:
     check_output_folder(config, overwrite)
     if config.init:
         _check_init(config)
+    if config.teacher:
+        Teacher(config.teacher, geometry, config.architecture)
     check_resumable(Path(config.out) / "last.pt", geometry, config)
 
 
@@ -437,6 +456,7 @@ class Run:
     state: dict
     val_scene: PSScene | None = None
     val_photos: list = field(default_factory=list)
+    teacher: Teacher | None = None
     net: torch.nn.Module | None = None
     mined: MinedSampler | None = None
     in_batch: HardestInBatchSampler | None = None
@@ -506,6 +526,8 @@ def set_up(config: TrainConfig) -> Run:
     rng = np.random.default_rng([config.seed, rank])
     run = Run(config, device, rank, world, out, support, max_anisotropy, store, model, optimizer, rng, state)
     run.val_scene, run.val_photos = val_scene, val_photos
+    if config.teacher:
+        run.teacher = Teacher(config.teacher, (support, max_anisotropy), config.architecture, config.threads)
     return run
 
 
@@ -627,7 +649,16 @@ def step(run: Run, batch: Batch) -> float:
         group["lr"] = config.lr * 0.5 * (1 + math.cos(math.pi * progress))
     run.net.train()
     loss, d_pos, d_neg = batch_loss(
-        run.net, run.store, batch, run.rng, config.sampling, run.device, config.loss, config.sos_weight
+        run.net,
+        run.store,
+        batch,
+        run.rng,
+        config.sampling,
+        run.device,
+        config.loss,
+        config.sos_weight,
+        run.teacher,
+        config.distill_weight,
     )
     run.optimizer.zero_grad(set_to_none=True)
     loss.backward()

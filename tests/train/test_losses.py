@@ -3,6 +3,7 @@ import torch
 
 from train.losses import (
     contrastive_loss,
+    distillation_loss,
     hardest_negatives,
     pairwise_distance,
     second_order_regulariser,
@@ -95,3 +96,11 @@ def test_pairwise_distance_agrees_with_the_difference_form_and_has_finite_gradie
     assert d.diagonal()[:8].max() < 1e-3
     d.sum().backward()
     assert torch.isfinite(x.grad).all()
+
+
+def test_distillation_loss_is_the_mean_squared_distance_to_the_teachers_rows():
+    student, teacher = torch.zeros(2, 4), torch.tensor([[1.0, 0, 0, 0], [0, 0, 3, 4]])
+    assert distillation_loss(student, teacher).item() == pytest.approx((1 + 25) / 2)
+    assert distillation_loss(teacher, teacher).item() == 0
+    with pytest.raises(ValueError, match=r"one shape, got \(2, 4\) and \(4, 2\)"):
+        distillation_loss(student, teacher.T)

@@ -10,9 +10,11 @@ import torch
 from skimage import data
 
 from cvmrdesc.patches import PatchSampler, to_gray_float
+from cvmrdesc.runtime import DescriptorSession
 from tests.helpers import REPO
-from train.data.ps import PSScene, to_uint8, track_pairs, write_ps
+from train.data.ps import PSScene, read_ps, to_uint8, track_pairs, write_ps
 from train.data.sfm import labelled_test_pairs
+from train.export import export
 from train.model import Architecture, MRDescNet
 from train.training import TrainConfig, train
 
@@ -354,3 +356,63 @@ def test_result_json_records_the_config_and_goes_when_the_run_resumes(tmp_path, 
     with pytest.raises(KeyboardInterrupt):  # resumed for more steps, stopped: the run is not complete
         train(config(tmp_path, scenes, max_steps=3, in_batch_pairs=16))
     assert not (tmp_path / "result.json").exists()
+
+
+def exported_teacher(path: Path, seed: int, max_anisotropy: float = 1.0, **metadata) -> Path:
+    """A random unit-length network exported as a cvmrdesc model of the toy scenes' patch geometry."""
+    torch.manual_seed(seed)
+    net = MRDescNet(Architecture(unit_length=True)).eval()
+    meta = {"version": "test", "patch_size": 96, "support": SUPPORT, "descriptor_size": 128}
+    meta.update(max_anisotropy=max_anisotropy, architecture=net.architecture(), **metadata)
+    export(net, path, meta)
+    return path
+
+
+def teacher_distance(student_weights: dict, teacher: Path, patches: np.ndarray) -> float:
+    net = MRDescNet(Architecture(unit_length=True)).eval()
+    net.load_state_dict(student_weights)
+    with torch.no_grad():
+        student = net(torch.from_numpy(patches[:, None])).numpy()
+    target = DescriptorSession(teacher, num_threads=1).run(patches)
+    return float(np.square(student - target).sum(1).mean())
+
+
+def test_distillation_draws_the_network_to_the_teachers_descriptors(tmp_path, scenes):
+    teacher = exported_teacher(tmp_path / "teacher.onnx", seed=1)
+    run = config(tmp_path / "run", scenes, loss="triplet", architecture=Architecture(unit_length=True))
+    run.in_batch_pairs, run.max_steps, run.teacher, run.distill_weight, run.seed = 32, 0, str(teacher), 10.0, 2
+    train(run)
+    start = torch.load(tmp_path / "run" / "last.pt", weights_only=True)["model"]
+    run.max_steps = 40
+    train(run)
+    end = torch.load(tmp_path / "run" / "last.pt", weights_only=True)["model"]
+    held_out = read_ps(scenes[1]).patches[:200].astype(np.float32) / 255  # described, never the batch
+    before, after = teacher_distance(start, teacher, held_out), teacher_distance(end, teacher, held_out)
+    assert before > 0.5 and after < 0.5 * before  # two random unit-length networks: far apart at the start
+
+
+@pytest.mark.parametrize(
+    "problem, message",
+    [
+        ("missing", "--teacher: descriptor model not found"),
+        ("int8", "int8 model: distil from the fp32 one"),
+        ("geometry", r"trained on \(support, max_anisotropy\) \(9.0, 3.0\), the scenes give \(9.0, 1.0\)"),
+        ("contrastive", "not of unit length, the network does"),
+        ("weight", "--distill-weight must be finite and > 0"),
+    ],
+)
+def test_a_teacher_that_does_not_fit_is_refused_before_training(tmp_path, scenes, problem, message):
+    teacher = tmp_path / "teacher.onnx"
+    if problem == "contrastive":
+        torch.manual_seed(0)
+        net = MRDescNet().eval()
+        meta = {"version": "test", "patch_size": 96, "support": SUPPORT, "descriptor_size": 128}
+        export(net, teacher, {**meta, "architecture": net.architecture()})
+    elif problem != "missing":
+        extra = {"precision": "int8"} if problem == "int8" else {}
+        exported_teacher(teacher, seed=0, max_anisotropy=3.0 if problem == "geometry" else 1.0, **extra)
+    run = config(tmp_path / "run", scenes, loss="triplet", architecture=Architecture(unit_length=True), max_steps=1)
+    run.teacher, run.distill_weight = str(teacher), (0.0 if problem == "weight" else 1.0)
+    with pytest.raises((ValueError, FileNotFoundError), match=message):
+        train(run)
+    assert not (tmp_path / "run").exists()
