@@ -22,6 +22,7 @@ import sys
 from pathlib import Path
 
 from train import cli, export, onnx_import, recipes, training
+from train.checkpoint import file_sha256
 from train.data import recut, sfm, single_image
 from train.evaluate import homography, pairs, reconstruct
 
@@ -100,7 +101,7 @@ def _exported_as(args, models: list[Path]) -> bool:
     """Every model records the recipe ``args`` name and the SHA-256 of the checkpoint as it is now."""
     if not Path(args.checkpoint).is_file():
         return False
-    digest = export.file_sha256(args.checkpoint)
+    digest = file_sha256(args.checkpoint)
     for path in models:
         metadata = export.read_metadata(path)
         if metadata.get("recipe") != args.recipe or metadata.get("checkpoint_sha256") != digest:

@@ -7,6 +7,7 @@ containers (dicts, lists, tuples, strings, numbers, None) only, which ``weights_
 
 from __future__ import annotations
 
+import hashlib
 import pickle
 import zipfile
 from pathlib import Path
@@ -47,3 +48,13 @@ def load_weights(path: str | Path, map_location: str | torch.device = "cpu", key
     if missing:
         raise CheckpointError(f"{path}: not a checkpoint of this kind (no {', '.join(map(repr, missing))})")
     return loaded
+
+
+def file_sha256(path: str | Path) -> str:
+    """The SHA-256 of a file: exported models record their checkpoint's (so a recipe knows them current),
+    checkpoints their teacher's (so a run resumes with the teacher it started with)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()

@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import copy
-import hashlib
 import json
 import sys
 import tempfile
@@ -38,7 +37,7 @@ from cvmrdesc.cpu import int8_saturates
 from cvmrdesc.files import atomic_file, check_output
 from cvmrdesc.patches import PATCH_SIZE, PatchSampler, keypoint_geometry, to_gray_float
 from cvmrdesc.runtime import META_PREFIX
-from train.checkpoint import CheckpointError, load_weights
+from train.checkpoint import CheckpointError, file_sha256, load_weights
 from train.data.ps import read_ps
 from train.losses import DEFAULT_LOSS, MARGINS
 from train.model import DESCRIPTOR_SIZE, MRDescNet, from_architecture
@@ -209,6 +208,8 @@ def model_metadata(ckpt: dict, model: MRDescNet, support: float | None = None, r
         "training_minutes": ckpt.get("minutes"),
         "validation_scene": Path(config["val_scene"]).name if config.get("val_scene") else None,
         "teacher": Path(config["teacher"]).name if config.get("teacher") else None,
+        "teacher_sha256": ckpt.get("teacher_sha256"),
+        "distill_weight": config.get("distill_weight") if config.get("teacher") else None,
         "validation_fpr95": ckpt.get("val_fpr95"),
         "validation_matching_score": ckpt.get("val_matching_score"),
         "sampling": SAMPLINGS.get(sampling, sampling),
@@ -246,15 +247,6 @@ def check_recipe(ckpt: dict, recipe: Recipe) -> None:
             f"--recipe {recipe.name}: the checkpoint was not trained by the recipe's last training stage "
             f"({'; '.join(differ)}): export it without --recipe"
         )
-
-
-def file_sha256(path: str | Path) -> str:
-    """The SHA-256 of a file (the exported models record their checkpoint's, so a recipe knows them current)."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def read_metadata(path: str | Path) -> dict:

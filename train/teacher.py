@@ -1,6 +1,6 @@
 """Knowledge distillation: an exported model's descriptors as targets for a network in training
 (``python -m train train --teacher MODEL.onnx``), so that a leaner network can learn what a larger one
-already knows. The teacher runs in onnxruntime: the ONNX file is data, nothing in it is executed as code.
+already knows. The teacher runs in onnxruntime on the CPU: the ONNX file is data, nothing in it runs as code.
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ import torch
 
 from cvmrdesc.patches import PATCH_SIZE
 from cvmrdesc.runtime import DescriptorSession
+from train.checkpoint import file_sha256
 from train.model import DESCRIPTOR_SIZE, Architecture
 
 
@@ -25,6 +26,9 @@ class Teacher:
         architecture: the student's; its descriptors must be of the teacher's kind (unit length or not).
         threads: onnxruntime intra-op threads.
 
+    Attributes:
+        sha256: the file's SHA-256 (checkpoints record it: a run resumes only with the same teacher).
+
     Raises:
         FileNotFoundError, ValueError: naming ``--teacher`` and the file, for a missing or non-cvmrdesc
             model, an int8 one, or one of another patch geometry or descriptor kind.
@@ -32,29 +36,34 @@ class Teacher:
 
     def __init__(self, path: str | Path, geometry: tuple[float, float], architecture: Architecture, threads: int = 1):
         try:
-            self.session = DescriptorSession(path, num_threads=threads)
+            self.session = DescriptorSession(path, ["CPUExecutionProvider"], num_threads=threads)
         except (FileNotFoundError, IsADirectoryError, ValueError) as error:
             raise type(error)(f"--teacher: {error}") from None
         info = self.session.info
         if info.metadata.get("precision", "fp32") != "fp32":
-            raise ValueError(f"--teacher: {path} is a {info.metadata['precision']} model: distil from the fp32 one")
+            raise ValueError(f"--teacher: {path} is an {info.metadata['precision']} model: distil from the fp32 one")
         if (info.patch_size, info.descriptor_size) != (PATCH_SIZE, DESCRIPTOR_SIZE):
             raise ValueError(
                 f"--teacher: {path} takes {info.patch_size} px patches to {info.descriptor_size}-D descriptors, "
                 f"not {PATCH_SIZE} px to {DESCRIPTOR_SIZE}-D"
             )
-        trained = (info.metadata.get("training_support", info.support), info.max_anisotropy)
+        # the support it was trained at: "support" may be one chosen later by measurement
+        trained = (info.metadata.get("training_support") or info.support, info.max_anisotropy)
         if trained != tuple(geometry):
             raise ValueError(
                 f"--teacher: {path} was trained on (support, max_anisotropy) {trained}, the scenes give {geometry}"
             )
-        unit = bool(info.metadata.get("architecture", {}).get("unit_length", False))
-        if unit != architecture.unit_length:
+        recorded = info.metadata.get("architecture")
+        if not isinstance(recorded, dict):
+            raise ValueError(f"--teacher: {path}: metadata architecture = {recorded!r} is not a dictionary")
+        if bool(recorded.get("unit_length", False)) != architecture.unit_length:
+            kind = "of" if architecture.unit_length else "not of"
             raise ValueError(
-                f"--teacher: {path} gives descriptors {'of' if unit else 'not of'} unit length, the network "
-                f"{'does' if architecture.unit_length else 'does not'}: distil like to like (--unit-length)"
+                f"--teacher: {path} gives descriptors {'not ' if architecture.unit_length else ''}of unit length, "
+                f"the network's are {kind} unit length: distil like to like (--unit-length)"
             )
+        self.sha256 = file_sha256(path)
 
     def describe(self, patches: np.ndarray, device: str) -> torch.Tensor:
-        """(N, 96, 96) float32 patches -> (N, 128) float32 target descriptors on ``device``."""
+        """(N, 96, 96) float32 patches in [0, 1] -> (N, 128) float32 target descriptors on ``device``."""
         return torch.from_numpy(self.session.run(np.ascontiguousarray(patches, np.float32))).to(device)

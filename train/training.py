@@ -45,7 +45,7 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from cvmrdesc.files import OutputExistsError, atomic_file, check_output
-from train.checkpoint import load_weights
+from train.checkpoint import file_sha256, load_weights
 from train.cli import add_dataclass_arguments, dataclass_from_arguments
 from train.data.ps import PSScene, SceneInfo, read_ps
 from train.data.single_image import holdout_split, list_images, load_gray, photometric_noise
@@ -224,7 +224,7 @@ def batch_loss(
     distill_weight: float = 1.0,
 ) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
     """The ``loss`` of one batch (plus ``sos_weight`` times the second-order term, with the triplet loss,
-    and ``distill_weight`` times the distance to the ``teacher``'s descriptors of the same patches, perturbed
+    and ``distill_weight`` times the squared distance to the ``teacher``'s descriptors of the same patches, perturbed
     ones included); also the (P,) matching and (Q,) non-matching distances (for the sampler)."""
     a_side = np.concatenate([batch.matching[:, 0], batch.non_matching[:, 0]])
     b_side = np.concatenate([batch.matching[:, 1], batch.non_matching[:, 1]])
@@ -291,6 +291,8 @@ def check_options(config: TrainConfig) -> None:
         raise ValueError("--sos-weight needs --loss triplet (SOSNet's term regularises its unit-length descriptors)")
     if not (math.isfinite(config.distill_weight) and config.distill_weight > 0):
         raise ValueError(f"--distill-weight must be finite and > 0, got {config.distill_weight}")
+    if config.distill_weight != TrainConfig.distill_weight and not config.teacher:
+        raise ValueError("--distill-weight needs --teacher (the weight of the distance to its descriptors)")
 
 
 # what a resumed run may change: where it runs and how long, never what or how it trains
@@ -381,11 +383,16 @@ def check_resumable(last: Path, geometry: tuple[float, float], config: TrainConf
                 "or another --out"
             )
     _check_weights(ckpt["model"], config.architecture, last, "--out")
+    if config.teacher and ckpt.get("teacher_sha256") not in (None, file_sha256(config.teacher)):
+        raise ValueError(
+            f"{last} was trained with another teacher than the file {config.teacher} is now (its SHA-256 differs): "
+            "resuming would mix two teachers; give that file back, or another --out"
+        )
 
 
 def check_output_folder(config: TrainConfig, overwrite: bool = False) -> None:
-    """``out`` is a folder to write in: not, and not inside, an input (so ``--init`` is not in it), and
-    empty, a run to resume (it holds ``last.pt``), or ``overwrite`` is given.
+    """``out`` is a folder to write in: not, and not inside, an input (so ``--init`` and ``--teacher`` are
+    not in it), and empty, a run to resume (it holds ``last.pt``), or ``overwrite`` is given.
 
     Raises:
         OutputExistsError (an OSError), NotADirectoryError: naming ``--out``.
@@ -407,9 +414,10 @@ def check_output_folder(config: TrainConfig, overwrite: bool = False) -> None:
 
 def check_inputs(config: TrainConfig, overwrite: bool = False) -> None:
     """Every input of a run, checked before any training: the options, the scenes (PS scenes, consistent,
-    of one patch geometry), the validation photos, the output folder (:func:`check_output_folder`),
-    ``init`` and a ``last.pt`` to resume from (read weights-only, so nothing in them runs; weights of the
-    configured architecture; ``last.pt`` of the scenes' geometry and trained with the same settings).
+    of one patch geometry), the teacher (:class:`train.teacher.Teacher`), the validation photos, the output
+    folder (:func:`check_output_folder`), ``init`` and a ``last.pt`` to resume from (read weights-only, so
+    nothing in them runs; weights of the configured architecture; ``last.pt`` of the scenes' geometry,
+    trained with the same settings and teacher).
 
     Raises:
         ValueError (CheckpointError for checkpoints), FileNotFoundError, NotADirectoryError: naming the
@@ -418,19 +426,20 @@ def check_inputs(config: TrainConfig, overwrite: bool = False) -> None:
     check_options(config)
     for folder in config.scenes:
         scene_info(folder)
-        read_ps(folder)  # consistency: info rows, match and test-pair indices
     if config.val_scene:
         scene_info(config.val_scene, "--val-scene")
-        if read_ps(config.val_scene).test_pairs is None:
-            raise ValueError(f"--val-scene: {config.val_scene} has no test_pairs.txt")
     geometry = scene_geometry(_all_scenes(config))
+    if config.teacher:  # before the scenes are read in full
+        Teacher(config.teacher, geometry, config.architecture)
+    for folder in config.scenes:
+        read_ps(folder)  # consistency: info rows, match and test-pair indices
+    if config.val_scene and read_ps(config.val_scene).test_pairs is None:
+        raise ValueError(f"--val-scene: {config.val_scene} has no test_pairs.txt")
     if config.val_photos:
         list_images(config.val_photos)  # a clear error for a missing folder
     check_output_folder(config, overwrite)
     if config.init:
         _check_init(config)
-    if config.teacher:
-        Teacher(config.teacher, geometry, config.architecture)
     check_resumable(Path(config.out) / "last.pt", geometry, config)
 
 
@@ -578,6 +587,7 @@ def save_checkpoint(run: Run) -> None:
             "state": run.state,
             "support": run.support,
             "max_anisotropy": run.max_anisotropy,
+            "teacher_sha256": run.teacher.sha256 if run.teacher else None,
         }
         _atomic_save({**payload, "rng": rngs, "config": asdict(run.config)}, run.out / "last.pt")
 
@@ -589,6 +599,7 @@ def _save_best(run: Run, entry: dict) -> None:
         "step": run.state["step"],
         "support": run.support,
         "max_anisotropy": run.max_anisotropy,
+        "teacher_sha256": run.teacher.sha256 if run.teacher else None,
     }
     _atomic_save({**best, **entry}, run.out / "best.pt")
 

@@ -197,7 +197,8 @@ def test_recipe_skips_only_stages_whose_outputs_record_the_stage(tmp_path, capsy
 def test_recipe_export_stage_is_done_only_for_the_current_checkpoint(tmp_path):
     from onnx import TensorProto, helper
 
-    from train.export import _write_metadata, file_sha256
+    from train.checkpoint import file_sha256
+    from train.export import _write_metadata
 
     stage = RECIPES["mrdesc-0.2.0"].stages[-1]
     data, work = tmp_path / "data", tmp_path / "work"

@@ -12,11 +12,15 @@ from skimage import data
 from cvmrdesc.patches import PatchSampler, to_gray_float
 from cvmrdesc.runtime import DescriptorSession
 from tests.helpers import REPO
+from train.checkpoint import file_sha256
 from train.data.ps import PSScene, read_ps, to_uint8, track_pairs, write_ps
 from train.data.sfm import labelled_test_pairs
 from train.export import export
+from train.losses import distillation_loss
 from train.model import Architecture, MRDescNet
-from train.training import TrainConfig, train
+from train.sampling import HardestInBatchSampler, PatchStore
+from train.teacher import Teacher
+from train.training import TrainConfig, batch_loss, train
 
 SUPPORT = 9.0
 
@@ -358,14 +362,53 @@ def test_result_json_records_the_config_and_goes_when_the_run_resumes(tmp_path, 
     assert not (tmp_path / "result.json").exists()
 
 
-def exported_teacher(path: Path, seed: int, max_anisotropy: float = 1.0, **metadata) -> Path:
-    """A random unit-length network exported as a cvmrdesc model of the toy scenes' patch geometry."""
+def exported_teacher(path: Path, seed: int, max_anisotropy: float = 1.0, unit_length: bool = True, **metadata) -> Path:
+    """A random network exported as a cvmrdesc model of the toy scenes' patch geometry."""
     torch.manual_seed(seed)
-    net = MRDescNet(Architecture(unit_length=True)).eval()
+    net = MRDescNet(Architecture(unit_length=unit_length)).eval()
     meta = {"version": "test", "patch_size": 96, "support": SUPPORT, "descriptor_size": 128}
-    meta.update(max_anisotropy=max_anisotropy, architecture=net.architecture(), **metadata)
-    export(net, path, meta)
+    export(net, path, {**meta, "max_anisotropy": max_anisotropy, "architecture": net.architecture(), **metadata})
     return path
+
+
+class Recording(torch.nn.Module):
+    """A network that keeps what it was given."""
+
+    def __init__(self, net: torch.nn.Module):
+        super().__init__()
+        self.net, self.inputs = net, []
+
+    def forward(self, patches: torch.Tensor) -> torch.Tensor:
+        self.inputs.append(patches.detach().clone())
+        return self.net(patches)
+
+
+class RecordingTeacher:
+    """Targets that depend on each patch's pixels, so that any reordering changes the loss."""
+
+    def __init__(self):
+        self.inputs = []
+
+    def describe(self, patches: np.ndarray, device: str) -> torch.Tensor:
+        self.inputs.append(patches.copy())
+        return torch.nn.functional.normalize(torch.from_numpy(patches.reshape(len(patches), -1)[:, ::72][:, :128]))
+
+
+def test_the_teacher_describes_exactly_the_patches_the_network_sees(scenes):
+    store = PatchStore(scenes[0], 0.5)
+    batch = HardestInBatchSampler(store, 16).batch(np.random.default_rng(0))
+    torch.manual_seed(0)
+    net, teacher = Recording(MRDescNet(Architecture(unit_length=True))), RecordingTeacher()
+    args = (net, store, batch)
+    plain = batch_loss(*args, np.random.default_rng(1), "hardest", "cpu", "triplet")[0]
+    distilled = batch_loss(*args, np.random.default_rng(1), "hardest", "cpu", "triplet", 0.0, teacher, 3.0)[0]
+    seen = net.inputs[-1]
+    assert torch.equal(net.inputs[0], seen)  # the same perturbations: only the term differs
+    given = teacher.inputs[0]
+    assert given.dtype == np.float32 and given.min() >= 0 and given.max() <= 1 and given.max() > 0.5
+    np.testing.assert_array_equal(given, seen[:, 0].numpy())  # the same patches, in the same order
+    term = distillation_loss(net.net(seen), teacher.describe(given, "cpu"))
+    torch.testing.assert_close(distilled, plain + 3.0 * term)
 
 
 def teacher_distance(student_weights: dict, teacher: Path, patches: np.ndarray) -> float:
@@ -377,6 +420,7 @@ def teacher_distance(student_weights: dict, teacher: Path, patches: np.ndarray) 
     return float(np.square(student - target).sum(1).mean())
 
 
+@pytest.mark.slow
 def test_distillation_draws_the_network_to_the_teachers_descriptors(tmp_path, scenes):
     teacher = exported_teacher(tmp_path / "teacher.onnx", seed=1)
     run = config(tmp_path / "run", scenes, loss="triplet", architecture=Architecture(unit_length=True))
@@ -385,34 +429,44 @@ def test_distillation_draws_the_network_to_the_teachers_descriptors(tmp_path, sc
     start = torch.load(tmp_path / "run" / "last.pt", weights_only=True)["model"]
     run.max_steps = 40
     train(run)
-    end = torch.load(tmp_path / "run" / "last.pt", weights_only=True)["model"]
+    last = torch.load(tmp_path / "run" / "last.pt", weights_only=True)
     held_out = read_ps(scenes[1]).patches[:200].astype(np.float32) / 255  # described, never the batch
-    before, after = teacher_distance(start, teacher, held_out), teacher_distance(end, teacher, held_out)
+    before, after = teacher_distance(start, teacher, held_out), teacher_distance(last["model"], teacher, held_out)
     assert before > 0.5 and after < 0.5 * before  # two random unit-length networks: far apart at the start
+    assert last["teacher_sha256"] == file_sha256(teacher)
+    exported_teacher(teacher, seed=3)  # another teacher at the same path
+    with pytest.raises(ValueError, match="trained with another teacher"):
+        train(run)
 
 
 @pytest.mark.parametrize(
     "problem, message",
     [
         ("missing", "--teacher: descriptor model not found"),
-        ("int8", "int8 model: distil from the fp32 one"),
+        ("int8", "is an int8 model: distil from the fp32 one"),
         ("geometry", r"trained on \(support, max_anisotropy\) \(9.0, 3.0\), the scenes give \(9.0, 1.0\)"),
-        ("contrastive", "not of unit length, the network does"),
+        ("contrastive", "gives descriptors not of unit length, the network's are of unit length"),
+        ("architecture", "metadata architecture = 'lean' is not a dictionary"),
         ("weight", "--distill-weight must be finite and > 0"),
+        ("no teacher", "--distill-weight needs --teacher"),
     ],
 )
 def test_a_teacher_that_does_not_fit_is_refused_before_training(tmp_path, scenes, problem, message):
     teacher = tmp_path / "teacher.onnx"
-    if problem == "contrastive":
-        torch.manual_seed(0)
-        net = MRDescNet().eval()
-        meta = {"version": "test", "patch_size": 96, "support": SUPPORT, "descriptor_size": 128}
-        export(net, teacher, {**meta, "architecture": net.architecture()})
-    elif problem != "missing":
-        extra = {"precision": "int8"} if problem == "int8" else {}
-        exported_teacher(teacher, seed=0, max_anisotropy=3.0 if problem == "geometry" else 1.0, **extra)
+    extra = {"int8": {"precision": "int8"}, "architecture": {"architecture": "lean"}}.get(problem, {})
+    if problem not in ("missing", "no teacher"):
+        anisotropy = 3.0 if problem == "geometry" else 1.0
+        exported_teacher(teacher, 0, anisotropy, unit_length=problem != "contrastive", **extra)
     run = config(tmp_path / "run", scenes, loss="triplet", architecture=Architecture(unit_length=True), max_steps=1)
-    run.teacher, run.distill_weight = str(teacher), (0.0 if problem == "weight" else 1.0)
+    run.teacher = None if problem == "no teacher" else str(teacher)
+    run.distill_weight = {"weight": 0.0, "no teacher": 2.0}.get(problem, 1.0)
     with pytest.raises((ValueError, FileNotFoundError), match=message):
         train(run)
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("recorded, support", [(SUPPORT, 12.0), (None, SUPPORT)])
+def test_a_teacher_is_judged_by_the_support_it_was_trained_at(tmp_path, recorded, support):
+    # export writes the scenes' support as training_support, and may ship another support chosen later
+    teacher = exported_teacher(tmp_path / "teacher.onnx", 0, support=support, training_support=recorded)
+    assert len(Teacher(teacher, (SUPPORT, 1.0), Architecture(unit_length=True)).sha256) == 64
