@@ -1,8 +1,8 @@
 """compute() throughput and memory of MRDesc against SIFT's, VGG's and TFeat's, measured in one run.
 
     python -m benchmarks.bench_compute [IMAGE] [--keypoints 2000 8000] [--precisions fp32 int8]
-        [--weights-dir DIR] [--model NAME=FILE.onnx ...] [--sweep] [--memory-keypoints 100000]
-        [--json out.json [--overwrite]]
+        [--variants standard fast] [--weights-dir DIR] [--model NAME=FILE.onnx ...] [--sweep]
+        [--memory-keypoints 100000] [--json out.json [--overwrite]]
 
 For each keypoint count: descriptors/s and ms per image of every describer (MRDesc in each precision,
 SIFT, VGG, and TFeat in torch when ``--weights-dir`` has its weights), MRDesc's ratio to each, and its
@@ -32,6 +32,7 @@ from benchmarks.machine import cpu_description
 from cvmrdesc import MRDescExtractor
 from cvmrdesc.files import atomic_file, check_output
 from cvmrdesc.patches import keypoint_geometry, to_gray_float
+from cvmrdesc.runtime import VARIANTS
 
 # VmHWM (Linux) is the resident high-water mark of this process image; ru_maxrss would also count the
 # parent's resident set at fork time.
@@ -49,9 +50,8 @@ if name == "sift":
     describer = cv2.SIFT_create()
 else:
     from cvmrdesc import MRDescExtractor
-    *backend, precision = name.split("-")[1:]
-    backend = (backend or ["onnxruntime"])[0]
-    describer = MRDescExtractor.create(precision=precision, num_threads=threads, backend=backend)
+    backend, precision, variant = sys.argv[4:7]
+    describer = MRDescExtractor.create(precision=precision, num_threads=threads, backend=backend, variant=variant)
 describer.compute(image[:64, :64].copy(), keypoints[:8])  # loaded and warmed up
 before = high_water_kib()
 _, descriptors = describer.compute(image, keypoints)
@@ -118,18 +118,24 @@ def sweep(image: np.ndarray, keypoints, precision: str, repeat: int) -> list[dic
     return rows
 
 
-def peak_memory(name: str, count: int, threads: int) -> dict:
-    """Resident-set high-water marks (MiB) of a fresh process: after loading, and after describing."""
-    out = subprocess.run(
-        [sys.executable, "-c", MEMORY_PROBE, name, str(count), str(threads)], capture_output=True, text=True, check=True
-    ).stdout.split()
+def peak_memory(name: str, count: int, threads: int, shipped: tuple[str, str, str] = ()) -> dict:
+    """Resident-set high-water marks (MiB) of a fresh process: after loading, and after describing.
+    ``shipped``: the (backend, precision, variant) of an MRDesc model; SIFT without."""
+    command = [sys.executable, "-c", MEMORY_PROBE, name, str(count), str(threads), *shipped]
+    out = subprocess.run(command, capture_output=True, text=True, check=True).stdout.split()
     before, after, described = int(out[0]) / 1024, int(out[1]) / 1024, int(out[2])
     return {"loaded_mib": before, "peak_mib": after, "increase_mib": after - before, "described": described}
 
 
-def shipped_names(args) -> list[str]:
-    """``mrdesc-PRECISION`` for onnxruntime, ``mrdesc-openvino-PRECISION`` for OpenVINO."""
-    return [f"mrdesc-{p}" for p in args.precisions] + [f"mrdesc-openvino-{p}" for p in args.openvino]
+def shipped_models(args) -> dict[str, tuple[str, str, str]]:
+    """``{name: (backend, precision, variant)}``: ``mrdesc-PRECISION`` for onnxruntime and
+    ``mrdesc-openvino-PRECISION`` for OpenVINO, ``mrdesc-fast-...`` likewise for the fast network."""
+    models = {}
+    for variant in args.variants:
+        stem = "mrdesc" if variant == "standard" else f"mrdesc-{variant}"
+        models |= {f"{stem}-{p}": ("onnxruntime", p, variant) for p in args.precisions}
+        models |= {f"{stem}-openvino-{p}": ("openvino", p, variant) for p in args.openvino}
+    return models
 
 
 def candidate_models(values: list[str], taken: list[str]) -> dict[str, str]:
@@ -150,10 +156,10 @@ def candidate_models(values: list[str], taken: list[str]) -> dict[str, str]:
 
 def describers(args, candidates: dict[str, str]) -> dict:
     found = {}
-    for name in shipped_names(args):
-        *backend, precision = name.split("-")[1:]
-        backend = (backend or ["onnxruntime"])[0]
-        found[name] = MRDescExtractor.create(precision=precision, num_threads=args.threads, backend=backend)
+    for name, (backend, precision, variant) in shipped_models(args).items():
+        found[name] = MRDescExtractor.create(
+            precision=precision, num_threads=args.threads, backend=backend, variant=variant
+        )
     for name, path in candidates.items():
         found[name] = MRDescExtractor(model_path=path, num_threads=args.threads)
     found["sift"] = cv2.SIFT_create()
@@ -183,6 +189,9 @@ def main() -> None:
     parser.add_argument(
         "--openvino", nargs="*", default=[], choices=["auto", "fp32", "int8"], help="also MRDesc on OpenVINO"
     )
+    parser.add_argument(
+        "--variants", nargs="+", default=["standard"], choices=VARIANTS, help="shipped networks to time"
+    )
     parser.add_argument("--weights-dir", help="folder with tfeat-liberty.params (TFeat in torch; needs [train])")
     parser.add_argument(
         "--model", action="append", default=[], metavar="NAME=FILE", help="also MRDesc with this ONNX file"
@@ -198,7 +207,7 @@ def main() -> None:
         check_output(args.json, overwrite=args.overwrite)
     if args.threads:
         cv2.setNumThreads(args.threads)
-    candidates = candidate_models(args.model, shipped_names(args))
+    candidates = candidate_models(args.model, list(shipped_models(args)))
     image = load_image(args.image)
     found = describers(args, candidates)
     mrdesc = [name for name in found if name.startswith("mrdesc")]
@@ -241,8 +250,8 @@ def main() -> None:
         report["sweep"] = {p: sweep(image, keypoints, p, args.repeat) for p in args.precisions}
     if args.memory_keypoints:
         report["memory"] = {}
-        for name in [*shipped_names(args), "sift"]:
-            report["memory"][name] = memory = peak_memory(name, args.memory_keypoints, args.threads)
+        for name, shipped in [*shipped_models(args).items(), ("sift", ())]:
+            report["memory"][name] = memory = peak_memory(name, args.memory_keypoints, args.threads, shipped)
             print(
                 f"memory, {memory['described']:,} keypoints, {name}: peak {memory['peak_mib']:.0f} MiB "
                 f"(loaded {memory['loaded_mib']:.0f} MiB, +{memory['increase_mib']:.0f} MiB while describing)"

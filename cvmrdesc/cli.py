@@ -12,7 +12,7 @@ import logging
 import sys
 
 from cvmrdesc import __version__
-from cvmrdesc.runtime import PRECISIONS
+from cvmrdesc.runtime import PRECISIONS, VARIANTS
 from cvmrdesc.sfm_defaults import DEFAULT_CONF
 
 # OSError covers missing inputs and refused outputs; RuntimeError a failed Ray worker
@@ -59,6 +59,11 @@ def _parser() -> argparse.ArgumentParser:
         "--precision",
         choices=PRECISIONS,
         help=f"shipped model to run (default {extract_default['precision']})",
+    )
+    extract.add_argument(
+        "--variant",
+        choices=VARIANTS,
+        help=f"shipped network: standard (the most correct matches) or fast (default {extract_default['variant']})",
     )
     extract.add_argument(
         "--batch-size", type=int, help=f"patches per inference call (default {extract_default['batch_size']})"

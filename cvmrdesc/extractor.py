@@ -57,6 +57,8 @@ class MRDescExtractor:
             :class:`cvmrdesc.patches.PatchSampler`; 1 = square regions); the model's (its metadata) when None.
         backend: ``"onnxruntime"``, or ``"openvino"`` (extra ``cvmrdesc[openvino]``; the same model file;
             with ``precision="auto"`` bfloat16 on CPUs with AMX, see :class:`cvmrdesc.runtime.OpenVINOSession`).
+        variant: which shipped network (leave it out with ``model_path``): ``"standard"`` (the most correct
+            matches) or ``"fast"`` (a third of the multiply-adds, distilled from it; docs/MODEL.md).
 
     Raises:
         TypeError, ValueError: an option of the wrong type or out of range (the message names it);
@@ -76,6 +78,7 @@ class MRDescExtractor:
         precision: str = "auto",
         max_anisotropy: float | None = None,
         backend: str = "onnxruntime",
+        variant: str = "standard",
     ):
         self.batch_size = check_integer("batch_size", batch_size, minimum=1)
         if not isinstance(oriented, (bool, np.bool_)):
@@ -90,7 +93,14 @@ class MRDescExtractor:
             raise TypeError(f"detector must be a cv2.Feature2D such as cv2.SIFT_create(), got {detector!r}")
         self.workers = check_threads(num_threads) or available_cores()
         self._session = open_session(
-            backend, model_path, providers, self.workers, precision, self.batch_size, self.workers
+            backend,
+            model_path,
+            providers,
+            self.workers,
+            precision,
+            self.batch_size,
+            workers=self.workers,
+            variant=variant,
         )
         if backend == "onnxruntime" and self._session.providers[0] != "CPUExecutionProvider":
             self.workers = 1  # one GPU session fed from several threads is untested: keep one caller

@@ -3,11 +3,13 @@
 The exported model carries what inference needs (patch size, support factor, descriptor size,
 version) in its ONNX metadata, so the runtime never hard-codes the training set-up.
 
-The package ships the network three times, all with float32 input and output: ``mrdesc.onnx``
-(fp32), ``mrdesc-fp16.onnx`` (fp16 weights and arithmetic, for GPUs) and ``mrdesc-int8.onnx``
-(statically quantized, QDQ). ``precision="auto"`` takes fp16 under the CUDA provider; under the CPU
-provider it times fp32 and int8 on this machine once per process and takes int8 only where it is
-clearly faster (:func:`fastest_cpu_precision`), and never on x86 CPUs without VNNI, where onnxruntime's
+The package ships two networks (``variant``): ``standard``, the most correct matches, and ``fast``, a
+network of a third of the multiply-adds distilled from it (docs/MODEL.md). Each comes three times, all
+with float32 input and output: ``mrdesc.onnx`` (fp32), ``mrdesc-fp16.onnx`` (fp16 weights and
+arithmetic, for GPUs) and ``mrdesc-int8.onnx`` (statically quantized, QDQ); ``mrdesc-fast*.onnx``
+likewise. ``precision="auto"`` takes fp16 under the CUDA provider; under the CPU provider it times fp32
+and int8 on this machine once per process and takes int8 only where it is clearly faster
+(:func:`fastest_cpu_precision`), and never on x86 CPUs without VNNI, where onnxruntime's
 int8 kernels saturate (:func:`cvmrdesc.cpu.int8_saturates`). The extractor's sessions run one thread per call, so
 that is the timing that counts: at 1 thread int8 once measured 1.22x faster on a development machine,
 so the default can be int8 there (graf 0.473 against fp32's 0.471 for 0.5.0); on the AMX machine it kept fp32.
@@ -33,8 +35,9 @@ import onnxruntime as ort
 
 from cvmrdesc.cpu import int8_saturates
 
-MODEL_FILES = {"fp32": "mrdesc.onnx", "fp16": "mrdesc-fp16.onnx", "int8": "mrdesc-int8.onnx"}
-PRECISIONS = ("auto", *MODEL_FILES)
+VARIANTS = {"standard": "mrdesc", "fast": "mrdesc-fast"}  # the shipped networks' file stems
+MODEL_SUFFIXES = {"fp32": "", "fp16": "-fp16", "int8": "-int8"}  # each network's files, by precision
+PRECISIONS = ("auto", *MODEL_SUFFIXES)
 META_PREFIX = "cvmrdesc."
 
 
@@ -87,11 +90,19 @@ def check_threads(num_threads: object) -> int:
     return num_threads
 
 
-def default_model_path(precision: str = "fp32") -> Path:
-    """The model of ``precision`` (fp32, fp16 or int8) shipped inside the package."""
-    if precision not in MODEL_FILES:
-        raise ValueError(f"precision must be one of {sorted(MODEL_FILES)}, got {precision!r}")
-    return Path(str(resources.files("cvmrdesc") / "models" / MODEL_FILES[precision]))
+def check_variant(variant: object) -> str:
+    """``variant`` if it names a shipped network, else a ValueError listing them."""
+    if not isinstance(variant, str) or variant not in VARIANTS:
+        raise ValueError(f"variant must be one of {tuple(VARIANTS)}, got {variant!r}")
+    return variant
+
+
+def default_model_path(precision: str = "fp32", variant: str = "standard") -> Path:
+    """The model of ``precision`` (fp32, fp16 or int8) of network ``variant`` shipped inside the package."""
+    if precision not in MODEL_SUFFIXES:
+        raise ValueError(f"precision must be one of {sorted(MODEL_SUFFIXES)}, got {precision!r}")
+    name = VARIANTS[check_variant(variant)] + MODEL_SUFFIXES[precision] + ".onnx"
+    return Path(str(resources.files("cvmrdesc") / "models" / name))
 
 
 def resolve_precision(precision: str, providers: list[str]) -> str:
@@ -123,22 +134,22 @@ def _seconds_per_batch(session: ort.InferenceSession, patches: np.ndarray, repea
     return min(times)
 
 
-def fastest_cpu_precision(options: ort.SessionOptions, providers: list[str]) -> str:
-    """``fp32`` or ``int8``: whichever shipped model runs a batch of patches faster here, int8 only when
-    at least :data:`INT8_MARGIN` times faster. fp32 untimed where the int8 file is not installed or the
-    CPU's int8 kernels saturate (:func:`cvmrdesc.cpu.int8_saturates`). Measured once per process for each
-    providers and thread count (about 0.3 s on 2 cores), then remembered."""
-    if not default_model_path("int8").is_file() or int8_saturates():
+def fastest_cpu_precision(options: ort.SessionOptions, providers: list[str], variant: str = "standard") -> str:
+    """``fp32`` or ``int8``: whichever shipped model of ``variant`` runs a batch of patches faster here,
+    int8 only when at least :data:`INT8_MARGIN` times faster. fp32 untimed where the int8 file is not
+    installed or the CPU's int8 kernels saturate (:func:`cvmrdesc.cpu.int8_saturates`). Measured once per
+    process for each variant, providers and thread count (about 0.3 s on 2 cores), then remembered."""
+    if not default_model_path("int8", variant).is_file() or int8_saturates():
         return "fp32"
-    key = (tuple(providers), options.intra_op_num_threads)
+    key = (variant, tuple(providers), options.intra_op_num_threads)
     with _fastest_lock:
         if key not in _fastest:
-            _fastest[key] = _time_cpu_precisions(options, providers)
+            _fastest[key] = _time_cpu_precisions(options, providers, variant)
         return _fastest[key]
 
 
-def _time_cpu_precisions(options: ort.SessionOptions, providers: list[str]) -> str:
-    sessions = {p: _open(default_model_path(p), options, providers) for p in ("fp32", "int8")}
+def _time_cpu_precisions(options: ort.SessionOptions, providers: list[str], variant: str) -> str:
+    sessions = {p: _open(default_model_path(p, variant), options, providers) for p in ("fp32", "int8")}
     size = int(sessions["fp32"].get_inputs()[0].shape[-1])
     patches = np.random.default_rng(0).random((_TIMING_PATCHES, 1, size, size), dtype=np.float32)
     seconds = {precision: _seconds_per_batch(session, patches) for precision, session in sessions.items()}
@@ -190,12 +201,14 @@ class DescriptorSession:
             more than the cores available is clamped to them, with a warning.
         precision: which shipped model to load when ``model_path`` is None: fp32, fp16, int8, or auto
             (:func:`resolve_precision`; on the CPU :func:`fastest_cpu_precision`).
+        variant: which shipped network (:data:`VARIANTS`) when ``model_path`` is None: ``standard`` or ``fast``.
 
     Raises:
         FileNotFoundError: the model file does not exist.
         IsADirectoryError: ``model_path`` is a folder.
         TypeError: ``providers``, ``num_threads`` or ``precision`` is of the wrong type.
-        ValueError: a provider is not in this onnxruntime build, ``num_threads`` < 0, or the file is
+        ValueError: a provider is not in this onnxruntime build, ``num_threads`` < 0, an unknown ``variant``
+            or one given with ``model_path``, or the file is
             not a loadable ONNX model, lacks the cvmrdesc metadata, holds metadata of the wrong type,
             or has an input or output shape that disagrees with it.
     """
@@ -206,10 +219,14 @@ class DescriptorSession:
         providers: list[str] | None = None,
         num_threads: int = 0,
         precision: str = "auto",
+        variant: str = "standard",
     ):
         providers = default_providers() if providers is None else check_providers(providers)
         resolved = resolve_precision(precision, providers)
-        path = Path(model_path) if model_path is not None else default_model_path(resolved)
+        variant = check_variant(variant)
+        if model_path is not None and variant != "standard":
+            raise ValueError(f"variant={variant!r} names a shipped network: leave it out with model_path")
+        path = Path(model_path) if model_path is not None else default_model_path(resolved, variant)
         if path.is_dir():
             raise IsADirectoryError(f"model_path {path} is a folder, not an ONNX model file")
         if not path.is_file():
@@ -219,12 +236,12 @@ class DescriptorSession:
         options.inter_op_num_threads = 1
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         if model_path is None and precision == "auto" and providers[0] == "CPUExecutionProvider":
-            resolved = fastest_cpu_precision(options, providers)
-            path = default_model_path(resolved)
+            resolved = fastest_cpu_precision(options, providers, variant)
+            path = default_model_path(resolved, variant)
         self.session = _open(path, options, providers)
         if model_path is None and precision == "auto" and self.session.get_providers()[0] != providers[0]:
             # the CUDA provider was asked for but did not load: the CPU runs the fp32 model instead
-            resolved, path = "fp32", default_model_path("fp32")
+            resolved, path = "fp32", default_model_path("fp32", variant)
             self.session = _open(path, options, providers)
         self.path, self.precision = path, resolved
         self.info = self._read_info()
@@ -328,6 +345,7 @@ class OpenVINOSession(DescriptorSession):
         precision: str = "auto",
         batch_size: int = 32,
         streams: int = 1,
+        variant: str = "standard",
     ):
         import openvino
 
@@ -335,7 +353,8 @@ class OpenVINOSession(DescriptorSession):
             raise ValueError("providers are onnxruntime's: leave them out with backend='openvino'")
         threads = check_threads(num_threads)
         # OpenVINO chooses its own arithmetic for auto (below): the float32 file is its input
-        super().__init__(model_path, ["CPUExecutionProvider"], 1, "fp32" if precision == "auto" else precision)
+        precision = "fp32" if precision == "auto" else precision
+        super().__init__(model_path, ["CPUExecutionProvider"], 1, precision=precision, variant=variant)
         self.batch_size = check_integer("batch_size", batch_size, minimum=1)
         core = openvino.Core()
         model = core.read_model(str(self.path))
@@ -381,15 +400,19 @@ def open_session(
     precision: str,
     batch_size: int,
     workers: int = 1,
+    variant: str = "standard",
 ) -> DescriptorSession:
     """A session of ``backend`` (``onnxruntime`` or ``openvino``) over the model, for ``workers`` threads
     that call it at once: onnxruntime then runs each call on its caller's thread alone (``num_threads``
     is ignored), OpenVINO on as many streams over its ``num_threads``."""
     if backend == "onnxruntime":
-        return DescriptorSession(model_path, providers, 1 if workers > 1 else num_threads, precision)
+        threads = 1 if workers > 1 else num_threads
+        return DescriptorSession(model_path, providers, threads, precision=precision, variant=variant)
     if backend == "openvino":
         try:
-            return OpenVINOSession(model_path, providers, num_threads, precision, batch_size, workers)
+            return OpenVINOSession(
+                model_path, providers, num_threads, precision, batch_size, streams=workers, variant=variant
+            )
         except ImportError as error:
             raise ValueError("backend='openvino' needs OpenVINO: pip install 'cvmrdesc[openvino]'") from error
     raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")

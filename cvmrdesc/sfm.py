@@ -41,7 +41,7 @@ from cvmrdesc.features_io import (
 )
 from cvmrdesc.files import ImageReadError, atomic_dir, check_output, list_images, read_image
 from cvmrdesc.matching import mutual_nearest
-from cvmrdesc.runtime import MODEL_FILES, PRECISIONS, check_integer, check_real
+from cvmrdesc.runtime import MODEL_SUFFIXES, PRECISIONS, check_integer, check_real, check_variant
 from cvmrdesc.sfm_defaults import DEFAULT_CONF
 
 LOG = logging.getLogger("cvmrdesc.sfm")
@@ -135,6 +135,7 @@ def check_conf(conf: dict) -> None:
         raise ValueError(f"detector must be one of {sorted(DETECTORS)}, got {extract['detector']!r}")
     if extract["precision"] not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {extract['precision']!r}")
+    check_variant(extract["variant"])
     parse_pairs(match["pairs"])
     if match["ratio"] is not None:
         check_real("ratio", match["ratio"], "in (0, 1]", lambda v: 0 < v <= 1)
@@ -202,7 +203,8 @@ class ImageDescriber:
     """Detects and describes one image file: what every extraction engine runs per image.
 
     ``conf`` is the ``extract`` configuration with the precision resolved (``fp32``, ``fp16`` or
-    ``int8``) and the model version it must find, so every worker of an engine runs the same model.
+    ``int8``), the network ``variant`` and the model version it must find, so every worker of an engine
+    runs the same model.
     Pixels are read as COLMAP reads them: EXIF orientation ignored, 16-bit depth kept.
     """
 
@@ -215,6 +217,7 @@ class ImageDescriber:
             detector = DETECTORS[self.conf["detector"]](self.conf["num_keypoints"], self.conf["contrast_threshold"])
             self._extractor = MRDescExtractor(
                 precision=self.conf["precision"],
+                variant=self.conf["variant"],
                 batch_size=self.conf["batch_size"],
                 num_threads=self.num_threads,
                 detector=detector,
@@ -231,9 +234,11 @@ class ImageDescriber:
 
 def extraction_config(extract_conf: dict) -> dict:
     """What makes a features file: the extract options with the precision resolved here, and the model."""
-    extractor = MRDescExtractor(precision=extract_conf["precision"])
+    extractor = MRDescExtractor(precision=extract_conf["precision"], variant=extract_conf["variant"])
     return {
-        **{key: value for key, value in extract_conf.items() if key != "batch_size"},  # rows do not depend on it
+        # rows do not depend on the batch size; the model version names the network, so files written before
+        # there were variants resume
+        **{key: value for key, value in extract_conf.items() if key not in ("batch_size", "variant")},
         "precision": extractor.session.precision,
         "model": extractor.model_info.version,
     }
@@ -283,7 +288,7 @@ def extract(
     if conf["extract"]["precision"] == "auto" and not overwrite:
         # auto is timed on this machine: a resumed or extended file keeps the precision it was begun with
         recorded = ResumableH5.recorded_config(features_path) or {}
-        if recorded.get("precision") in MODEL_FILES:
+        if recorded.get("precision") in MODEL_SUFFIXES:
             conf["extract"]["precision"] = recorded["precision"]
     config = extraction_config(conf["extract"])
     stamps = {name: image_stamp(image_dir / name) for name in names}

@@ -14,6 +14,7 @@ DEFAULT_CONF = {
         "detector": "colmap-sift",
         "contrast_threshold": 0.01,
         "precision": "auto",
+        "variant": "standard",
         "batch_size": 32,
     },
     "match": {"pairs": "exhaustive", "ratio": None},

@@ -1,6 +1,7 @@
 """Stitch overlapping photos from a turning camera into a panorama, with MRDesc descriptors.
 
-    python samples/stitch_panorama.py [IMAGES...] [--descriptor mrdesc|sift] [--out panorama.jpg] [--overwrite]
+    python samples/stitch_panorama.py [IMAGES...] [--descriptor mrdesc|mrdesc-fast|sift] [--out panorama.jpg]
+                                      [--overwrite]
 
 IMAGES are files or folders of images (two at least; truncated or unreadable files are skipped with a
 warning). Without IMAGES it stitches three synthetic views of a scikit-image photo taken by a camera turning
@@ -25,8 +26,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from describers import DESCRIPTORS, describer
 
-from cvmrdesc import MRDescExtractor
 from cvmrdesc.files import check_output, list_images, read_images, write_image
 
 PROJECTIONS = ("spherical", "cylindrical", "plane", "fisheye", "stereographic", "mercator", "transverseMercator")
@@ -47,10 +48,10 @@ def stage(name: str, timings: dict):
 def image_features(images: list[np.ndarray], descriptor: str, num_keypoints: int) -> list:
     """``cv2.detail.ImageFeatures`` per image: SIFT keypoints with the chosen descriptor."""
     detector = cv2.SIFT_create(num_keypoints)
-    describer = MRDescExtractor.create() if descriptor == "mrdesc" else detector
+    describe = describer(descriptor, detector)
     features = []
     for index, image in enumerate(images):
-        keypoints, descriptors = describer.compute(image, detector.detect(image, None))
+        keypoints, descriptors = describe.compute(image, detector.detect(image, None))
         feature = cv2.detail.ImageFeatures()
         feature.img_idx, feature.img_size = index, (image.shape[1], image.shape[0])
         feature.keypoints, feature.descriptors = keypoints, cv2.UMat(descriptors)
@@ -217,7 +218,7 @@ def count(text: str) -> int:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("images", nargs="*", help="overlapping photos, or folders of them (default: synthetic views)")
-    parser.add_argument("--descriptor", choices=["mrdesc", "sift"], default="mrdesc")
+    parser.add_argument("--descriptor", choices=DESCRIPTORS, default="mrdesc")
     parser.add_argument("--keypoints", type=count, default=3000, help="SIFT keypoints per image")
     parser.add_argument("--projection", choices=PROJECTIONS, default="spherical", help="PyRotationWarper type")
     parser.add_argument("--blend", choices=["multiband", "feather"], default="multiband")

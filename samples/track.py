@@ -1,6 +1,6 @@
 """Planar object tracking by matching MRDesc descriptors against a reference, frame by frame.
 
-    python samples/track.py [VIDEO] [--reference IMAGE | --roi X Y W H] [--descriptor mrdesc|sift]
+    python samples/track.py [VIDEO] [--reference IMAGE | --roi X Y W H] [--descriptor mrdesc|mrdesc-fast|sift]
                             [--out tracked.avi] [--snapshot tracked.jpg] [--overwrite]
 
 Each frame is matched against the reference from scratch (no motion prior), so a target that was
@@ -17,8 +17,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from describers import DESCRIPTORS, describer
 
-from cvmrdesc import MRDescExtractor
 from cvmrdesc.files import ImageReadError, atomic_file, check_output, read_image, write_image
 
 
@@ -27,7 +27,7 @@ class PlanarTracker:
 
     Args:
         reference: BGR or grey image of the target.
-        descriptor: "mrdesc" or "sift".
+        descriptor: "mrdesc", "mrdesc-fast" (the fast network) or "sift".
         num_keypoints: SIFT keypoints per frame (the reference gets twice as many).
         min_inliers: fewer homography inliers than this count as "lost".
 
@@ -44,7 +44,7 @@ class PlanarTracker:
         ratio: float = 0.85,
     ):
         self.detector = cv2.SIFT_create(num_keypoints)
-        self.describer = MRDescExtractor.create() if descriptor == "mrdesc" else self.detector
+        self.describer = describer(descriptor, self.detector)
         self.matcher = cv2.BFMatcher(cv2.NORM_L2)
         self.min_inliers, self.ratio = max(4, min_inliers), ratio  # a homography needs 4 matches
         h, w = reference.shape[:2]
@@ -135,7 +135,7 @@ def main() -> None:
         metavar=("X", "Y", "W", "H"),
         help="target region in the first frame (default: the whole first frame)",
     )
-    parser.add_argument("--descriptor", choices=["mrdesc", "sift"], default="mrdesc")
+    parser.add_argument("--descriptor", choices=DESCRIPTORS, default="mrdesc")
     parser.add_argument("--keypoints", type=count, default=1000, help="SIFT keypoints per frame")
     parser.add_argument("--max-frames", type=count, default=300)
     parser.add_argument("--out", default="tracked.avi", help="annotated video (MJPG)")

@@ -36,7 +36,7 @@ import cvmrdesc
 from cvmrdesc.cpu import int8_saturates
 from cvmrdesc.files import atomic_file, check_output
 from cvmrdesc.patches import PATCH_SIZE, PatchSampler, keypoint_geometry, to_gray_float
-from cvmrdesc.runtime import META_PREFIX
+from cvmrdesc.runtime import META_PREFIX, MODEL_SUFFIXES
 from train.checkpoint import CheckpointError, file_sha256, load_weights
 from train.data.ps import read_ps
 from train.losses import DEFAULT_LOSS, MARGINS
@@ -257,11 +257,7 @@ def read_metadata(path: str | Path) -> dict:
 
 def sibling_paths(out: Path) -> dict[str, Path]:
     """The three files one export writes: ``out`` (fp32) and its fp16 and int8 siblings."""
-    return {
-        "fp32": out,
-        "fp16": out.with_name(out.stem + "-fp16.onnx"),
-        "int8": out.with_name(out.stem + "-int8.onnx"),
-    }
+    return {precision: out.with_name(out.stem + suffix + ".onnx") for precision, suffix in MODEL_SUFFIXES.items()}
 
 
 # fp16 rounds every activation; int8 quantizes them: looser, but still a check of the graphs (a broken

@@ -8,11 +8,12 @@ stage resumes from its ``last.pt``); ``--dry-run`` prints it. ``DATA`` is the sh
 and its stages as written here, with the placeholders ``{data}`` and ``{work}`` (no machine's paths).
 
 The chains are those docs/MODEL.md describes (0.2.0 from scratch, 0.3.0 and 0.4.0 fine-tunes of their
-predecessors, 0.5.0 from scratch again). A rerun matches them in recipe and data, not bit for bit: 0.2.0's
-validation predates the tilt in ``train.training.VALIDATION_WARP`` and its run was stopped and resumed a
-few times; 0.5.0's run trained its first 30.5 minutes under a 600-minute cosine budget, then resumed
-under this 120-minute one. 0.4.0 recuts its ``-aa3`` scenes from 0.2.0's and 0.5.0 builds them directly
-under the same names, so the two chains need separate ``WORK`` folders (a build refuses an existing scene).
+predecessors, 0.5.0 from scratch again, and the fast network distilled from 0.5.0). A rerun matches them
+in recipe and data, not bit for bit: 0.2.0's validation predates the tilt in
+``train.training.VALIDATION_WARP`` and its run was stopped and resumed a few times; 0.5.0's run trained
+its first 30.5 minutes under a 600-minute cosine budget, then resumed under this 120-minute one. 0.4.0
+recuts its ``-aa3`` scenes from 0.2.0's and 0.5.0 builds them directly under the same names, so the two
+chains need separate ``WORK`` folders (a build refuses an existing scene).
 A stage is complete when its outputs exist and record that they were made by the stage as written now:
 a scene's ``scene.json`` its build options, a run's ``result.json`` its whole training config, the
 three models the recipe's name and the SHA-256 of the checkpoint they were exported from.
@@ -112,9 +113,10 @@ def training(run: str, scenes: list[str], validation: str, options: str) -> Stag
     return Stage(command, ("{work}/runs/" + run + "/result.json",))
 
 
-def export(name: str, run: str, calibration: str) -> Stage:
-    """The fp32, fp16 and int8 models of run ``run``'s ``best.pt`` in ``WORK/models/NAME``."""
-    out = "{work}/models/" + name + "/mrdesc"
+def export(name: str, run: str, calibration: str, stem: str = "mrdesc") -> Stage:
+    """The fp32, fp16 and int8 models of run ``run``'s ``best.pt`` in ``WORK/models/NAME``, named as the
+    package ships them (``STEM.onnx``, ``STEM-fp16.onnx``, ``STEM-int8.onnx``)."""
+    out = "{work}/models/" + name + "/" + stem
     command = ("export", "--checkpoint", "{work}/runs/" + run + "/best.pt", "--out", out + ".onnx")
     command += ("--calibration", _scene(calibration), "--recipe", name)
     return Stage(command, tuple(out + suffix for suffix in (".onnx", "-fp16.onnx", "-int8.onnx")))
@@ -178,6 +180,20 @@ TRAIN_050 = training(
     " --threads 2 --epoch-batches 200 --minutes 120",
 )
 
+EXPORT_050 = export("mrdesc-0.5.0", "triplet-scratch", "photos-tilt-aa3")
+
+# the fast network: a third of 0.5.0's multiply-adds (a bank of 8, 16 and 32 channels, a 1x1 head of 64 and
+# 32), trained on 0.5.0's data with 0.5.0's descriptors as a second target (the shipped one distilled the
+# packaged 0.5.0 model; a rebuild distils its own)
+TRAIN_FAST_050 = training(
+    "fast-distill",
+    ["photos-tilt-aa3", *(name + "-aa3" for name in MULTIVIEW_050)],
+    VALIDATION + "-aa3",
+    "--loss triplet --unit-length --bank-channels 8 16 32 --head-channels 64 32 --head-kernels 1 1"
+    " --teacher {work}/models/mrdesc-0.5.0/mrdesc.onnx --distill-weight 1 --in-batch-pairs 1024 --lr 1e-3"
+    " --select matching-score --val-pairs 48 --threads 2 --epoch-batches 200 --minutes 80",
+)
+
 RECIPES = {
     recipe.name: recipe
     for recipe in (
@@ -205,8 +221,20 @@ RECIPES = {
         Recipe(
             "mrdesc-0.5.0",
             "0.5.0",
-            (*SCENES_050, TRAIN_050, export("mrdesc-0.5.0", "triplet-scratch", "photos-tilt-aa3")),
+            (*SCENES_050, TRAIN_050, EXPORT_050),
             "HardNet's triplet loss on unit-length descriptors, 1,024-pair batches, 120 minutes from scratch",
+        ),
+        Recipe(
+            "mrdesc-fast-0.5.0",
+            "fast-0.5.0",
+            (
+                *SCENES_050,
+                TRAIN_050,
+                EXPORT_050,
+                TRAIN_FAST_050,
+                export("mrdesc-fast-0.5.0", "fast-distill", "photos-tilt-aa3", "mrdesc-fast"),
+            ),
+            "a third of 0.5.0's multiply-adds, 80 minutes from scratch with 0.5.0 as teacher beside the triplet loss",
         ),
     )
 }

@@ -36,12 +36,14 @@ def test_graf_homography_recovered(described, k):
     assert corner_error(H, np.loadtxt(GRAF / f"H1to{k}p"), image1.shape) < 5.0
 
 
-def test_graf_matching_score_floor():
-    """The model card's figure (0.471 for 0.5.0): 2,000 SIFT keypoints per image, mutual nearest neighbours,
-    3 px, averaged over graf 1-2 .. 1-6; a model or sampler change that loses quality fails here."""
+@pytest.mark.parametrize("name, floor", [("mrdesc", 0.465), ("mrdesc-fast", 0.45)])
+def test_graf_matching_score_floor(name, floor):
+    """The model card's figures (0.471 for 0.5.0, 0.457 for the fast network): 2,000 SIFT keypoints per
+    image, mutual nearest neighbours, 3 px, averaged over graf 1-2 .. 1-6; a model or sampler change that
+    loses quality fails here."""
     from train.evaluate.descriptors import make
     from train.evaluate.homography import load_sequence, sequence_scores, summary
 
     images, homographies = load_sequence(GRAF)
-    score = summary(sequence_scores(images, homographies, make("mrdesc"), num_keypoints=2000, threshold=3.0))
-    assert score["mean_matching_score"] >= 0.465
+    score = summary(sequence_scores(images, homographies, make(name), num_keypoints=2000, threshold=3.0))
+    assert score["mean_matching_score"] >= floor

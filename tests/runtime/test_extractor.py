@@ -128,6 +128,7 @@ def test_bad_inputs(extractor, image, keypoints, error, message):
         ({"num_threads": -1}, ValueError),
         ({"num_threads": 1.5}, TypeError),
         ({"precision": 16}, ValueError),
+        ({"variant": "tiny"}, ValueError),
     ],
 )
 def test_bad_options_fail_at_construction_naming_the_option(kwargs, error):
@@ -303,6 +304,14 @@ def test_homography_from_matches(extractor, photo, angle, scale, tilt):
     H, inliers, _ = match_homography(extractor, photo, warped)
     assert inliers > 50
     assert corner_error(H, H_true, photo.shape) < 3.0
+
+
+def test_the_fast_network_finds_the_homography_too(photo):
+    fast = MRDescExtractor.create(num_threads=2, precision="fp32", variant="fast")
+    assert fast.session.path.name == "mrdesc-fast.onnx" and fast.model_info.version.startswith("fast-")
+    H_true = warp_about_centre(photo.shape, 15, 0.8, 0.3)
+    H, inliers, _ = match_homography(fast, photo, cv2.warpPerspective(photo, H_true, photo.shape[::-1]))
+    assert inliers > 50 and corner_error(H, H_true, photo.shape) < 3.0
 
 
 def test_rotation_robustness_with_oriented_keypoints(photo):

@@ -7,13 +7,15 @@ import pytest
 from onnx import TensorProto, helper
 
 from cvmrdesc import runtime
-from cvmrdesc.runtime import MODEL_FILES, DescriptorSession, default_model_path, default_providers, resolve_precision
+from cvmrdesc.runtime import VARIANTS, DescriptorSession, default_model_path, default_providers, resolve_precision
 
 
-def test_shipped_model_metadata():
-    session = DescriptorSession(num_threads=1)
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_shipped_model_metadata(variant):
+    session = DescriptorSession(num_threads=1, precision="fp32", variant=variant)
     info = session.info
-    assert default_model_path().is_file()
+    assert default_model_path(variant=variant).is_file() and session.path == default_model_path(variant=variant)
+    assert session.path.name == f"{VARIANTS[variant]}.onnx"
     assert info.patch_size == 96 and info.descriptor_size == 128 and info.support > 0
     assert info.version and info.metadata["recipe"] == f"mrdesc-{info.version}" and info.metadata["stages"]
     assert not any("/work/" in str(value) or "/root/" in str(value) for value in info.metadata.values())  # no paths
@@ -22,16 +24,29 @@ def test_shipped_model_metadata():
     assert out.shape == (3, 128) and out.dtype == np.float32
 
 
+@pytest.mark.parametrize("variant", VARIANTS)
 @pytest.mark.parametrize("precision", ["fp16", "int8"])
-def test_shipped_precisions_agree_with_fp32(precision):
+def test_shipped_precisions_agree_with_fp32(precision, variant):
     patches = np.random.default_rng(0).random((16, 96, 96), np.float32)
-    reference = DescriptorSession(precision="fp32", num_threads=1).run(patches)
-    session = DescriptorSession(precision=precision, num_threads=1)
-    assert session.path.name == MODEL_FILES[precision] and session.info.metadata["precision"] == precision
+    reference = DescriptorSession(precision="fp32", num_threads=1, variant=variant).run(patches)
+    session = DescriptorSession(precision=precision, num_threads=1, variant=variant)
+    assert session.path == default_model_path(precision, variant) and session.info.metadata["precision"] == precision
     out = session.run(patches)
     assert out.shape == (16, 128) and out.dtype == np.float32
     tolerance = {"fp16": 1e-2, "int8": 0.1}[precision]
     assert np.abs(out - reference).max() / np.abs(reference).max() < tolerance
+
+
+def test_the_variants_are_different_networks_and_an_unknown_one_is_refused():
+    patches = np.random.default_rng(0).random((8, 96, 96), np.float32)
+    standard, fast = (DescriptorSession(precision="fp32", num_threads=1, variant=v) for v in ("standard", "fast"))
+    assert standard.info.metadata["architecture"] != fast.info.metadata["architecture"]
+    assert standard.info.version != fast.info.version
+    assert not np.allclose(standard.run(patches), fast.run(patches), atol=0.05)
+    with pytest.raises(ValueError, match=r"variant must be one of \('standard', 'fast'\), got 'tiny'"):
+        DescriptorSession(variant="tiny")
+    with pytest.raises(ValueError, match="variant='fast' names a shipped network: leave it out with model_path"):
+        DescriptorSession(default_model_path(), variant="fast")
 
 
 def test_auto_precision_is_fp16_under_cuda_and_fp32_on_cpu():
@@ -54,7 +69,7 @@ def test_auto_on_the_cpu_takes_int8_only_when_measured_clearly_faster(monkeypatc
     monkeypatch.setattr(runtime, "_seconds_per_batch", seconds_per_batch)
     monkeypatch.setattr(runtime, "int8_saturates", lambda: False)  # as on a CPU with VNNI
     session = DescriptorSession(num_threads=1)
-    assert session.precision == expected and session.path.name == MODEL_FILES[expected]
+    assert session.precision == expected and session.path == default_model_path(expected)
     assert measured == [(64, 1, 96, 96)] * 2
     DescriptorSession(num_threads=1)  # remembered: not timed again
     assert len(measured) == 2
@@ -64,9 +79,11 @@ def test_auto_on_the_cpu_takes_int8_only_when_measured_clearly_faster(monkeypatc
 
 def test_auto_without_the_int8_file_is_fp32_untimed(monkeypatch, tmp_path):
     shipped = runtime.default_model_path
-    monkeypatch.setattr(
-        runtime, "default_model_path", lambda p="fp32": tmp_path / "no.onnx" if p == "int8" else shipped(p)
-    )
+
+    def without_int8(precision="fp32", variant="standard"):
+        return tmp_path / "no.onnx" if precision == "int8" else shipped(precision, variant)
+
+    monkeypatch.setattr(runtime, "default_model_path", without_int8)
     monkeypatch.setattr(runtime, "_fastest", {})
     monkeypatch.setattr(runtime, "_seconds_per_batch", lambda *args: pytest.fail("timed without an int8 model"))
     assert DescriptorSession(num_threads=1).precision == "fp32"
@@ -115,4 +132,4 @@ def test_auto_falls_back_to_fp32_when_cuda_does_not_load():
         pytest.skip("this onnxruntime build has CUDA: the fallback needs a machine without it")
     session = DescriptorSession(providers=["CUDAExecutionProvider", "CPUExecutionProvider"], num_threads=1)
     assert session.providers == ["CPUExecutionProvider"]
-    assert session.precision == "fp32" and session.path.name == MODEL_FILES["fp32"]
+    assert session.precision == "fp32" and session.path == default_model_path("fp32")

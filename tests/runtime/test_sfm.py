@@ -4,6 +4,7 @@ import json
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import cv2
 import h5py
@@ -11,7 +12,7 @@ import numpy as np
 import pycolmap
 import pytest
 
-from cvmrdesc import runtime, sfm
+from cvmrdesc import MRDescExtractor, runtime, sfm
 from cvmrdesc.cli import main
 from cvmrdesc.distributed import CHUNKS_PER_WORKER, PAIRS_PER_CHUNK, chunk_size
 from cvmrdesc.features_io import (
@@ -192,6 +193,7 @@ def test_pairs_file(tmp_path):
     [
         ({"extract": {"num_keypoints": 0}}, "num_keypoints"),
         ({"extract": {"colour": True}}, "unknown extract options"),
+        ({"extract": {"variant": "tiny"}}, "variant must be one of"),
         ({"reconstruct": {"camera_model": "FISHY"}}, "camera_model"),
         ({"reconstruct": {"mapper": "magic"}}, "mapper"),
         ({"match": {"ratio": 1.5}}, "ratio"),
@@ -257,22 +259,39 @@ def test_colmap_keypoints_of_colour_images_and_a_mask_of_another_size(photo):
         detector.detect(photo, np.ones((100, 100), np.uint8))
 
 
-def test_auto_precision_of_an_extended_file_stays_the_recorded_one(tmp_path, corner, monkeypatch):
+def extracted_two_of(corner: Path, tmp_path: Path) -> tuple[Path, Path]:
+    """A folder with the first two images of ``corner``, and its features file at the defaults (FEW)."""
     images = tmp_path / "images"
     images.mkdir()
     for source in sorted(corner.iterdir())[:2]:
         shutil.copy(source, images / source.name)
     features = tmp_path / "features.h5"
     sfm.extract(images, features, FEW, progress=False)
+    return images, features
+
+
+def test_auto_precision_of_an_extended_file_stays_the_recorded_one(tmp_path, corner, monkeypatch):
+    images, features = extracted_two_of(corner, tmp_path)
     begun = json.loads(read_config(features))["precision"]
     other = "int8" if begun == "fp32" else "fp32"
-    monkeypatch.setattr(runtime, "fastest_cpu_precision", lambda options, providers: other)
+    monkeypatch.setattr(runtime, "fastest_cpu_precision", lambda options, providers, variant: other)
     third = sorted(corner.iterdir())[2]
     shutil.copy(third, images / third.name)
     names, _ = sfm.extract(images, features, FEW, progress=False)  # timing now says otherwise
     assert len(names) == 3 and json.loads(read_config(features))["precision"] == begun
     sfm.extract(images, tmp_path / "fresh.h5", FEW, progress=False)
     assert json.loads(read_config(tmp_path / "fresh.h5"))["precision"] == other
+
+
+def test_a_features_file_is_extended_only_by_its_own_network(tmp_path, corner):
+    images, features = extracted_two_of(corner, tmp_path)
+    recorded = json.loads(read_config(features))
+    assert "variant" not in recorded and recorded["model"] == MRDescExtractor(precision="fp32").model_info.version
+    fast = {"extract": {**FEW["extract"], "variant": "fast"}}
+    with pytest.raises(OutputExistsError, match="other settings"):  # the model version differs
+        sfm.extract(images, features, fast, progress=False)
+    sfm.extract(images, tmp_path / "fast.h5", fast, progress=False)
+    assert json.loads(read_config(tmp_path / "fast.h5"))["model"].startswith("fast-")
 
 
 def test_reconstruct_global_single_camera(tmp_path, corner):

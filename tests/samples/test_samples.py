@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "samples"))
+from describers import describer  # noqa: E402
 from stitch_panorama import camera_homography, pixel_homography, stitch  # noqa: E402
 from synthetic import bundled_photo, corner_error, planar_target_video, rotating_camera_views  # noqa: E402
 from track import track  # noqa: E402
@@ -32,10 +33,14 @@ def test_panorama_recovers_the_synthetic_homographies(blend):
     assert checked >= 2  # the neighbouring pairs at least
 
 
-def test_tracking_follows_the_synthetic_path_and_reacquires():
+@pytest.mark.parametrize("descriptor", ["mrdesc", "mrdesc-fast"])
+def test_tracking_follows_the_synthetic_path_and_reacquires(descriptor, monkeypatch):
+    from cvmrdesc import runtime
+
+    monkeypatch.setattr(runtime, "fastest_cpu_precision", lambda *args: "fp32")  # the thresholds are fp32's
     reference = bundled_photo("coffee")
     frames, truth = planar_target_video(reference, frames=14, hidden=(6, 9))
-    results = track(frames, reference, "mrdesc", 800)
+    results = track(frames, reference, descriptor, 800)
     h, w = reference.shape[:2]
     corners = np.float32([[[0, 0], [w, 0], [w, h], [0, h]]])
     for (quad, inliers), H in zip(results, truth):
@@ -44,3 +49,12 @@ def test_tracking_follows_the_synthetic_path_and_reacquires():
         else:
             assert quad is not None and inliers >= 15  # visible target, re-acquired after the gap
             assert np.linalg.norm(quad - cv2.perspectiveTransform(corners, H)[0], axis=1).mean() < 3.0
+
+
+def test_each_descriptor_name_gives_its_describer():
+    sift = cv2.SIFT_create()
+    assert describer("sift", sift) is sift
+    standard, fast = (describer(name, sift).model_info.version for name in ("mrdesc", "mrdesc-fast"))
+    assert fast.startswith("fast-") and not standard.startswith("fast-")
+    with pytest.raises(ValueError, match="descriptor must be one of"):
+        describer("orb", sift)

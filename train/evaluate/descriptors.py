@@ -106,15 +106,25 @@ def _compute(feature: cv2.Feature2D) -> Describe:
 
 @register("mrdesc")
 def mrdesc(
-    model_path: str | None = None, support: float | None = None, max_anisotropy: float | None = None, **_
+    model_path: str | None = None,
+    support: float | None = None,
+    max_anisotropy: float | None = None,
+    variant: str = "standard",
+    **_,
 ) -> Describe:
     from cvmrdesc import MRDescExtractor
 
     # fp32 whatever the providers, so that figures do not depend on the machine
     extractor = MRDescExtractor.create(
-        model_path=model_path, support=support, precision="fp32", max_anisotropy=max_anisotropy
+        model_path=model_path, support=support, precision="fp32", max_anisotropy=max_anisotropy, variant=variant
     )
     return _compute(extractor)
+
+
+@register("mrdesc-fast")
+def mrdesc_fast(support: float | None = None, max_anisotropy: float | None = None, **_) -> Describe:
+    """The shipped fast network (``variant="fast"``), fp32 like ``mrdesc``; ``--model`` goes to ``mrdesc``."""
+    return mrdesc(support=support, max_anisotropy=max_anisotropy, variant="fast")
 
 
 @register("mrdesc-int8")
@@ -192,10 +202,10 @@ def _resized(patches: np.ndarray, size: int, interpolation: int) -> np.ndarray:
     return small.astype(np.float32) / 255
 
 
-def _session_patches(precision: str, model_path: str | None) -> DescribePatches:
+def _session_patches(precision: str, model_path: str | None, variant: str = "standard") -> DescribePatches:
     from cvmrdesc.runtime import DescriptorSession
 
-    session = DescriptorSession(model_path, precision=precision)
+    session = DescriptorSession(model_path, precision=precision, variant=variant)
     return lambda patches: session.run_batched(_resized(patches, session.info.patch_size, cv2.INTER_LINEAR), 256)
 
 
@@ -203,6 +213,12 @@ def _session_patches(precision: str, model_path: str | None) -> DescribePatches:
 def mrdesc_patches(model_path: str | None = None, **_) -> DescribePatches:
     """The fp32 model on patches resampled to its 96 x 96 input."""
     return _session_patches("fp32", model_path)
+
+
+@register_patches("mrdesc-fast")
+def mrdesc_fast_patches(**_) -> DescribePatches:
+    """The shipped fast network, fp32, on patches resampled to its 96 x 96 input."""
+    return _session_patches("fp32", None, "fast")
 
 
 @register_patches("mrdesc-int8")
