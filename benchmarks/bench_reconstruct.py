@@ -5,10 +5,11 @@
 Each SCENE_DIR holds its images in ``images/``. Both pipelines map incrementally with one camera per
 image (SIMPLE_RADIAL); COLMAP's side is pycolmap's defaults otherwise: its SIFT (8,192 features),
 exhaustive matching with its verification. ``mrdesc-colmap-keypoints`` runs MRDesc on COLMAP's
-keypoints (its detector at its own threshold, on OpenCV's grey image, so the counts differ slightly
-from COLMAP's own run); ``colmap-sift-as-many`` is COLMAP's pipeline with ``cvmrdesc reconstruct``'s
-cap on features (at COLMAP's own threshold). Prints keypoints per image, registered images, 3D points, track
-length, reprojection error and the seconds of each stage, with the CPU named.
+keypoints (its detector at its own threshold, on OpenCV's grey image, so the counts differ slightly from
+COLMAP's own run); ``colmap-sift-as-many`` is COLMAP's pipeline with ``cvmrdesc reconstruct``'s cap on
+features (at COLMAP's own threshold); ``mrdesc-fast`` is ``cvmrdesc reconstruct --variant fast``. Prints
+keypoints per image, registered images, 3D points, track length, reprojection error and the seconds of
+each stage, with the CPU named.
 """
 
 from __future__ import annotations
@@ -60,6 +61,11 @@ def mrdesc(image_dir: Path, out: Path) -> sfm.Summary:
     return sfm.reconstruct(image_dir, out, progress=False)[1]
 
 
+def mrdesc_fast(image_dir: Path, out: Path) -> sfm.Summary:
+    """``cvmrdesc reconstruct IMAGE_DIR --out OUT --variant fast``: the fast network, the other defaults."""
+    return sfm.reconstruct(image_dir, out, {"extract": {"variant": "fast"}}, progress=False)[1]
+
+
 def mrdesc_on_colmaps_keypoints(image_dir: Path, out: Path) -> sfm.Summary:
     """MRDesc on the keypoints of COLMAP's pipeline (its detector at its own threshold): nearly only the
     descriptor differs."""
@@ -83,12 +89,14 @@ def colmap_sift_as_many(image_dir: Path, out: Path) -> sfm.Summary:
 
 PIPELINES = {
     "mrdesc": mrdesc,
+    "mrdesc-fast": mrdesc_fast,
     "mrdesc-colmap-keypoints": mrdesc_on_colmaps_keypoints,
     "colmap-sift": colmap_sift,
     "colmap-sift-as-many": colmap_sift_as_many,
 }
 LABELS = {
     "mrdesc": "MRDesc (cvmrdesc reconstruct)",
+    "mrdesc-fast": "MRDesc fast (--variant fast)",
     "mrdesc-colmap-keypoints": "MRDesc on COLMAP's keypoints",
     "colmap-sift": "COLMAP SIFT",
     "colmap-sift-as-many": f"COLMAP SIFT, {DEFAULT_CONF['extract']['num_keypoints']:,} features",
