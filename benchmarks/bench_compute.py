@@ -132,7 +132,7 @@ def shipped_models(args) -> dict[str, tuple[str, str, str]]:
     ``mrdesc-openvino-PRECISION`` for OpenVINO, ``mrdesc-fast-...`` likewise for the fast network."""
     models = {}
     for variant in args.variants:
-        stem = "mrdesc" if variant == "standard" else f"mrdesc-{variant}"
+        stem = VARIANTS[variant]
         models |= {f"{stem}-{p}": ("onnxruntime", p, variant) for p in args.precisions}
         models |= {f"{stem}-openvino-{p}": ("openvino", p, variant) for p in args.openvino}
     return models

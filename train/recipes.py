@@ -26,6 +26,8 @@ import shlex
 from dataclasses import dataclass
 from pathlib import Path
 
+from cvmrdesc.runtime import MODEL_SUFFIXES
+
 MULTIVIEW = ("castle-P30", "dino-sparse-ring", "et", "fern", "kermit", "lund", "monstree", "temple-ring")
 VALIDATION = "sceaux-castle"  # held out: validation FPR95, never trained on
 PHOTOS = "{data}/train/photos"
@@ -119,7 +121,7 @@ def export(name: str, run: str, calibration: str, stem: str = "mrdesc") -> Stage
     out = "{work}/models/" + name + "/" + stem
     command = ("export", "--checkpoint", "{work}/runs/" + run + "/best.pt", "--out", out + ".onnx")
     command += ("--calibration", _scene(calibration), "--recipe", name)
-    return Stage(command, tuple(out + suffix for suffix in (".onnx", "-fp16.onnx", "-int8.onnx")))
+    return Stage(command, tuple(out + suffix + ".onnx" for suffix in MODEL_SUFFIXES.values()))
 
 
 # the fine-tunes of 0.3.0 and 0.4.0: 256-pair hardest-in-batch batches, lr 5e-4, chosen on 48 tilted photos

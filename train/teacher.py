@@ -56,11 +56,12 @@ class Teacher:
         recorded = info.metadata.get("architecture")
         if not isinstance(recorded, dict):
             raise ValueError(f"--teacher: {path}: metadata architecture = {recorded!r} is not a dictionary")
-        if bool(recorded.get("unit_length", False)) != architecture.unit_length:
-            kind = "of" if architecture.unit_length else "not of"
+        unit_length = bool(recorded.get("unit_length", False))
+        if unit_length != architecture.unit_length:
+            kind = {True: "of", False: "not of"}
             raise ValueError(
-                f"--teacher: {path} gives descriptors {'not ' if architecture.unit_length else ''}of unit length, "
-                f"the network's are {kind} unit length: distil like to like (--unit-length)"
+                f"--teacher: {path} gives descriptors {kind[unit_length]} unit length, the network's are "
+                f"{kind[architecture.unit_length]} unit length: distil like to like (--unit-length)"
             )
         self.sha256 = file_sha256(path)
 
