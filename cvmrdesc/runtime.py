@@ -9,8 +9,9 @@ with float32 input and output: ``mrdesc.onnx`` (fp32), ``mrdesc-fp16.onnx`` (fp1
 arithmetic, for GPUs) and ``mrdesc-int8.onnx`` (statically quantized, QDQ); ``mrdesc-fast*.onnx``
 likewise. ``precision="auto"`` takes fp16 under the CUDA provider; under the CPU provider it times fp32
 and int8 on this machine once per process and takes int8 only where it is clearly faster
-(:func:`fastest_cpu_precision`), and never on x86 CPUs without VNNI, where onnxruntime's
-int8 kernels saturate (:func:`cvmrdesc.cpu.int8_saturates`). The extractor's sessions run one thread per call, so
+(:func:`fastest_cpu_precision`), and never on x86 CPUs without VNNI, where onnxruntime's fused
+int8 kernels saturate (:func:`cvmrdesc.cpu.int8_saturates`): an int8 model asked for there runs in reference
+arithmetic (:func:`unfused_int8`), exact but slower than fp32. The extractor's sessions run one thread per call, so
 that is the timing that counts: at 1 thread int8 once measured 1.22x faster on a development machine,
 so the default can be int8 there (graf 0.473 against fp32's 0.471 for 0.5.0); on the AMX machine it kept fp32.
 :class:`OpenVINOSession` runs the same files on OpenVINO (optional).
@@ -184,6 +185,16 @@ def default_providers() -> list[str]:
     return [p for p in ("CUDAExecutionProvider", "CPUExecutionProvider") if p in available]
 
 
+def unfused_int8(options: ort.SessionOptions) -> ort.SessionOptions:
+    """``options`` with int8 (QDQ) models run in reference arithmetic: the quantize and dequantize nodes stay
+    apart, so int8 values pass through float32 operators, which round as VNNI's exact int8 kernels do (the
+    shipped 0.5.0 int8 read 2.9% of a descriptor's length from fp32 on average and 10.8% at worst this way on
+    an AVX2 CPU, as its fused kernels did on an AVX-512 VNNI one). For CPUs whose fused kernels saturate;
+    no effect on float models."""
+    options.add_session_config_entry("session.disable_quant_qdq", "1")
+    return options
+
+
 def _open(path: Path, options: ort.SessionOptions, providers: list[str]) -> ort.InferenceSession:
     try:
         return ort.InferenceSession(str(path), options, providers=providers)
@@ -247,9 +258,11 @@ class DescriptorSession:
         self.info = self._read_info()
         on_cpu = self.providers[0] == "CPUExecutionProvider"
         if self.info.metadata.get("precision") == "int8" and on_cpu and int8_saturates():
+            # fused, the kernels would clip: 27% of a descriptor's length off at worst on an AVX2 EPYC
+            self.session = _open(path, unfused_int8(options), providers)
             warnings.warn(
-                f"{path.name} is an int8 model and this CPU has no VNNI: onnxruntime's int8 kernels saturate "
-                "here, and the descriptors can be far from fp32's (precision='fp32' avoids it)",
+                f"{path.name} is an int8 model and this CPU has no VNNI: onnxruntime's fused int8 kernels would "
+                "saturate here, so it runs in reference arithmetic, exact but slower than fp32 (precision='fp32')",
                 RuntimeWarning,
                 stacklevel=2,
             )

@@ -18,7 +18,6 @@ import argparse
 import contextlib
 import copy
 import json
-import sys
 import tempfile
 import warnings
 from pathlib import Path
@@ -33,10 +32,9 @@ from onnxruntime.quantization.shape_inference import quant_pre_process
 from torch import nn
 
 import cvmrdesc
-from cvmrdesc.cpu import int8_saturates
 from cvmrdesc.files import atomic_file, check_output
 from cvmrdesc.patches import PATCH_SIZE, PatchSampler, keypoint_geometry, to_gray_float
-from cvmrdesc.runtime import META_PREFIX, MODEL_SUFFIXES
+from cvmrdesc.runtime import META_PREFIX, MODEL_SUFFIXES, unfused_int8
 from train.checkpoint import CheckpointError, file_sha256, load_weights
 from train.data.ps import read_ps
 from train.losses import DEFAULT_LOSS, MARGINS
@@ -93,8 +91,12 @@ def real_patches(support: float, count: int = 256, max_anisotropy: float = 1.0) 
 
 
 def parity(model: MRDescNet, onnx_path: str | Path, patches: np.ndarray) -> float:
-    """Largest |onnxruntime - torch| over the descriptors of ``patches``, relative to their largest magnitude."""
-    session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    """Largest |onnxruntime - torch| over the descriptors of ``patches``, relative to their largest magnitude.
+
+    An int8 model runs in reference arithmetic (:func:`cvmrdesc.runtime.unfused_int8`), which VNNI's kernels
+    compute exactly, so the figure is the same on every CPU, whether or not its fused kernels saturate."""
+    options = unfused_int8(ort.SessionOptions())
+    session = ort.InferenceSession(str(onnx_path), options, providers=["CPUExecutionProvider"])
     got = session.run(None, {session.get_inputs()[0].name: patches[:, None]})[0]
     with torch.no_grad():
         want = model(torch.from_numpy(patches[:, None])).numpy()
@@ -263,11 +265,8 @@ def sibling_paths(out: Path) -> dict[str, Path]:
 # fp16 rounds every activation; int8 quantizes them: looser, but still a check of the graphs (a broken
 # one is off by about 1), while graf and FPR95 check the quality. Unit-length descriptors (0.5.0) read
 # higher on this scale: 0.5.0's int8 is 0.113 off at worst, 0.029 on average per descriptor (0.4.0's
-# 0.018 and 0.016), with graf level with its fp32.
-TOLERANCES = {"fp16": 1e-2, "int8": 0.15}
-# On x86 CPUs without VNNI onnxruntime's int8 kernels saturate (cvmrdesc.cpu.int8_saturates): 0.5.0's int8
-# read 0.19 there and the export test's network 0.43 (AMD EPYC, AVX2), so the check only catches a broken graph
-SATURATED_INT8_TOLERANCE = 0.7
+# 0.018 and 0.016), the fast network's 0.151 and 0.037, each with graf level with its fp32.
+TOLERANCES = {"fp16": 1e-2, "int8": 0.2}
 
 
 def write_models(
@@ -311,12 +310,6 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     metadata = model_metadata(ckpt, model, args.support, RECIPES.get(args.recipe))
     metadata["checkpoint_sha256"] = file_sha256(args.checkpoint)
     tolerances = {"fp32": args.tolerance, **TOLERANCES}
-    if int8_saturates():
-        tolerances["int8"] = SATURATED_INT8_TOLERANCE
-        print(
-            f"int8 checked to {SATURATED_INT8_TOLERANCE} only: this CPU has no VNNI (its int8 kernels saturate)",
-            file=sys.stderr,
-        )
     # all three are written beside their targets under temporary names and moved in only when every check passed
     with contextlib.ExitStack() as stack:
         partial = {k: stack.enter_context(atomic_file(t, args.overwrite)) for k, t in targets.items()}

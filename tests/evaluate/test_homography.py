@@ -1,3 +1,5 @@
+import warnings
+
 import cv2
 import numpy as np
 import pytest
@@ -95,11 +97,18 @@ def test_registry_passes_the_patch_geometry_to_mrdesc(photo):
     from train.evaluate.descriptors import make
 
     keypoints = cv2.SIFT_create(50).detect(photo, None)
-    for name, precision in (("mrdesc", "fp32"), ("mrdesc-int8", "int8")):
+    for name, precision, variant in (
+        ("mrdesc", "fp32", "standard"),
+        ("mrdesc-int8", "int8", "standard"),
+        ("mrdesc-fast", "fp32", "fast"),
+        ("mrdesc-fast-int8", "int8", "fast"),
+    ):
         square = make(name, max_anisotropy=1.0)(photo, keypoints)
         shaped = make(name, max_anisotropy=2.5)(photo, keypoints)
-        reference = MRDescExtractor.create(precision=precision, max_anisotropy=2.5).compute(photo, keypoints)[1]
-        np.testing.assert_allclose(shaped, reference, atol=1e-5)
+        with warnings.catch_warnings():  # int8 in reference arithmetic on CPUs whose int8 kernels saturate
+            warnings.simplefilter("ignore", RuntimeWarning)
+            extractor = MRDescExtractor.create(precision=precision, max_anisotropy=2.5, variant=variant)
+        np.testing.assert_allclose(shaped, extractor.compute(photo, keypoints)[1], atol=1e-5)
         assert np.abs(square - shaped).max() > 1e-3
 
 

@@ -1,5 +1,6 @@
 import warnings
 
+import cv2
 import numpy as np
 import onnx
 import onnxruntime as ort
@@ -7,7 +8,9 @@ import pytest
 from onnx import TensorProto, helper
 
 from cvmrdesc import runtime
+from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
 from cvmrdesc.runtime import VARIANTS, DescriptorSession, default_model_path, default_providers, resolve_precision
+from train.export import TOLERANCES
 
 
 @pytest.mark.parametrize("variant", VARIANTS)
@@ -100,6 +103,25 @@ def test_without_vnni_auto_is_fp32_untimed_and_int8_asked_for_warns(monkeypatch)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         DescriptorSession(precision="int8", num_threads=1)
+
+
+@pytest.mark.parametrize("variant", ["standard", "fast"])
+def test_int8_where_its_kernels_saturate_gives_the_reference_descriptors(monkeypatch, photo, variant):
+    # the quantize/dequantize nodes unfused: int8 values in float arithmetic, as VNNI's kernels compute them
+    keypoints = cv2.SIFT_create(256).detect(photo, None)[:256]
+    patches = PatchSampler(to_gray_float(photo), 9.0, max_anisotropy=3.0)(keypoint_geometry(keypoints))
+    options = runtime.unfused_int8(ort.SessionOptions())
+    path = str(default_model_path("int8", variant))
+    reference = ort.InferenceSession(path, options, providers=["CPUExecutionProvider"])
+    want = reference.run(None, {"patches": patches[:, None]})[0]
+    fp32 = DescriptorSession(precision="fp32", variant=variant, num_threads=1).run(patches)
+    monkeypatch.setattr(runtime, "int8_saturates", lambda: True)
+    with pytest.warns(RuntimeWarning, match="reference arithmetic"):
+        session = DescriptorSession(precision="int8", variant=variant, num_threads=1)
+    got = session.run(patches)
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    # as far from fp32 as the export's check allows (the saturating kernels read 0.19 and 0.29 on this scale)
+    assert np.abs(got - fp32).max() / np.abs(fp32).max() < TOLERANCES["int8"]
 
 
 def test_auto_is_timed_only_for_the_shipped_models_under_the_cpu_provider(monkeypatch):

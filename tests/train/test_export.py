@@ -6,11 +6,10 @@ import pytest
 import torch
 
 from cvmrdesc import MRDescExtractor
-from cvmrdesc.cpu import int8_saturates
 from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
 from cvmrdesc.runtime import DescriptorSession
 from tests.helpers import train_command
-from train.export import SATURATED_INT8_TOLERANCE, export, model_metadata, parity, quantize_int8, real_patches
+from train.export import export, model_metadata, parity, quantize_int8, real_patches
 from train.model import Architecture, MRDescNet
 from train.recipes import RECIPES
 
@@ -63,8 +62,8 @@ def test_fp16_and_int8_siblings_stay_close_to_fp32(tmp_path):
     assert parity(model, tmp_path / "m16.onnx", patches) < 5e-3
     int8 = DescriptorSession(tmp_path / "m8.onnx").info
     assert int8.metadata["precision"] == "int8" and int8.max_anisotropy == 1.0  # no entry: square regions
-    # without VNNI onnxruntime's int8 kernels saturate: 0.43 on an AVX2 AMD EPYC, against about 1 for a broken graph
-    assert parity(model, tmp_path / "m8.onnx", patches) < (SATURATED_INT8_TOLERANCE if int8_saturates() else 0.1)
+    # in reference arithmetic on every CPU: fused, the saturating kernels of an AVX2 AMD EPYC read 0.43 here
+    assert parity(model, tmp_path / "m8.onnx", patches) < 0.1
 
 
 def training_checkpoint(path, **extra) -> None:
@@ -120,31 +119,17 @@ def test_export_cli_replaces_the_models_only_with_overwrite_and_after_every_chec
         train_command(command)
     assert exit_info.value.code == 2 and "--overwrite" in capsys.readouterr().err
 
-    # a failing parity check (here of int8, checked as on a CPU with VNNI) leaves all three models as they
-    # were, and no temporary file
-    real_parity, real_saturates = module.parity, module.int8_saturates
+    # a failing parity check (here of int8) leaves all three models as they were, and no temporary file
+    real_parity = module.parity
     monkeypatch.setattr(
         module, "parity", lambda model, path, p: 1.0 if "int8" in str(path) else real_parity(model, path, p)
     )
-    monkeypatch.setattr(module, "int8_saturates", lambda: False)
     with pytest.raises(SystemExit, match="int8"):
         train_command([*command, "--overwrite"])
     assert {name: (models / name).read_bytes() for name in names} == before
     assert sorted(p.name for p in models.iterdir()) == sorted(names)
 
-    # without VNNI the int8 kernels saturate: a looser check, said so, which still catches a broken graph
-    monkeypatch.setattr(module, "int8_saturates", lambda: True)
-    with pytest.raises(SystemExit, match="int8"):
-        train_command([*command, "--overwrite"])
-    assert "int8 checked to 0.7 only: this CPU has no VNNI" in capsys.readouterr().err
-    monkeypatch.setattr(
-        module, "parity", lambda model, path, p: 0.5 if "int8" in str(path) else real_parity(model, path, p)
-    )
-    train_command([*command, "--overwrite"])
-    assert {name: (models / name).read_bytes() for name in names} != before
-
     monkeypatch.setattr(module, "parity", real_parity)
-    monkeypatch.setattr(module, "int8_saturates", real_saturates)
     train_command([*command, "--overwrite"])
     assert sorted(p.name for p in models.iterdir()) == sorted(names)
     for name, precision in zip(names, ("fp32", "fp16", "int8")):

@@ -10,6 +10,7 @@ the registry itself loads without the ``train`` extra.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -129,15 +130,28 @@ def mrdesc_fast(support: float | None = None, max_anisotropy: float | None = Non
 
 @register("mrdesc-int8")
 def mrdesc_int8(
-    model_path: str | None = None, support: float | None = None, max_anisotropy: float | None = None, **_
+    model_path: str | None = None,
+    support: float | None = None,
+    max_anisotropy: float | None = None,
+    variant: str = "standard",
+    **_,
 ) -> Describe:
-    """The statically quantized sibling (``precision="int8"``): the shipped one, or the ``model_path`` model."""
+    """The statically quantized sibling (``precision="int8"``): the shipped one, or the ``model_path`` model.
+    Where the CPU's fused int8 kernels saturate it runs in reference arithmetic, so the figures are VNNI's."""
     from cvmrdesc import MRDescExtractor
 
-    extractor = MRDescExtractor.create(
-        model_path=model_path, precision="int8", support=support, max_anisotropy=max_anisotropy
-    )
+    with warnings.catch_warnings():  # the reference arithmetic's warning: measured, not a problem here
+        warnings.simplefilter("ignore", RuntimeWarning)
+        extractor = MRDescExtractor.create(
+            model_path=model_path, precision="int8", support=support, max_anisotropy=max_anisotropy, variant=variant
+        )
     return _compute(extractor)
+
+
+@register("mrdesc-fast-int8")
+def mrdesc_fast_int8(support: float | None = None, max_anisotropy: float | None = None, **_) -> Describe:
+    """The fast network's int8 file, as ``mrdesc-int8``; ``--model`` goes to ``mrdesc-int8``."""
+    return mrdesc_int8(support=support, max_anisotropy=max_anisotropy, variant="fast")
 
 
 @register("mrdesc-openvino")
@@ -205,7 +219,9 @@ def _resized(patches: np.ndarray, size: int, interpolation: int) -> np.ndarray:
 def _session_patches(precision: str, model_path: str | None, variant: str = "standard") -> DescribePatches:
     from cvmrdesc.runtime import DescriptorSession
 
-    session = DescriptorSession(model_path, precision=precision, variant=variant)
+    with warnings.catch_warnings():  # int8 in reference arithmetic where it saturates: as mrdesc_int8
+        warnings.simplefilter("ignore", RuntimeWarning)
+        session = DescriptorSession(model_path, precision=precision, variant=variant)
     return lambda patches: session.run_batched(_resized(patches, session.info.patch_size, cv2.INTER_LINEAR), 256)
 
 
@@ -225,6 +241,12 @@ def mrdesc_fast_patches(**_) -> DescribePatches:
 def mrdesc_int8_patches(model_path: str | None = None, **_) -> DescribePatches:
     """The int8 sibling of the (shipped or ``model_path``) model on patches resampled to 96 x 96."""
     return _session_patches("int8", model_path)
+
+
+@register_patches("mrdesc-fast-int8")
+def mrdesc_fast_int8_patches(**_) -> DescribePatches:
+    """The shipped fast network's int8 file on patches resampled to 96 x 96."""
+    return _session_patches("int8", None, "fast")
 
 
 def _tfeat_patches(name: str, weights_dir: str | None) -> DescribePatches:
