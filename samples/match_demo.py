@@ -4,7 +4,7 @@
 
 Without IMAGE it uses scikit-image's bundled astronaut photo. The second view is a synthetic
 viewpoint change (known homography), so the demo can report how well the homography is recovered.
-SIFT's own descriptors run alongside for comparison.
+MRDesc's fast network and SIFT's own descriptors run alongside for comparison.
 """
 
 from __future__ import annotations
@@ -14,9 +14,9 @@ import time
 
 import cv2
 import numpy as np
+from describers import DESCRIPTORS, describer
 from synthetic import corner_error
 
-from cvmrdesc import MRDescExtractor
 from cvmrdesc.files import ImageReadError, check_output, read_image, write_image
 
 
@@ -79,13 +79,14 @@ def main() -> None:
             f"error: {args.image or 'the image'} has {len(keypoints1)} SIFT keypoints (its view {len(keypoints2)}): "
             "too featureless to match (a homography needs 4 matches at least)"
         )
-    mrdesc = MRDescExtractor.create()
-    print(mrdesc)
     picture = None
-    for name, describer in (("mrdesc", mrdesc), ("sift", sift)):
+    for name in DESCRIPTORS:
+        describe = describer(name, sift)
+        if describe is not sift:
+            print(describe)
         start = time.perf_counter()
-        kp1, desc1 = describer.compute(image1, keypoints1)
-        kp2, desc2 = describer.compute(image2, keypoints2)
+        kp1, desc1 = describe.compute(image1, keypoints1)
+        kp2, desc2 = describe.compute(image2, keypoints2)
         seconds = time.perf_counter() - start
         matches = cv2.BFMatcher(cv2.NORM_L2, crossCheck=True).match(desc1, desc2)
         H, inliers = None, None
@@ -95,11 +96,11 @@ def main() -> None:
             H, inliers = cv2.findHomography(src, dst, cv2.RANSAC, 3.0)
         error = corner_error(H, H_true, image1.shape) if H is not None else float("inf")
         print(
-            f"{name:7s} {len(kp1) + len(kp2)} keypoints described in {seconds * 1000:.0f} ms "
+            f"{name:11s} {len(kp1) + len(kp2)} keypoints described in {seconds * 1000:.0f} ms "
             f"({(len(kp1) + len(kp2)) / seconds:.0f}/s); {len(matches)} mutual matches, "
             f"{int(inliers.sum()) if H is not None else 0} RANSAC inliers, corner error {error:.2f} px"
         )
-        if args.out and describer is mrdesc and H is not None:
+        if args.out and name == "mrdesc" and H is not None:
             keep = [m for m, ok in zip(matches, inliers.ravel()) if ok]
             picture = cv2.drawMatches(image1, kp1, image2, kp2, keep, None, matchColor=(0, 255, 0), flags=2)
     if args.out:

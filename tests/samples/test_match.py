@@ -85,3 +85,14 @@ def test_a_featureless_image_gives_a_message_not_a_traceback(tmp_path):
     result = run(grey, "--out", tmp_path / "matches.jpg", cwd=tmp_path)
     assert result.returncode == 1 and "too featureless" in result.stderr and str(grey) in result.stderr
     assert "Traceback" not in result.stderr and not (tmp_path / "matches.jpg").exists()
+
+
+def test_every_descriptor_of_the_samples_recovers_the_homography(tmp_path, photo):
+    from describers import DESCRIPTORS
+
+    result = run(photo, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    lines = {line.split()[0]: line for line in result.stdout.splitlines() if "keypoints described" in line}
+    assert list(lines) == list(DESCRIPTORS)  # mrdesc, mrdesc-fast and sift, in that order
+    for line in lines.values():
+        assert float(line.rsplit("corner error ", 1)[1].split()[0]) < 2.0, line
