@@ -1,4 +1,4 @@
-"""What this CPU can do, as the operating system reports it: which int8 kernels are exact here, and the
+"""What this CPU can do, as the operating system reports it: whether its fused int8 kernels saturate, and the
 flags printed beside every speed figure. A leaf module: no onnxruntime, no OpenCV."""
 
 from __future__ import annotations
@@ -22,12 +22,13 @@ def cpu_flags() -> frozenset[str]:
 
 
 def int8_saturates() -> bool:
-    """Whether onnxruntime's uint8 x int8 convolutions can saturate here.
+    """Whether onnxruntime's fused uint8 x int8 convolutions can saturate here (the runtime then runs int8
+    models unfused, :func:`cvmrdesc.runtime.unfused_int8`).
 
     On x86 CPUs without VNNI (AVX2, or AVX-512 without VNNI) they add pairs of products in 16 bits
     (``vpmaddubsw``), which clips. The shipped 0.5.0 int8 model was then 27% of a descriptor's length off
     fp32 at worst and 3.6% on average (1,000 SIFT keypoints of scikit-image's astronaut, a 2-core AMD EPYC
-    with AVX2), and a freshly quantized one 0.43 off on the export check, against 0.027 with 7-bit weights.
+    with AVX2), and a freshly quantized one 0.43 off on the export check.
     An x86 CPU whose flags cannot be read counts as one that saturates; other architectures do not.
     """
     return platform.machine().lower() in X86_MACHINES and not cpu_flags() & VNNI_FLAGS

@@ -10,8 +10,8 @@ arithmetic, for GPUs) and ``mrdesc-int8.onnx`` (statically quantized, QDQ); ``mr
 likewise. ``precision="auto"`` takes fp16 under the CUDA provider; under the CPU provider it times fp32
 and int8 on this machine once per process and takes int8 only where it is clearly faster
 (:func:`fastest_cpu_precision`), and never on x86 CPUs without VNNI, where onnxruntime's fused
-int8 kernels saturate (:func:`cvmrdesc.cpu.int8_saturates`): an int8 model asked for there runs in reference
-arithmetic (:func:`unfused_int8`), exact but slower than fp32. The extractor's sessions run one thread per call, so
+int8 kernels saturate (:func:`cvmrdesc.cpu.int8_saturates`): an int8 model asked for there runs unfused
+(:func:`unfused_int8`), without saturation but slower than fp32. The extractor's sessions run one thread per call, so
 that is the timing that counts: at 1 thread int8 once measured 1.22x faster on a development machine,
 so the default can be int8 there (graf 0.473 against fp32's 0.471 for 0.5.0); on the AMX machine it kept fp32.
 :class:`OpenVINOSession` runs the same files on OpenVINO (optional).
@@ -23,6 +23,7 @@ import json
 import math
 import numbers
 import os
+import sys
 import threading
 import time
 import warnings
@@ -40,6 +41,8 @@ VARIANTS = {"standard": "mrdesc", "fast": "mrdesc-fast"}  # the shipped networks
 MODEL_SUFFIXES = {"fp32": "", "fp16": "-fp16", "int8": "-int8"}  # each network's files, by precision
 PRECISIONS = ("auto", *MODEL_SUFFIXES)
 META_PREFIX = "cvmrdesc."
+UNFUSED_INT8 = "session.disable_quant_qdq"  # onnxruntime's session option that keeps QDQ nodes unfused
+_PACKAGE = str(Path(__file__).parent)
 
 
 def check_integer(name: str, value: object, minimum: int) -> int:
@@ -86,7 +89,10 @@ def check_threads(num_threads: object) -> int:
     cores = available_cores()
     if num_threads > cores:
         # more intra-op threads than cores measured 10 to 70 times slower (they spin-wait on each other)
-        warnings.warn(f"num_threads={num_threads} is more than the {cores} cores here: using {cores}", stacklevel=3)
+        warnings.warn(
+            f"num_threads={num_threads} is more than the {cores} cores here: using {cores}",
+            stacklevel=_caller_outside_package(),
+        )
         return cores
     return num_threads
 
@@ -116,7 +122,7 @@ def resolve_precision(precision: str, providers: list[str]) -> str:
     return "fp16" if providers and providers[0] == "CUDAExecutionProvider" else "fp32"
 
 
-# int8 must beat fp32 by this factor to be picked: near a tie the reference arithmetic wins, so a noisy
+# int8 must beat fp32 by this factor to be picked: near a tie fp32 wins, so a noisy
 # measurement does not flip the descriptors between runs
 INT8_MARGIN = 1.15
 _TIMING_PATCHES = 64
@@ -186,13 +192,23 @@ def default_providers() -> list[str]:
 
 
 def unfused_int8(options: ort.SessionOptions) -> ort.SessionOptions:
-    """``options`` with int8 (QDQ) models run in reference arithmetic: the quantize and dequantize nodes stay
-    apart, so int8 values pass through float32 operators, which round as VNNI's exact int8 kernels do (the
-    shipped 0.5.0 int8 read 2.9% of a descriptor's length from fp32 on average and 10.8% at worst this way on
-    an AVX2 CPU, as its fused kernels did on an AVX-512 VNNI one). For CPUs whose fused kernels saturate;
-    no effect on float models."""
-    options.add_session_config_entry("session.disable_quant_qdq", "1")
+    """Set ``options`` (in place; returned too) to run int8 (QDQ) models unfused: the quantize and dequantize
+    nodes stay apart, so the int8 values pass through float32 operators and nothing saturates. This
+    reproduced the figures of VNNI's fused kernels: the shipped 0.5.0 int8, run so on an AVX2 CPU, read 2.9%
+    of a descriptor's length from fp32 on average and 10.8% at worst, graf 0.473 and FPR95 3.74%, as fused on
+    an AVX-512 VNNI one. For CPUs whose fused kernels saturate, and the export's check; no effect on float
+    models."""
+    options.add_session_config_entry(UNFUSED_INT8, "1")
     return options
+
+
+def _caller_outside_package() -> int:
+    """The ``stacklevel`` of the first caller outside cvmrdesc, for the function that warns: the warning then
+    names the user's line, whichever of the package's entry points was called."""
+    frame, level = sys._getframe(2), 2
+    while frame is not None and frame.f_code.co_filename.startswith(_PACKAGE):
+        frame, level = frame.f_back, level + 1
+    return level
 
 
 def _open(path: Path, options: ort.SessionOptions, providers: list[str]) -> ort.InferenceSession:
@@ -211,7 +227,8 @@ class DescriptorSession:
         num_threads: intra-op threads for the CPU provider; 0 lets onnxruntime choose (one per core);
             more than the cores available is clamped to them, with a warning.
         precision: which shipped model to load when ``model_path`` is None: fp32, fp16, int8, or auto
-            (:func:`resolve_precision`; on the CPU :func:`fastest_cpu_precision`).
+            (:func:`resolve_precision`; on the CPU :func:`fastest_cpu_precision`). An int8 model on a CPU whose
+            fused int8 kernels saturate runs unfused (:func:`unfused_int8`), slower than fp32, with a RuntimeWarning.
         variant: which shipped network (:data:`VARIANTS`) when ``model_path`` is None: ``standard`` or ``fast``.
 
     Raises:
@@ -223,6 +240,8 @@ class DescriptorSession:
             not a loadable ONNX model, lacks the cvmrdesc metadata, holds metadata of the wrong type,
             or has an input or output shape that disagrees with it.
     """
+
+    _ORT_RUNS_IT = True  # False where onnxruntime only opens and checks the file for another engine
 
     def __init__(
         self,
@@ -246,6 +265,8 @@ class DescriptorSession:
         options.intra_op_num_threads = check_threads(num_threads)
         options.inter_op_num_threads = 1
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        if int8_saturates():  # fused, the int8 kernels would clip: 27% of a descriptor's length off at worst
+            unfused_int8(options)
         if model_path is None and precision == "auto" and providers[0] == "CPUExecutionProvider":
             resolved = fastest_cpu_precision(options, providers, variant)
             path = default_model_path(resolved, variant)
@@ -257,14 +278,12 @@ class DescriptorSession:
         self.path, self.precision = path, resolved
         self.info = self._read_info()
         on_cpu = self.providers[0] == "CPUExecutionProvider"
-        if self.info.metadata.get("precision") == "int8" and on_cpu and int8_saturates():
-            # fused, the kernels would clip: 27% of a descriptor's length off at worst on an AVX2 EPYC
-            self.session = _open(path, unfused_int8(options), providers)
+        if self._ORT_RUNS_IT and self.info.metadata.get("precision") == "int8" and on_cpu and int8_saturates():
             warnings.warn(
                 f"{path.name} is an int8 model and this CPU has no VNNI: onnxruntime's fused int8 kernels would "
-                "saturate here, so it runs in reference arithmetic, exact but slower than fp32 (precision='fp32')",
+                "saturate here, so it runs unfused, slower than fp32 (precision='fp32')",
                 RuntimeWarning,
-                stacklevel=2,
+                stacklevel=_caller_outside_package(),
             )
         self._input = self.session.get_inputs()[0].name
         self._check_output()
@@ -349,6 +368,8 @@ class OpenVINOSession(DescriptorSession):
         ImportError: OpenVINO is not installed.
         ValueError: as :class:`DescriptorSession`, or ``providers`` given (OpenVINO has none).
     """
+
+    _ORT_RUNS_IT = False
 
     def __init__(
         self,

@@ -56,7 +56,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("image", nargs="?", help="a photograph (default: scikit-image's astronaut)")
     parser.add_argument("--keypoints", type=count, default=2000, help="SIFT keypoints per image")
-    parser.add_argument("--out", help="write a picture of the inlier matches here")
+    parser.add_argument("--out", help="write a picture of mrdesc's inlier matches here")
     parser.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     args = parser.parse_args()
 

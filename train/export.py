@@ -32,6 +32,7 @@ from onnxruntime.quantization.shape_inference import quant_pre_process
 from torch import nn
 
 import cvmrdesc
+from cvmrdesc.cpu import int8_saturates
 from cvmrdesc.files import atomic_file, check_output
 from cvmrdesc.patches import PATCH_SIZE, PatchSampler, keypoint_geometry, to_gray_float
 from cvmrdesc.runtime import META_PREFIX, MODEL_SUFFIXES, unfused_int8
@@ -90,12 +91,12 @@ def real_patches(support: float, count: int = 256, max_anisotropy: float = 1.0) 
     return PatchSampler(to_gray_float(gray), support, max_anisotropy=max_anisotropy)(keypoint_geometry(keypoints))
 
 
-def parity(model: MRDescNet, onnx_path: str | Path, patches: np.ndarray) -> float:
+def parity(model: MRDescNet, onnx_path: str | Path, patches: np.ndarray, fused_int8: bool = False) -> float:
     """Largest |onnxruntime - torch| over the descriptors of ``patches``, relative to their largest magnitude.
 
-    An int8 model runs in reference arithmetic (:func:`cvmrdesc.runtime.unfused_int8`), which VNNI's kernels
-    compute exactly, so the figure is the same on every CPU, whether or not its fused kernels saturate."""
-    options = unfused_int8(ort.SessionOptions())
+    An int8 model runs unfused (:func:`cvmrdesc.runtime.unfused_int8`) unless ``fused_int8``, so the figure is
+    the same on every CPU, whether or not its fused int8 kernels saturate."""
+    options = ort.SessionOptions() if fused_int8 else unfused_int8(ort.SessionOptions())
     session = ort.InferenceSession(str(onnx_path), options, providers=["CPUExecutionProvider"])
     got = session.run(None, {session.get_inputs()[0].name: patches[:, None]})[0]
     with torch.no_grad():
@@ -278,7 +279,10 @@ def write_models(
     patches = calibration_patches(calibration, metadata["support"], metadata["max_anisotropy"])
     quantize_int8(partial["fp32"], partial["int8"], patches, {**metadata, "precision": "int8"})
     check = real_patches(metadata["support"], max_anisotropy=metadata["max_anisotropy"])
-    return {k: parity(model, path, check) for k, path in partial.items()}
+    errors = {k: parity(model, path, check) for k, path in partial.items()}
+    if not int8_saturates():  # and the fused kernels, which this CPU's users run
+        errors["int8"] = max(errors["int8"], parity(model, partial["int8"], check, fused_int8=True))
+    return errors
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -105,7 +105,7 @@ def test_registry_passes_the_patch_geometry_to_mrdesc(photo):
     ):
         square = make(name, max_anisotropy=1.0)(photo, keypoints)
         shaped = make(name, max_anisotropy=2.5)(photo, keypoints)
-        with warnings.catch_warnings():  # int8 in reference arithmetic on CPUs whose int8 kernels saturate
+        with warnings.catch_warnings():  # int8 runs unfused, with a warning, where its fused kernels saturate
             warnings.simplefilter("ignore", RuntimeWarning)
             extractor = MRDescExtractor.create(precision=precision, max_anisotropy=2.5, variant=variant)
         np.testing.assert_allclose(shaped, extractor.compute(photo, keypoints)[1], atol=1e-5)

@@ -7,7 +7,7 @@ import onnxruntime as ort
 import pytest
 from onnx import TensorProto, helper
 
-from cvmrdesc import runtime
+from cvmrdesc import MRDescExtractor, runtime
 from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
 from cvmrdesc.runtime import VARIANTS, DescriptorSession, default_model_path, default_providers, resolve_precision
 from train.export import TOLERANCES
@@ -106,8 +106,8 @@ def test_without_vnni_auto_is_fp32_untimed_and_int8_asked_for_warns(monkeypatch)
 
 
 @pytest.mark.parametrize("variant", ["standard", "fast"])
-def test_int8_where_its_kernels_saturate_gives_the_reference_descriptors(monkeypatch, photo, variant):
-    # the quantize/dequantize nodes unfused: int8 values in float arithmetic, as VNNI's kernels compute them
+def test_int8_where_its_kernels_saturate_runs_unfused(monkeypatch, photo, variant):
+    # the quantize/dequantize nodes unfused: int8 values through float32 operators, nothing saturates
     keypoints = cv2.SIFT_create(256).detect(photo, None)[:256]
     patches = PatchSampler(to_gray_float(photo), 9.0, max_anisotropy=3.0)(keypoint_geometry(keypoints))
     options = runtime.unfused_int8(ort.SessionOptions())
@@ -116,11 +116,14 @@ def test_int8_where_its_kernels_saturate_gives_the_reference_descriptors(monkeyp
     want = reference.run(None, {"patches": patches[:, None]})[0]
     fp32 = DescriptorSession(precision="fp32", variant=variant, num_threads=1).run(patches)
     monkeypatch.setattr(runtime, "int8_saturates", lambda: True)
-    with pytest.warns(RuntimeWarning, match="reference arithmetic"):
-        session = DescriptorSession(precision="int8", variant=variant, num_threads=1)
+    with pytest.warns(RuntimeWarning, match="runs unfused, slower than fp32") as record:
+        extractor = MRDescExtractor.create(precision="int8", variant=variant, num_threads=1)
+    assert record[0].filename == __file__  # the warning names the caller's line, not the package's
+    session = extractor.session
+    assert session.session.get_session_options().get_session_config_entry(runtime.UNFUSED_INT8) == "1"
     got = session.run(patches)
     np.testing.assert_allclose(got, want, atol=1e-5)
-    # as far from fp32 as the export's check allows (the saturating kernels read 0.19 and 0.29 on this scale)
+    # within the export's check of fp32: the fused kernels of an AVX2 EPYC read 0.19 and 0.29 on these patches
     assert np.abs(got - fp32).max() / np.abs(fp32).max() < TOLERANCES["int8"]
 
 

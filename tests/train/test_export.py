@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from cvmrdesc import MRDescExtractor
+from cvmrdesc.cpu import int8_saturates
 from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
 from cvmrdesc.runtime import DescriptorSession
 from tests.helpers import train_command
@@ -62,8 +63,10 @@ def test_fp16_and_int8_siblings_stay_close_to_fp32(tmp_path):
     assert parity(model, tmp_path / "m16.onnx", patches) < 5e-3
     int8 = DescriptorSession(tmp_path / "m8.onnx").info
     assert int8.metadata["precision"] == "int8" and int8.max_anisotropy == 1.0  # no entry: square regions
-    # in reference arithmetic on every CPU: fused, the saturating kernels of an AVX2 AMD EPYC read 0.43 here
-    assert parity(model, tmp_path / "m8.onnx", patches) < 0.1
+    assert parity(model, tmp_path / "m8.onnx", patches) < 0.1  # unfused: the same on every CPU
+    fused = parity(model, tmp_path / "m8.onnx", patches, fused_int8=True)
+    # fused, the saturating kernels of an AVX2 AMD EPYC read 0.43 here; VNNI's agree with the unfused graph
+    assert fused > 0.1 if int8_saturates() else fused < 0.1
 
 
 def training_checkpoint(path, **extra) -> None:
@@ -122,15 +125,28 @@ def test_export_cli_replaces_the_models_only_with_overwrite_and_after_every_chec
     # a failing parity check (here of int8) leaves all three models as they were, and no temporary file
     real_parity = module.parity
     monkeypatch.setattr(
-        module, "parity", lambda model, path, p: 1.0 if "int8" in str(path) else real_parity(model, path, p)
+        module, "parity", lambda model, path, p, **kw: 1.0 if "int8" in str(path) else real_parity(model, path, p, **kw)
     )
     with pytest.raises(SystemExit, match="int8"):
         train_command([*command, "--overwrite"])
     assert {name: (models / name).read_bytes() for name in names} == before
     assert sorted(p.name for p in models.iterdir()) == sorted(names)
 
-    monkeypatch.setattr(module, "parity", real_parity)
+    # where the fused int8 kernels do not saturate, they are checked too
+    checked = []
+
+    def spy(model, path, p, **kw):  # the fused check's figure stubbed: this CPU's kernels may saturate
+        checked.append(("int8" in str(path), kw))
+        return 0.0 if kw else real_parity(model, path, p)
+
+    monkeypatch.setattr(module, "parity", spy)
+    monkeypatch.setattr(module, "int8_saturates", lambda: False)
     train_command([*command, "--overwrite"])
+    assert [kw for int8, kw in checked if int8] == [{}, {"fused_int8": True}]
+    monkeypatch.setattr(module, "int8_saturates", lambda: True)
+    checked.clear()
+    train_command([*command, "--overwrite"])
+    assert [kw for int8, kw in checked if int8] == [{}]
     assert sorted(p.name for p in models.iterdir()) == sorted(names)
     for name, precision in zip(names, ("fp32", "fp16", "int8")):
         info = DescriptorSession(models / name).info

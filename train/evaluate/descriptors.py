@@ -10,8 +10,9 @@ the registry itself loads without the ``train`` extra.
 
 from __future__ import annotations
 
+import contextlib
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import cv2
@@ -128,6 +129,15 @@ def mrdesc_fast(support: float | None = None, max_anisotropy: float | None = Non
     return mrdesc(support=support, max_anisotropy=max_anisotropy, variant="fast")
 
 
+@contextlib.contextmanager
+def _unfused_int8_quietly() -> Iterator[None]:
+    """Silences the runtime's warning that int8 runs unfused on this CPU: slower, but its figures are the
+    unsaturated ones (those of a VNNI CPU for 0.5.0's int8), which is what an evaluation wants."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", ".* is an int8 model and this CPU has no VNNI", RuntimeWarning)
+        yield
+
+
 @register("mrdesc-int8")
 def mrdesc_int8(
     model_path: str | None = None,
@@ -137,11 +147,10 @@ def mrdesc_int8(
     **_,
 ) -> Describe:
     """The statically quantized sibling (``precision="int8"``): the shipped one, or the ``model_path`` model.
-    Where the CPU's fused int8 kernels saturate it runs in reference arithmetic, so the figures are VNNI's."""
+    Where the CPU's fused int8 kernels saturate it runs unfused (:func:`cvmrdesc.runtime.unfused_int8`)."""
     from cvmrdesc import MRDescExtractor
 
-    with warnings.catch_warnings():  # the reference arithmetic's warning: measured, not a problem here
-        warnings.simplefilter("ignore", RuntimeWarning)
+    with _unfused_int8_quietly():
         extractor = MRDescExtractor.create(
             model_path=model_path, precision="int8", support=support, max_anisotropy=max_anisotropy, variant=variant
         )
@@ -219,8 +228,7 @@ def _resized(patches: np.ndarray, size: int, interpolation: int) -> np.ndarray:
 def _session_patches(precision: str, model_path: str | None, variant: str = "standard") -> DescribePatches:
     from cvmrdesc.runtime import DescriptorSession
 
-    with warnings.catch_warnings():  # int8 in reference arithmetic where it saturates: as mrdesc_int8
-        warnings.simplefilter("ignore", RuntimeWarning)
+    with _unfused_int8_quietly():
         session = DescriptorSession(model_path, precision=precision, variant=variant)
     return lambda patches: session.run_batched(_resized(patches, session.info.patch_size, cv2.INTER_LINEAR), 256)
 
