@@ -60,3 +60,18 @@ def test_streams_in_threads_give_the_rows_of_one(photo):
     single = MRDescExtractor.create(backend="openvino", precision="fp32", num_threads=1)
     assert parallel.workers == 2 and len(keypoints) > 2 * 256
     np.testing.assert_array_equal(parallel.compute(photo, keypoints)[1], single.compute(photo, keypoints)[1])
+
+
+def test_int8_runs_on_openvinos_kernels_without_onnxruntimes_warning(monkeypatch, photo, keypoints, reference):
+    import warnings
+
+    from cvmrdesc import runtime
+
+    monkeypatch.setattr(runtime, "int8_saturates", lambda: True)  # as on x86 without VNNI
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # the unfused-int8 warning is onnxruntime's, not this
+        extractor = MRDescExtractor.create(backend="openvino", precision="int8", num_threads=1)
+    assert extractor.session.precision == "int8" and extractor.providers == ["OpenVINO CPU"]
+    # OpenVINO's int8 does not saturate on an AVX2 EPYC: 0.113 of the largest element at worst (export's scale)
+    desc = extractor.compute(photo, keypoints)[1]
+    assert np.abs(desc - reference).max() / np.abs(reference).max() < 0.2
