@@ -15,7 +15,7 @@ import time
 import cv2
 import numpy as np
 from describers import DESCRIPTORS, describer
-from synthetic import corner_error
+from synthetic import bundled_photo, corner_error
 
 from cvmrdesc.files import ImageReadError, check_output, read_image, write_image
 
@@ -24,9 +24,7 @@ def load_image(path: str | None) -> np.ndarray:
     """The image in grey; raises ImageReadError (naming the file) when it is missing, unreadable or truncated."""
     if path:
         return read_image(path, cv2.IMREAD_GRAYSCALE)
-    from skimage import data
-
-    return cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2GRAY)
+    return cv2.cvtColor(bundled_photo(), cv2.COLOR_BGR2GRAY)
 
 
 def count(text: str) -> int:
