@@ -42,7 +42,7 @@ MODEL_SUFFIXES = {"fp32": "", "fp16": "-fp16", "int8": "-int8"}  # each network'
 PRECISIONS = ("auto", *MODEL_SUFFIXES)
 META_PREFIX = "cvmrdesc."
 UNFUSED_INT8 = "session.disable_quant_qdq"  # onnxruntime's session option that keeps QDQ nodes unfused
-_PACKAGE = str(Path(__file__).parent)
+_PACKAGE = str(Path(__file__).parent) + os.sep  # the separator: not a sibling folder named cvmrdesc-...
 
 
 def check_integer(name: str, value: object, minimum: int) -> int:
