@@ -265,7 +265,9 @@ class DescriptorSession:
         options.intra_op_num_threads = check_threads(num_threads)
         options.inter_op_num_threads = 1
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        if int8_saturates():  # fused, the int8 kernels would clip: 27% of a descriptor's length off at worst
+        # fused, the int8 kernels would clip (27% of a descriptor's length off at worst); not for other providers
+        # (TensorRT and the like): the unfused graph would hand them float weights instead of their int8 path
+        if int8_saturates() and providers[0] in ("CPUExecutionProvider", "CUDAExecutionProvider"):
             unfused_int8(options)
         if model_path is None and precision == "auto" and providers[0] == "CPUExecutionProvider":
             resolved = fastest_cpu_precision(options, providers, variant)

@@ -141,7 +141,8 @@ def test_too_many_threads_are_clamped_with_a_warning(monkeypatch):
     monkeypatch.setattr("cvmrdesc.runtime.available_cores", lambda: 2)
     with pytest.warns(UserWarning, match="num_threads=64 is more than the 2 cores") as record:
         extractor = MRDescExtractor.create(num_threads=64)
-    assert all(warning.filename == __file__ for warning in record)  # the caller's line, not the package's
+    clamped = [warning for warning in record if "more than the 2 cores" in str(warning.message)]
+    assert clamped and all(warning.filename == __file__ for warning in clamped)  # the caller's, not the package's
     assert extractor.workers == 2
     assert extractor.session.session.get_session_options().intra_op_num_threads == 1
 

@@ -1,10 +1,12 @@
 """The OpenVINO backend runs the same model file as onnxruntime, to the precision it reports."""
 
+import warnings
+
 import cv2
 import numpy as np
 import pytest
 
-from cvmrdesc import MRDescExtractor
+from cvmrdesc import MRDescExtractor, runtime
 
 pytest.importorskip("openvino", reason="OpenVINO is not installed (pip install '.[openvino]')")
 
@@ -16,7 +18,7 @@ def keypoints(photo):
 
 @pytest.fixture(scope="module")
 def reference(photo, keypoints):
-    return MRDescExtractor.create(num_threads=1).compute(photo, keypoints)[1]
+    return MRDescExtractor.create(num_threads=1, precision="fp32").compute(photo, keypoints)[1]
 
 
 def test_fp32_matches_onnxruntime(photo, keypoints, reference):
@@ -62,16 +64,16 @@ def test_streams_in_threads_give_the_rows_of_one(photo):
     np.testing.assert_array_equal(parallel.compute(photo, keypoints)[1], single.compute(photo, keypoints)[1])
 
 
-def test_int8_runs_on_openvinos_kernels_without_onnxruntimes_warning(monkeypatch, photo, keypoints, reference):
-    import warnings
-
-    from cvmrdesc import runtime
-
+@pytest.mark.parametrize("variant", ["standard", "fast"])
+def test_int8_runs_on_openvinos_kernels_without_onnxruntimes_warning(monkeypatch, photo, keypoints, variant):
     monkeypatch.setattr(runtime, "int8_saturates", lambda: True)  # as on x86 without VNNI
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)  # the unfused-int8 warning is onnxruntime's, not this
-        extractor = MRDescExtractor.create(backend="openvino", precision="int8", num_threads=1)
+        extractor = MRDescExtractor.create(backend="openvino", precision="int8", num_threads=1, variant=variant)
     assert extractor.session.precision == "int8" and extractor.providers == ["OpenVINO CPU"]
-    # OpenVINO's int8 does not saturate on an AVX2 EPYC: 0.113 of the largest element at worst (export's scale)
+    with pytest.warns(RuntimeWarning, match="runs unfused"):
+        unfused = MRDescExtractor.create(precision="int8", num_threads=1, variant=variant).compute(photo, keypoints)[1]
+    # against onnxruntime's unfused int8 OpenVINO read 0.078 / 0.101 (standard / fast) on an AVX2 EPYC, where
+    # onnxruntime's saturating fused kernels read 0.179 / 0.218
     desc = extractor.compute(photo, keypoints)[1]
-    assert np.abs(desc - reference).max() / np.abs(reference).max() < 0.2
+    assert np.abs(desc - unfused).max() / np.abs(unfused).max() < 0.14

@@ -118,7 +118,8 @@ def test_int8_where_its_kernels_saturate_runs_unfused(monkeypatch, photo, varian
     monkeypatch.setattr(runtime, "int8_saturates", lambda: True)
     with pytest.warns(RuntimeWarning, match="runs unfused, slower than fp32") as record:
         extractor = MRDescExtractor.create(precision="int8", variant=variant, num_threads=1)
-    assert record[0].filename == __file__  # the warning names the caller's line, not the package's
+    unfused = [warning for warning in record if "runs unfused" in str(warning.message)]
+    assert [warning.filename for warning in unfused] == [__file__]  # the caller's line, not the package's
     session = extractor.session
     assert session.session.get_session_options().get_session_config_entry(runtime.UNFUSED_INT8) == "1"
     got = session.run(patches)

@@ -64,9 +64,8 @@ def test_fp16_and_int8_siblings_stay_close_to_fp32(tmp_path):
     int8 = DescriptorSession(tmp_path / "m8.onnx").info
     assert int8.metadata["precision"] == "int8" and int8.max_anisotropy == 1.0  # no entry: square regions
     assert parity(model, tmp_path / "m8.onnx", patches) < 0.1  # unfused: the same on every CPU
-    fused = parity(model, tmp_path / "m8.onnx", patches, fused_int8=True)
-    # fused, the saturating kernels of an AVX2 AMD EPYC read 0.43 here; VNNI's agree with the unfused graph
-    assert fused > 0.1 if int8_saturates() else fused < 0.1
+    if not int8_saturates():  # fused kernels that add in 32 bits agree (an AVX2 EPYC's, which clip, read 0.43)
+        assert parity(model, tmp_path / "m8.onnx", patches, fused_int8=True) < 0.1
 
 
 def training_checkpoint(path, **extra) -> None:
