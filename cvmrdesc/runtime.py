@@ -282,8 +282,9 @@ class DescriptorSession:
         on_cpu = self.providers[0] == "CPUExecutionProvider"
         if self._ORT_RUNS_IT and self.info.metadata.get("precision") == "int8" and on_cpu and int8_saturates():
             warnings.warn(
-                f"{path.name} is an int8 model and this CPU has no VNNI: onnxruntime's fused int8 kernels would "
-                "saturate here, so it runs unfused, slower than fp32 (precision='fp32')",
+                f"{path.name} is an int8 model and this CPU has no VNNI (or its flags cannot be read): "
+                "onnxruntime's fused int8 kernels would saturate here, so it runs unfused, slower than fp32 "
+                "(precision='fp32')",
                 RuntimeWarning,
                 stacklevel=_caller_outside_package(),
             )

@@ -273,15 +273,16 @@ TOLERANCES = {"fp16": 1e-2, "int8": 0.2}
 def write_models(
     model: MRDescNet, partial: dict[str, Path], metadata: dict, calibration: str | None
 ) -> dict[str, float]:
-    """Write the three precisions of ``model`` to the ``partial`` paths; their relative parity errors."""
+    """Write the three precisions of ``model`` to the ``partial`` paths; their relative parity errors (and
+    ``"int8 fused"``'s, where the fused int8 kernels do not saturate)."""
     export(model, partial["fp32"], {**metadata, "precision": "fp32"})
     export(model, partial["fp16"], {**metadata, "precision": "fp16"}, half=True)
     patches = calibration_patches(calibration, metadata["support"], metadata["max_anisotropy"])
     quantize_int8(partial["fp32"], partial["int8"], patches, {**metadata, "precision": "int8"})
     check = real_patches(metadata["support"], max_anisotropy=metadata["max_anisotropy"])
     errors = {k: parity(model, path, check) for k, path in partial.items()}
-    if not int8_saturates():  # and the fused kernels, which this CPU's users run
-        errors["int8"] = max(errors["int8"], parity(model, partial["int8"], check, fused_int8=True))
+    if not int8_saturates():  # and the fused kernels, which this CPU's users run (to int8's tolerance)
+        errors["int8 fused"] = parity(model, partial["int8"], check, fused_int8=True)
     return errors
 
 
@@ -320,7 +321,7 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
         errors = write_models(model, partial, metadata, args.calibration)
         print(json.dumps({"out": str(out), "relative_error": errors, **metadata}, indent=1))
         for precision, error in errors.items():
-            if error > tolerances[precision]:
+            if error > tolerances[precision.split()[0]]:
                 raise SystemExit(
                     f"{precision}: onnxruntime and torch disagree, relative error {error:.2e}; "
                     f"{', '.join(str(t) for t in targets.values())} left as they were"
