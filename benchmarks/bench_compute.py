@@ -30,6 +30,7 @@ import numpy as np
 
 from benchmarks.machine import cpu_description
 from cvmrdesc import MRDescExtractor
+from cvmrdesc.cpu import int8_saturates
 from cvmrdesc.files import atomic_file, check_output
 from cvmrdesc.patches import keypoint_geometry, to_gray_float
 from cvmrdesc.runtime import VARIANTS
@@ -224,6 +225,9 @@ def main() -> None:
     }
     print(f"CPU: {report['machine']}")
     print(f"image {image.shape[1]}x{image.shape[0]}, providers {first.providers}")
+    if "int8" in args.precisions and int8_saturates():
+        report["int8_unfused"] = True
+        print("int8 runs unfused here (onnxruntime's fused int8 kernels saturate on this CPU): not the fused speed")
     for n in args.keypoints:
         keypoints = cv2.SIFT_create(n).detect(image, None)[:n]
         row = {"keypoints": len(keypoints)}

@@ -36,3 +36,11 @@ def test_a_candidate_model_is_timed_beside_the_shipped_one_and_the_json_is_not_o
         refused = bench("--model", value, "--json", tmp_path / "other.json")
         assert refused.returncode != 0 and message in refused.stderr
     assert not (tmp_path / "other.json").exists()
+
+
+def test_int8_timings_say_when_int8_runs_unfused():
+    from cvmrdesc.cpu import int8_saturates
+
+    done = bench("--precisions", "fp32", "int8")
+    assert done.returncode == 0, done.stderr
+    assert ("int8 runs unfused here" in done.stdout) == int8_saturates()  # its timing is not the fused kernels'
