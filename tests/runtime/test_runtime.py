@@ -1,6 +1,5 @@
 import warnings
 
-import cv2
 import numpy as np
 import onnx
 import onnxruntime as ort
@@ -8,9 +7,8 @@ import pytest
 from onnx import TensorProto, helper
 
 from cvmrdesc import MRDescExtractor, runtime
-from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
 from cvmrdesc.runtime import VARIANTS, DescriptorSession, default_model_path, default_providers, resolve_precision
-from train.export import TOLERANCES
+from train.export import TOLERANCES, real_patches
 
 
 @pytest.mark.parametrize("variant", VARIANTS)
@@ -106,10 +104,9 @@ def test_without_vnni_auto_is_fp32_untimed_and_int8_asked_for_warns(monkeypatch)
 
 
 @pytest.mark.parametrize("variant", ["standard", "fast"])
-def test_int8_where_its_kernels_saturate_runs_unfused(monkeypatch, photo, variant):
+def test_int8_where_its_kernels_saturate_runs_unfused(monkeypatch, variant):
     # the quantize/dequantize nodes unfused: int8 values through float32 operators, nothing saturates
-    keypoints = cv2.SIFT_create(256).detect(photo, None)[:256]
-    patches = PatchSampler(to_gray_float(photo), 9.0, max_anisotropy=3.0)(keypoint_geometry(keypoints))
+    patches = real_patches(9.0, 256, max_anisotropy=3.0)  # the export's check patches
     options = runtime.unfused_int8(ort.SessionOptions())
     path = str(default_model_path("int8", variant))
     reference = ort.InferenceSession(path, options, providers=["CPUExecutionProvider"])
