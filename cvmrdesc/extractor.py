@@ -53,7 +53,8 @@ class MRDescExtractor:
             ``"int8"`` or ``"auto"`` (fp16 under CUDA; on the CPU the faster of fp32 and int8, timed
             once per process, fp32 on x86 CPUs without VNNI; see
             :func:`cvmrdesc.runtime.fastest_cpu_precision`). int8 on such CPUs runs unfused, slower than
-            fp32, with a RuntimeWarning (their fused int8 kernels saturate: docs/MODEL.md, Precisions).
+            fp32, with a :class:`cvmrdesc.runtime.UnfusedInt8Warning` (a RuntimeWarning; their fused int8 kernels
+            saturate: docs/MODEL.md, Precisions).
         max_anisotropy: affine shape normalisation of the support regions (see
             :class:`cvmrdesc.patches.PatchSampler`; 1 = square regions); the model's (its metadata) when None.
         backend: ``"onnxruntime"``, or ``"openvino"`` (extra ``cvmrdesc[openvino]``; the same model file;

@@ -191,6 +191,10 @@ def default_providers() -> list[str]:
     return [p for p in ("CUDAExecutionProvider", "CPUExecutionProvider") if p in available]
 
 
+class UnfusedInt8Warning(RuntimeWarning):
+    """An int8 model runs unfused (:func:`unfused_int8`) because this CPU's fused int8 kernels saturate."""
+
+
 def unfused_int8(options: ort.SessionOptions) -> ort.SessionOptions:
     """Set ``options`` (in place; returned too) to run int8 (QDQ) models unfused: the quantize and dequantize
     nodes stay apart, so the int8 values pass through float32 operators and nothing saturates. This
@@ -228,7 +232,8 @@ class DescriptorSession:
             more than the cores available is clamped to them, with a warning.
         precision: which shipped model to load when ``model_path`` is None: fp32, fp16, int8, or auto
             (:func:`resolve_precision`; on the CPU :func:`fastest_cpu_precision`). An int8 model on a CPU whose
-            fused int8 kernels saturate runs unfused (:func:`unfused_int8`), slower than fp32, with a RuntimeWarning.
+            fused int8 kernels saturate runs unfused (:func:`unfused_int8`), slower than fp32, with an
+            :class:`UnfusedInt8Warning`.
         variant: which shipped network (:data:`VARIANTS`) when ``model_path`` is None: ``standard`` or ``fast``.
 
     Raises:
@@ -285,7 +290,7 @@ class DescriptorSession:
                 f"{path.name} is an int8 model and this CPU has no VNNI (or its flags cannot be read): "
                 "onnxruntime's fused int8 kernels would saturate here, so it runs unfused, slower than fp32 "
                 "(precision='fp32')",
-                RuntimeWarning,
+                UnfusedInt8Warning,
                 stacklevel=_caller_outside_package(),
             )
         self._input = self.session.get_inputs()[0].name

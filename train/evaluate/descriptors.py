@@ -106,6 +106,20 @@ def _compute(feature: cv2.Feature2D) -> Describe:
     return describe
 
 
+def _mrdesc(
+    precision: str, model_path: str | None, support: float | None, max_anisotropy: float | None, variant: str
+) -> Describe:
+    """An MRDesc extractor at a fixed ``precision``, whatever the providers, so figures do not depend on the
+    machine (int8 unfused where its fused kernels saturate)."""
+    from cvmrdesc import MRDescExtractor
+
+    with _unfused_int8_quietly():
+        extractor = MRDescExtractor.create(
+            model_path=model_path, support=support, precision=precision, max_anisotropy=max_anisotropy, variant=variant
+        )
+    return _compute(extractor)
+
+
 @register("mrdesc")
 def mrdesc(
     model_path: str | None = None,
@@ -114,13 +128,7 @@ def mrdesc(
     variant: str = "standard",
     **_,
 ) -> Describe:
-    from cvmrdesc import MRDescExtractor
-
-    # fp32 whatever the providers, so that figures do not depend on the machine
-    extractor = MRDescExtractor.create(
-        model_path=model_path, support=support, precision="fp32", max_anisotropy=max_anisotropy, variant=variant
-    )
-    return _compute(extractor)
+    return _mrdesc("fp32", model_path, support, max_anisotropy, variant)
 
 
 @register("mrdesc-fast")
@@ -133,8 +141,10 @@ def mrdesc_fast(support: float | None = None, max_anisotropy: float | None = Non
 def _unfused_int8_quietly() -> Iterator[None]:
     """Silences the runtime's warning that int8 runs unfused on this CPU: slower, but its figures are the
     unsaturated ones (those of a VNNI CPU for 0.5.0's int8), which is what an evaluation wants."""
+    from cvmrdesc.runtime import UnfusedInt8Warning
+
     with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", ".* is an int8 model and this CPU has no VNNI", RuntimeWarning)
+        warnings.simplefilter("ignore", UnfusedInt8Warning)
         yield
 
 
@@ -148,13 +158,7 @@ def mrdesc_int8(
 ) -> Describe:
     """The statically quantized sibling (``precision="int8"``): the shipped one, or the ``model_path`` model.
     Where the CPU's fused int8 kernels saturate it runs unfused (:func:`cvmrdesc.runtime.unfused_int8`)."""
-    from cvmrdesc import MRDescExtractor
-
-    with _unfused_int8_quietly():
-        extractor = MRDescExtractor.create(
-            model_path=model_path, precision="int8", support=support, max_anisotropy=max_anisotropy, variant=variant
-        )
-    return _compute(extractor)
+    return _mrdesc("int8", model_path, support, max_anisotropy, variant)
 
 
 @register("mrdesc-fast-int8")
