@@ -17,7 +17,8 @@ from torch import nn
 
 from cvmrdesc.patches import PATCH_SIZE
 
-VIEW_SIZE = 64
+VIEW_SIZE = 64  # the shipped networks' views
+VIEW_EXTENTS = (PATCH_SIZE, 2 * PATCH_SIZE // 3, PATCH_SIZE // 3)  # patch pixels the three views cover
 DESCRIPTOR_SIZE = 128
 
 
@@ -61,6 +62,9 @@ class Architecture:
         head_kernels: kernel sizes of those two convolutions.
         unit_length: descriptors scaled to unit Euclidean length (for the triplet loss; the contrastive
             loss's margin of 2 needs unbounded ones).
+        view_size: side of the three views; 32 halves the first convolution's input for the same 32 x 32
+            output with ``first_conv`` (3, 1), and the views cost half as much to resample.
+        first_conv: kernel size (odd) and stride (1 or 2) of the first bank convolution.
     """
 
     bank_channels: tuple[int, int, int] = field(
@@ -74,6 +78,12 @@ class Architecture:
     )
     head_kernels: tuple[int, int] = field(default=(1, 3), metadata={"help": "kernel sizes of those two convolutions"})
     unit_length: bool = field(default=False, metadata={"help": "descriptors of unit length (the triplet loss's)"})
+    view_size: int = field(
+        default=VIEW_SIZE, metadata={"help": "side of the three views (96, 64 and 32 patch pixels, resampled to it)"}
+    )
+    first_conv: tuple[int, int] = field(
+        default=(5, 2), metadata={"help": "kernel size and stride of the first bank convolution"}
+    )
 
     def __post_init__(self):
         for f in fields(self):  # tuples whatever was given (lists from JSON and checkpoints)
@@ -81,14 +91,30 @@ class Architecture:
             if isinstance(f.default, bool):
                 if not isinstance(value, bool):
                     raise ValueError(f"{f.name} must be true or false, got {value!r}")
+            elif isinstance(f.default, int):
+                if not isinstance(value, int) or isinstance(value, bool):
+                    raise ValueError(f"{f.name} must be a whole number, got {value!r}")
             else:
                 object.__setattr__(self, f.name, tuple(int(v) for v in value))
         if len(set(self.pool_after)) != 2 or not set(self.pool_after) <= {1, 2, 3}:
             raise ValueError(f"pool_after must name two of the bank convolutions 1, 2, 3; got {self.pool_after}")
+        kernel, stride = self.first_conv
+        if kernel < 1 or kernel % 2 == 0 or stride not in (1, 2):
+            raise ValueError(f"first_conv must be an odd kernel size and a stride of 1 or 2, got {self.first_conv}")
+        if not 8 <= self.view_size <= PATCH_SIZE or self.view_size % (4 * stride):
+            raise ValueError(
+                f"view_size must be 8 to {PATCH_SIZE} and a multiple of {4 * stride} (stride {stride} and two "
+                f"2x2 poolings), got {self.view_size}"
+            )
+
+    @property
+    def feature_side(self) -> int:
+        """Side of the bank's output maps: the views after the first stride and two 2x2 poolings."""
+        return self.view_size // self.first_conv[1] // 4
 
     def to_dict(self) -> dict:
-        """Lists of ints and a bool, as stored in checkpoints and the ONNX metadata ``cvmrdesc.architecture``."""
-        return {key: value if isinstance(value, bool) else list(value) for key, value in asdict(self).items()}
+        """Lists of ints, ints and a bool, as stored in checkpoints and the ONNX metadata ``cvmrdesc.architecture``."""
+        return {key: value if isinstance(value, (bool, int)) else list(value) for key, value in asdict(self).items()}
 
 
 def from_architecture(architecture: Mapping) -> MRDescNet:
@@ -113,6 +139,7 @@ class MRDescNet(nn.Module):
     memory traffic, measured 1.3x faster in onnxruntime on 2 cores), and two 2x2 max poolings down to
     8x8. The three 8x8 maps are concatenated along channels and passed through two conv layers (128 and
     64 features), flattened (64 x 8 x 8 = 4096) and a fully connected layer to ``DESCRIPTOR_SIZE``.
+    (The shipped network's sizes; :class:`Architecture` changes them, the views' side included.)
 
     Args:
         architecture: layer sizes and pooling positions (:class:`Architecture`).
@@ -124,16 +151,20 @@ class MRDescNet(nn.Module):
         c1, c2, c3 = architecture.bank_channels
         h1, h2 = architecture.head_channels
         layers: list[nn.Module] = []
-        for index, (cin, cout, kernel, stride) in enumerate(((1, c1, 5, 2), (c1, c2, 3, 1), (c2, c3, 3, 1)), start=1):
+        first = (1, c1, *architecture.first_conv)
+        for index, (cin, cout, kernel, stride) in enumerate((first, (c1, c2, 3, 1), (c2, c3, 3, 1)), start=1):
             layers += _conv(cin, cout, kernel, stride)
             if index in architecture.pool_after:
                 layers.append(nn.MaxPool2d(2))
         self.bank = nn.Sequential(*layers)
         k1, k2 = architecture.head_kernels
         self.head = nn.Sequential(*_conv(3 * c3, h1, k1), *_conv(h1, h2, k2), nn.Flatten())
-        self.fc = nn.Linear(h2 * (VIEW_SIZE // 8) ** 2, DESCRIPTOR_SIZE)
-        self.register_buffer("down", torch.from_numpy(resample_matrix(PATCH_SIZE, VIEW_SIZE)), persistent=False)
-        self.register_buffer("up", torch.from_numpy(resample_matrix(VIEW_SIZE // 2, VIEW_SIZE)), persistent=False)
+        self.fc = nn.Linear(h2 * architecture.feature_side**2, DESCRIPTOR_SIZE)
+        size = architecture.view_size
+        for extent in VIEW_EXTENTS:  # a view as large as its region is a plain crop
+            if extent != size:
+                resample = torch.from_numpy(resample_matrix(extent, size))
+                self.register_buffer(f"resample{extent}", resample, persistent=False)
 
     def architecture(self) -> dict:
         """The architecture as stored in checkpoints and ONNX metadata (:meth:`Architecture.to_dict`)."""
@@ -147,13 +178,15 @@ class MRDescNet(nn.Module):
         return (patches - mean) * torch.rsqrt(var + 1e-6)
 
     def views(self, patches: torch.Tensor) -> torch.Tensor:
-        """The three 64x64 views of normalised (B, 1, 96, 96) patches, stacked as (3B, 1, 64, 64)."""
-        lo, hi = (PATCH_SIZE - VIEW_SIZE) // 2, (PATCH_SIZE + VIEW_SIZE) // 2
-        q_lo, q_hi = (PATCH_SIZE - VIEW_SIZE // 2) // 2, (PATCH_SIZE + VIEW_SIZE // 2) // 2
-        whole = self.down @ patches @ self.down.T
-        centre = patches[:, :, lo:hi, lo:hi]
-        fine = self.up @ patches[:, :, q_lo:q_hi, q_lo:q_hi] @ self.up.T
-        return torch.cat([whole, centre, fine], dim=0)
+        """The three views of normalised (B, 1, 96, 96) patches: the whole patch, its centre 64 and its centre
+        32 pixels, each resampled to V = ``view_size``, stacked view-major as (3B, 1, V, V)."""
+        size, views = self.spec.view_size, []
+        for extent in VIEW_EXTENTS:
+            lo = (PATCH_SIZE - extent) // 2
+            region = patches if extent == PATCH_SIZE else patches[:, :, lo : lo + extent, lo : lo + extent]
+            resample = getattr(self, f"resample{extent}", None)
+            views.append(region if extent == size else resample @ region @ resample.T)
+        return torch.cat(views, dim=0)
 
     def forward(self, patches: torch.Tensor) -> torch.Tensor:
         """Describe patches.
@@ -167,7 +200,7 @@ class MRDescNet(nn.Module):
         """
         if patches.ndim != 4 or patches.shape[1:] != (1, PATCH_SIZE, PATCH_SIZE):
             raise ValueError(f"patches must be (B, 1, {PATCH_SIZE}, {PATCH_SIZE}), got {tuple(patches.shape)}")
-        features = self.bank(self.views(self.normalize(patches)))  # (3B, c3, 8, 8), view-major
-        features = features.unflatten(0, (3, -1)).transpose(0, 1).flatten(1, 2)  # (B, 3 * c3, 8, 8)
+        features = self.bank(self.views(self.normalize(patches)))  # (3B, c3, S, S), view-major
+        features = features.unflatten(0, (3, -1)).transpose(0, 1).flatten(1, 2)  # (B, 3 * c3, S, S)
         descriptors = self.fc(self.head(features))
         return nn.functional.normalize(descriptors, dim=1) if self.spec.unit_length else descriptors

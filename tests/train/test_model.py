@@ -66,3 +66,48 @@ def test_unit_length_descriptors_and_their_architecture_round_trip():
         plain = MRDescNet().eval()(torch.rand(5, 1, 96, 96) * 255).norm(dim=1)
     torch.testing.assert_close(norms, torch.ones(5))
     assert not torch.allclose(plain, torch.ones(5), atol=0.05)  # only the option makes them unit length
+
+
+def test_small_views_are_the_same_regions_at_32_pixels():
+    from train.model import Architecture
+
+    net = MRDescNet(Architecture(view_size=32, first_conv=(3, 1)))
+    ramp = torch.arange(96.0)[None, None, None, :].expand(2, 1, 96, 96)  # value = column index
+    whole, centre, fine = net.views(ramp).split(2)
+    assert whole.shape == centre.shape == fine.shape == (2, 1, 32, 32)
+    assert whole[0, 0, 0, 0] < 2 and whole[0, 0, 0, -1] > 93  # all 96 columns, a third of the pixels
+    assert 16 < centre[0, 0, 0, 0] < 17.5 and 78 < centre[0, 0, 0, -1] < 79  # the centre 64, halved
+    torch.testing.assert_close(fine, ramp[:, :, 32:64, 32:64])  # the centre 32 as it is
+    assert net.fc.in_features == 64 * 8 * 8  # 32 x 32 from the first conv, pooled twice, as the default's
+    with torch.no_grad():
+        assert net.eval()(torch.rand(3, 1, 96, 96)).shape == (3, DESCRIPTOR_SIZE)
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"first_conv": (4, 1)}, "first_conv must be an odd kernel"),
+        ({"first_conv": (3, 3)}, "first_conv must be an odd kernel"),
+        ({"view_size": 30}, "view_size must be 8 to 96 and a multiple of 8"),
+        ({"view_size": 36, "first_conv": (3, 1)}, None),
+        ({"view_size": 128}, "view_size must be 8 to 96"),
+        ({"view_size": 32.0}, "view_size must be a whole number"),
+        ({"view_size": True}, "view_size must be a whole number"),
+    ],
+)
+def test_view_size_and_first_conv_are_checked(change, message):
+    from train.model import Architecture, from_architecture
+
+    if message is None:
+        spec = Architecture(**change)
+        assert from_architecture(spec.to_dict()).spec == spec and spec.feature_side == 9
+    else:
+        with pytest.raises(ValueError, match=message):
+            Architecture(**change)
+
+
+def test_checkpoints_without_the_view_options_get_the_shipped_views():
+    from train.model import Architecture, from_architecture
+
+    recorded = {k: v for k, v in Architecture().to_dict().items() if k not in ("view_size", "first_conv")}
+    assert from_architecture(recorded).spec == Architecture()
