@@ -57,6 +57,8 @@ class MRDescExtractor:
             saturate: docs/MODEL.md, Precisions).
         max_anisotropy: affine shape normalisation of the support regions (see
             :class:`cvmrdesc.patches.PatchSampler`; 1 = square regions); the model's (its metadata) when None.
+        shape_iterations: Baumberg iterations of that shape estimate (>= 1); the model's when None (the
+            fast network runs one, its training patches had three: docs/MODEL.md).
         backend: ``"onnxruntime"``, or ``"openvino"`` (extra ``cvmrdesc[openvino]``; the same model file;
             with ``precision="auto"`` bfloat16 on CPUs with AMX, see :class:`cvmrdesc.runtime.OpenVINOSession`).
         variant: which shipped network (leave it out with ``model_path``): ``"standard"`` (the most correct
@@ -81,6 +83,7 @@ class MRDescExtractor:
         max_anisotropy: float | None = None,
         backend: str = "onnxruntime",
         variant: str = "standard",
+        shape_iterations: int | None = None,
     ):
         self.batch_size = check_integer("batch_size", batch_size, minimum=1)
         if not isinstance(oriented, (bool, np.bool_)):
@@ -91,6 +94,8 @@ class MRDescExtractor:
             support = check_real("support", support, "> 0", lambda v: v > 0)
         if max_anisotropy is not None:
             max_anisotropy = check_real("max_anisotropy", max_anisotropy, ">= 1", lambda v: v >= 1)
+        if shape_iterations is not None:
+            shape_iterations = check_integer("shape_iterations", shape_iterations, minimum=1)
         if detector is not None and not callable(getattr(detector, "detect", None)):
             raise TypeError(f"detector must be a cv2.Feature2D such as cv2.SIFT_create(), got {detector!r}")
         self.workers = check_threads(num_threads) or available_cores()
@@ -109,6 +114,7 @@ class MRDescExtractor:
         info = self._session.info
         self.support = support if support is not None else info.support
         self.max_anisotropy = max_anisotropy if max_anisotropy is not None else info.max_anisotropy
+        self.shape_iterations = shape_iterations if shape_iterations is not None else info.shape_iterations
         self.oriented = bool(oriented)
         self.fixed_size = fixed_size
         self.patch_size = info.patch_size
@@ -216,7 +222,9 @@ class MRDescExtractor:
 
     def patch_sampler(self, gray: np.ndarray) -> PatchSampler:
         """The sampler :meth:`compute` cuts support regions with, on an (H, W) float32 grey image."""
-        return PatchSampler(gray, self.support, self.oriented, self.patch_size, self.max_anisotropy)
+        return PatchSampler(
+            gray, self.support, self.oriented, self.patch_size, self.max_anisotropy, self.shape_iterations
+        )
 
     def detectAndCompute(
         self,

@@ -128,6 +128,9 @@ _SHAPE_DERIVATIVE = 1.0  # derivative sigma in units of sigma
 _SHAPE_INTEGRATION = 3.0  # integration-window sigma in units of sigma
 _SHAPE_KERNEL_RADIUS = 3  # grid pixels each side of the derivative kernels
 _SHAPE_CHUNK = 2048  # keypoints per estimation pass: bounds its memory (about 7 MB per grid stack)
+# Baumberg iterations of the training scenes (every shipped model's); a model's metadata may ask for fewer
+# at inference (``cvmrdesc.shape_iterations``, chosen on validation; docs/MODEL.md, Support region)
+SHAPE_ITERATIONS = 3
 
 
 def rotation_matrices(theta: np.ndarray | float) -> np.ndarray:
@@ -183,7 +186,7 @@ class PatchSampler:
             ellipse of the local second-moment matrix, area kept), its axis ratio capped at this value;
             1 keeps the square region.
         shape_iterations: Baumberg iterations of the shape estimate (>= 1); the shipped models were
-            trained with the default.
+            trained with the default, and each model's metadata says how many it runs with.
     """
 
     def __init__(
@@ -193,7 +196,7 @@ class PatchSampler:
         oriented: bool = True,
         patch_size: int = PATCH_SIZE,
         max_anisotropy: float = 1.0,
-        shape_iterations: int = 3,
+        shape_iterations: int = SHAPE_ITERATIONS,
     ):
         if gray.dtype != np.float32 or gray.ndim != 2:
             raise ValueError(f"gray must be (H, W) float32, got {gray.shape} {gray.dtype}")

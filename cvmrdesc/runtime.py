@@ -36,6 +36,7 @@ import numpy as np
 import onnxruntime as ort
 
 from cvmrdesc.cpu import int8_saturates
+from cvmrdesc.patches import SHAPE_ITERATIONS
 
 VARIANTS = {"standard": "mrdesc", "fast": "mrdesc-fast"}  # the shipped networks' file stems
 MODEL_SUFFIXES = {"fp32": "", "fp16": "-fp16", "int8": "-int8"}  # each network's files, by precision
@@ -175,6 +176,9 @@ class ModelInfo:
         metadata: every ``cvmrdesc.*`` entry, JSON values decoded.
         max_anisotropy: affine shape normalisation the model was trained with (1 = none; models from
             before it lack the entry).
+        shape_iterations: Baumberg iterations of the affine shape estimate at inference, chosen on
+            validation (models without the entry run the :data:`cvmrdesc.patches.SHAPE_ITERATIONS` they
+            were trained with).
     """
 
     version: str
@@ -183,6 +187,7 @@ class ModelInfo:
     descriptor_size: int
     metadata: dict
     max_anisotropy: float = 1.0
+    shape_iterations: int = SHAPE_ITERATIONS
 
 
 def default_providers() -> list[str]:
@@ -315,6 +320,7 @@ class DescriptorSession:
             self._entry(meta, "descriptor_size", int),
             meta,
             self._entry({"max_anisotropy": 1.0, **meta}, "max_anisotropy", float),
+            self._entry({"shape_iterations": SHAPE_ITERATIONS, **meta}, "shape_iterations", int),
         )
         if info.max_anisotropy < 1:
             raise ValueError(f"{self.path}: metadata {META_PREFIX}max_anisotropy = {info.max_anisotropy} is below 1")

@@ -34,8 +34,9 @@ from torch import nn
 import cvmrdesc
 from cvmrdesc.cpu import int8_saturates
 from cvmrdesc.files import atomic_file, check_output
-from cvmrdesc.patches import PATCH_SIZE, PatchSampler, keypoint_geometry, to_gray_float
+from cvmrdesc.patches import PATCH_SIZE, SHAPE_ITERATIONS, PatchSampler, keypoint_geometry, to_gray_float
 from cvmrdesc.runtime import META_PREFIX, MODEL_SUFFIXES, unfused_int8
+from train import cli
 from train.checkpoint import CheckpointError, file_sha256, load_weights
 from train.data.ps import read_ps
 from train.losses import DEFAULT_LOSS, MARGINS
@@ -188,9 +189,16 @@ def calibration_patches(
     return patches[pick].astype(np.float32) / 255
 
 
-def model_metadata(ckpt: dict, model: MRDescNet, support: float | None = None, recipe: Recipe | None = None) -> dict:
+def model_metadata(
+    ckpt: dict,
+    model: MRDescNet,
+    support: float | None = None,
+    recipe: Recipe | None = None,
+    shape_iterations: int | None = None,
+) -> dict:
     """What the runtime and the model card need; ``support`` overrides the training one (the support the
-    scenes were cut at), when chosen by measurement on validation data. Scene names only, no paths."""
+    scenes were cut at) and ``shape_iterations`` the training patches' Baumberg iterations, each when chosen
+    by measurement on validation data. Scene names only, no paths."""
     config = ckpt["config"]
     training_support = ckpt.get("support", config.get("support"))
     sampling = config.get("sampling", config.get("recipe", ""))  # "recipe" in checkpoints from before
@@ -201,6 +209,7 @@ def model_metadata(ckpt: dict, model: MRDescNet, support: float | None = None, r
         "support": support or training_support,
         "training_support": training_support,
         "max_anisotropy": ckpt.get("max_anisotropy", 1.0),
+        "shape_iterations": shape_iterations or SHAPE_ITERATIONS,
         "descriptor_size": DESCRIPTOR_SIZE,
         "architecture": model.architecture(),
         "recipe": recipe.name if recipe else None,
@@ -293,6 +302,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tolerance", type=float, default=1e-4, help="largest relative parity error of fp32")
     p.add_argument("--calibration", help="PS scene whose patches calibrate int8 (default: a scikit-image photo)")
     p.add_argument("--recipe", choices=sorted(RECIPES), help="the recipe the checkpoint was made by (metadata)")
+    p.add_argument(
+        "--shape-iterations",
+        type=cli.count,
+        help=f"Baumberg iterations of the shape estimate at inference (default: {SHAPE_ITERATIONS}, as in training)",
+    )
 
 
 def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
@@ -312,7 +326,7 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
         p.error(str(error))
     except RuntimeError as error:  # load_state_dict: weights of another architecture
         p.error(f"{args.checkpoint}: weights do not fit the architecture of its config ({error})")
-    metadata = model_metadata(ckpt, model, args.support, RECIPES.get(args.recipe))
+    metadata = model_metadata(ckpt, model, args.support, RECIPES.get(args.recipe), args.shape_iterations)
     metadata["checkpoint_sha256"] = file_sha256(args.checkpoint)
     tolerances = {"fp32": args.tolerance, **TOLERANCES}
     # all three are written beside their targets under temporary names and moved in only when every check passed

@@ -115,12 +115,12 @@ def training(run: str, scenes: list[str], validation: str, options: str) -> Stag
     return Stage(command, ("{work}/runs/" + run + "/result.json",))
 
 
-def export(name: str, run: str, calibration: str, stem: str = "mrdesc") -> Stage:
+def export(name: str, run: str, calibration: str, stem: str = "mrdesc", options: str = "") -> Stage:
     """The fp32, fp16 and int8 models of run ``run``'s ``best.pt`` in ``WORK/models/NAME``, named as the
-    package ships them (``STEM.onnx``, ``STEM-fp16.onnx``, ``STEM-int8.onnx``)."""
+    package ships them (``STEM.onnx``, ``STEM-fp16.onnx``, ``STEM-int8.onnx``), with the export's ``options``."""
     out = "{work}/models/" + name + "/" + stem
     command = ("export", "--checkpoint", "{work}/runs/" + run + "/best.pt", "--out", out + ".onnx")
-    command += ("--calibration", _scene(calibration), "--recipe", name)
+    command += ("--calibration", _scene(calibration), "--recipe", name, *shlex.split(options))
     return Stage(command, tuple(out + suffix + ".onnx" for suffix in MODEL_SUFFIXES.values()))
 
 
@@ -234,7 +234,8 @@ RECIPES = {
                 TRAIN_050,
                 EXPORT_050,
                 TRAIN_FAST_050,
-                export("mrdesc-fast-0.5.0", "fast-distill", "photos-tilt-aa3", "mrdesc-fast"),
+                # one shape iteration at inference: validation 0.534 against 0.531 with three
+                export("mrdesc-fast-0.5.0", "fast-distill", "photos-tilt-aa3", "mrdesc-fast", "--shape-iterations 1"),
             ),
             "a third of 0.5.0's multiply-adds, 80 minutes from scratch with 0.5.0 as teacher beside the triplet loss",
         ),

@@ -8,7 +8,7 @@ import pytest
 
 from cvmrdesc import MRDescExtractor
 from cvmrdesc.matching import mutual_nearest
-from cvmrdesc.patches import keypoint_geometry, to_gray_float
+from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
 from cvmrdesc.runtime import default_model_path
 from tests.helpers import warp_about_centre
 from train.geometry import corner_error
@@ -119,6 +119,8 @@ def test_bad_inputs(extractor, image, keypoints, error, message):
         ({"fixed_size": "48"}, TypeError),
         ({"max_anisotropy": 0.5}, ValueError),
         ({"max_anisotropy": float("nan")}, ValueError),
+        ({"shape_iterations": 0}, ValueError),
+        ({"shape_iterations": 1.0}, TypeError),
         ({"oriented": "no"}, TypeError),
         ({"oriented": None}, TypeError),
         ({"detector": "sift"}, TypeError),
@@ -205,7 +207,10 @@ def _edited_model(tmp_path, **entries):
     model = onnx.load(str(default_model_path()))
     for prop in model.metadata_props:
         if prop.key.removeprefix("cvmrdesc.") in entries:
-            prop.value = entries[prop.key.removeprefix("cvmrdesc.")]
+            prop.value = entries.pop(prop.key.removeprefix("cvmrdesc."))
+    for key, value in entries.items():  # entries the file lacks
+        prop = model.metadata_props.add()
+        prop.key, prop.value = "cvmrdesc." + key, value
     path = tmp_path / "edited.onnx"
     onnx.save(model, str(path))
     return path
@@ -218,6 +223,8 @@ def _edited_model(tmp_path, **entries):
         ({"support": '"wide"'}, "edited.onnx: metadata cvmrdesc.support = 'wide' is not a positive float"),
         ({"patch_size": "96.5"}, "cvmrdesc.patch_size = 96.5 is not a positive int"),
         ({"max_anisotropy": "-3"}, "cvmrdesc.max_anisotropy = -3"),
+        ({"shape_iterations": "1.5"}, "cvmrdesc.shape_iterations = 1.5 is not a positive int"),
+        ({"shape_iterations": "0"}, "cvmrdesc.shape_iterations = 0 is not a positive int"),
     ],
 )
 def test_inconsistent_model_metadata_fails_at_load_naming_file_and_key(tmp_path, entries, message):
@@ -332,3 +339,22 @@ def test_fixed_size_ignores_keypoint_size(photo):
     a = [cv2.KeyPoint(200, 200, 3, 10)]
     b = [cv2.KeyPoint(200, 200, 30, 70)]
     np.testing.assert_allclose(fixed.compute(photo, a)[1], fixed.compute(photo, b)[1], rtol=1e-5, atol=1e-6)
+
+
+def test_each_network_cuts_patches_with_its_own_shape_iterations(photo):
+    """The fast network's metadata asks for one Baumberg iteration, the standard one's has none (three, as
+    its training patches); an explicit option overrides either, and the patches follow it."""
+    fast = MRDescExtractor.create(variant="fast", precision="fp32", num_threads=1)
+    standard = MRDescExtractor.create(precision="fp32", num_threads=1)
+    assert fast.model_info.shape_iterations == fast.patch_sampler(to_gray_float(photo)).shape_iterations == 1
+    assert "shape_iterations" not in standard.model_info.metadata
+    assert standard.model_info.shape_iterations == standard.patch_sampler(to_gray_float(photo)).shape_iterations == 3
+    keypoints = cv2.SIFT_create(30).detect(photo, None)
+    three = MRDescExtractor.create(variant="fast", precision="fp32", num_threads=1, shape_iterations=3)
+    assert three.shape_iterations == 3
+    gray = to_gray_float(photo)
+    geometry = keypoint_geometry(keypoints)
+    for extractor, iterations in ((fast, 1), (three, 3)):
+        patches = PatchSampler(gray, 9.0, max_anisotropy=3.0, shape_iterations=iterations)(geometry)
+        np.testing.assert_allclose(extractor.compute(photo, keypoints)[1], fast.session.run(patches), atol=1e-5)
+    assert np.abs(three.compute(photo, keypoints)[1] - fast.compute(photo, keypoints)[1]).max() > 1e-3

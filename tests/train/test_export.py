@@ -33,6 +33,9 @@ def test_export_parity_and_metadata_round_trip(tmp_path, photo):
     assert parity(model, path, patches) < 1e-4
     info = DescriptorSession(path).info
     assert info.support == 11.0 and info.metadata["training_steps"] == 5
+    assert info.shape_iterations == 3  # the training patches' unless the export is told otherwise
+    export(model, tmp_path / "one.onnx", model_metadata(ckpt, model, shape_iterations=1))
+    assert DescriptorSession(tmp_path / "one.onnx").info.shape_iterations == 1
     assert info.metadata["architecture"]["pool_after"] == [2, 3]
     json.dumps(info.metadata)
     # the runtime takes its support region from the file
@@ -150,6 +153,12 @@ def test_export_cli_replaces_the_models_only_with_overwrite_and_after_every_chec
     for name, precision in zip(names, ("fp32", "fp16", "int8")):
         info = DescriptorSession(models / name).info
         assert info.metadata["precision"] == precision and info.support == 9.0 and info.metadata["training_steps"] == 3
+        assert info.shape_iterations == 3
+    with pytest.raises(SystemExit) as exit_info:
+        train_command([*command, "--overwrite", "--shape-iterations", "0"])
+    assert exit_info.value.code == 2 and "--shape-iterations" in capsys.readouterr().err
+    train_command([*command, "--overwrite", "--shape-iterations", "1"])  # chosen on validation: in all three
+    assert {DescriptorSession(models / name).info.shape_iterations for name in names} == {1}
 
 
 def test_metadata_has_the_version_and_the_recipe_without_paths(tmp_path):
