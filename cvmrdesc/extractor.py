@@ -10,7 +10,15 @@ import cv2
 import numpy as np
 
 from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
-from cvmrdesc.runtime import DescriptorSession, available_cores, check_integer, check_real, check_threads, open_session
+from cvmrdesc.runtime import (
+    DescriptorSession,
+    available_cores,
+    check_integer,
+    check_real,
+    check_shape_iterations,
+    check_threads,
+    open_session,
+)
 
 # keypoints per unit of work of compute() (a multiple of the batch size): each chunk's affine shapes are
 # estimated in one vectorised pass, then its batches sampled and described (128 to 1,024 measured alike)
@@ -57,12 +65,13 @@ class MRDescExtractor:
             saturate: docs/MODEL.md, Precisions).
         max_anisotropy: affine shape normalisation of the support regions (see
             :class:`cvmrdesc.patches.PatchSampler`; 1 = square regions); the model's (its metadata) when None.
-        shape_iterations: Baumberg iterations of that shape estimate (>= 1); the model's when None (the
-            fast network runs one, its training patches had three: docs/MODEL.md).
         backend: ``"onnxruntime"``, or ``"openvino"`` (extra ``cvmrdesc[openvino]``; the same model file;
             with ``precision="auto"`` bfloat16 on CPUs with AMX, see :class:`cvmrdesc.runtime.OpenVINOSession`).
         variant: which shipped network (leave it out with ``model_path``): ``"standard"`` (the most correct
             matches) or ``"fast"`` (a third of the multiply-adds, distilled from it; docs/MODEL.md).
+        shape_iterations: Baumberg iterations of the affine shape estimate (1 to 10; no effect with
+            ``max_anisotropy`` 1); the model's (its metadata) when None: 1 for the fast network, 3 for the
+            standard one, the iterations of their training patches (docs/MODEL.md, "Shape iterations").
 
     Raises:
         TypeError, ValueError: an option of the wrong type or out of range (the message names it);
@@ -95,7 +104,7 @@ class MRDescExtractor:
         if max_anisotropy is not None:
             max_anisotropy = check_real("max_anisotropy", max_anisotropy, ">= 1", lambda v: v >= 1)
         if shape_iterations is not None:
-            shape_iterations = check_integer("shape_iterations", shape_iterations, minimum=1)
+            shape_iterations = check_shape_iterations(shape_iterations)
         if detector is not None and not callable(getattr(detector, "detect", None)):
             raise TypeError(f"detector must be a cv2.Feature2D such as cv2.SIFT_create(), got {detector!r}")
         self.workers = check_threads(num_threads) or available_cores()

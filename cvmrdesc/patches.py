@@ -1,7 +1,8 @@
 """The one patch sampler: OpenCV keypoints -> square support regions.
 
 Training (``train/``) and inference (:class:`cvmrdesc.MRDescExtractor`) both cut patches here, so the
-network always sees the same geometry, interpolation and border handling.
+network always sees the same geometry, interpolation and border handling (a model may run fewer affine
+shape iterations than its training patches had, where validation chose it: ``shape_iterations``).
 
 Geometry: patch pixel ``(u, v)`` (integer, ``0 <= u, v < size``) maps to the image point
 
@@ -128,8 +129,8 @@ _SHAPE_DERIVATIVE = 1.0  # derivative sigma in units of sigma
 _SHAPE_INTEGRATION = 3.0  # integration-window sigma in units of sigma
 _SHAPE_KERNEL_RADIUS = 3  # grid pixels each side of the derivative kernels
 _SHAPE_CHUNK = 2048  # keypoints per estimation pass: bounds its memory (about 7 MB per grid stack)
-# Baumberg iterations of the training scenes (every shipped model's); a model's metadata may ask for fewer
-# at inference (``cvmrdesc.shape_iterations``, chosen on validation; docs/MODEL.md, Support region)
+# Baumberg iterations of the training scenes (every shipped model's); a model's metadata may ask for others
+# at inference (``cvmrdesc.shape_iterations``, chosen on validation; docs/MODEL.md, "Shape iterations")
 SHAPE_ITERATIONS = 3
 
 

@@ -42,6 +42,7 @@ VARIANTS = {"standard": "mrdesc", "fast": "mrdesc-fast"}  # the shipped networks
 MODEL_SUFFIXES = {"fp32": "", "fp16": "-fp16", "int8": "-int8"}  # each network's files, by precision
 PRECISIONS = ("auto", *MODEL_SUFFIXES)
 META_PREFIX = "cvmrdesc."
+MAX_SHAPE_ITERATIONS = 10  # a bound, so a model file cannot stall compute() with a huge count
 UNFUSED_INT8 = "session.disable_quant_qdq"  # onnxruntime's session option that keeps QDQ nodes unfused
 _PACKAGE = str(Path(__file__).parent) + os.sep  # the separator: not a sibling folder named cvmrdesc-...
 
@@ -53,6 +54,15 @@ def check_integer(name: str, value: object, minimum: int) -> int:
     if value < minimum:
         raise ValueError(f"{name} must be >= {minimum}, got {value}")
     return int(value)
+
+
+def check_shape_iterations(value: object, name: str = "shape_iterations") -> int:
+    """``value`` as a count of Baumberg iterations (1 to :data:`MAX_SHAPE_ITERATIONS`), or a TypeError /
+    ValueError naming ``name``."""
+    value = check_integer(name, value, minimum=1)
+    if value > MAX_SHAPE_ITERATIONS:
+        raise ValueError(f"{name} must be at most {MAX_SHAPE_ITERATIONS}, got {value}")
+    return value
 
 
 def check_real(name: str, value: object, rule: str, accept: Callable[[float], bool]) -> float:
@@ -324,6 +334,11 @@ class DescriptorSession:
         )
         if info.max_anisotropy < 1:
             raise ValueError(f"{self.path}: metadata {META_PREFIX}max_anisotropy = {info.max_anisotropy} is below 1")
+        if info.shape_iterations > MAX_SHAPE_ITERATIONS:
+            raise ValueError(
+                f"{self.path}: metadata {META_PREFIX}shape_iterations = {info.shape_iterations} is above "
+                f"{MAX_SHAPE_ITERATIONS}"
+            )
         shape = self.session.get_inputs()[0].shape
         if list(shape[1:]) != [1, info.patch_size, info.patch_size]:
             raise ValueError(f"{self.path}: input shape {shape} does not match patch_size {info.patch_size}")

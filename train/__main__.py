@@ -21,6 +21,7 @@ import shlex
 import sys
 from pathlib import Path
 
+from cvmrdesc.patches import SHAPE_ITERATIONS
 from train import cli, export, onnx_import, recipes, training
 from train.checkpoint import file_sha256
 from train.data import recut, sfm, single_image
@@ -98,13 +99,17 @@ def _trained_as(args, result_json: Path) -> bool:
 
 
 def _exported_as(args, models: list[Path]) -> bool:
-    """Every model records the recipe ``args`` name and the SHA-256 of the checkpoint as it is now."""
+    """Every model records the recipe ``args`` name, the SHA-256 of the checkpoint as it is now and the shape
+    iterations ``args`` ask for."""
     if not Path(args.checkpoint).is_file():
         return False
     digest = file_sha256(args.checkpoint)
+    iterations = args.shape_iterations or SHAPE_ITERATIONS
     for path in models:
         metadata = export.read_metadata(path)
         if metadata.get("recipe") != args.recipe or metadata.get("checkpoint_sha256") != digest:
+            return False
+        if metadata.get("shape_iterations", SHAPE_ITERATIONS) != iterations:
             return False
     return True
 

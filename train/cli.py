@@ -52,13 +52,6 @@ def seed() -> argparse.ArgumentParser:
     return p
 
 
-def count(text: str) -> int:
-    """argparse type: a whole number above 0."""
-    if not text.isdigit() or int(text) < 1:
-        raise argparse.ArgumentTypeError(f"expected a whole number above 0, got {text!r}")
-    return int(text)
-
-
 def _flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 

@@ -35,8 +35,7 @@ import cvmrdesc
 from cvmrdesc.cpu import int8_saturates
 from cvmrdesc.files import atomic_file, check_output
 from cvmrdesc.patches import PATCH_SIZE, SHAPE_ITERATIONS, PatchSampler, keypoint_geometry, to_gray_float
-from cvmrdesc.runtime import META_PREFIX, MODEL_SUFFIXES, unfused_int8
-from train import cli
+from cvmrdesc.runtime import META_PREFIX, MODEL_SUFFIXES, check_shape_iterations, unfused_int8
 from train.checkpoint import CheckpointError, file_sha256, load_weights
 from train.data.ps import read_ps
 from train.losses import DEFAULT_LOSS, MARGINS
@@ -197,8 +196,13 @@ def model_metadata(
     shape_iterations: int | None = None,
 ) -> dict:
     """What the runtime and the model card need; ``support`` overrides the training one (the support the
-    scenes were cut at) and ``shape_iterations`` the training patches' Baumberg iterations, each when chosen
-    by measurement on validation data. Scene names only, no paths."""
+    scenes were cut at) and ``shape_iterations`` the training patches' Baumberg iterations (or those of the
+    model a checkpoint was imported from), each when chosen by measurement on validation data. Scene names
+    only, no paths.
+
+    Raises:
+        TypeError, ValueError: ``shape_iterations`` is no count from 1 to 10.
+    """
     config = ckpt["config"]
     training_support = ckpt.get("support", config.get("support"))
     sampling = config.get("sampling", config.get("recipe", ""))  # "recipe" in checkpoints from before
@@ -209,7 +213,9 @@ def model_metadata(
         "support": support or training_support,
         "training_support": training_support,
         "max_anisotropy": ckpt.get("max_anisotropy", 1.0),
-        "shape_iterations": shape_iterations or SHAPE_ITERATIONS,
+        "shape_iterations": check_shape_iterations(
+            config.get("shape_iterations", SHAPE_ITERATIONS) if shape_iterations is None else shape_iterations
+        ),
         "descriptor_size": DESCRIPTOR_SIZE,
         "architecture": model.architecture(),
         "recipe": recipe.name if recipe else None,
@@ -304,7 +310,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--recipe", choices=sorted(RECIPES), help="the recipe the checkpoint was made by (metadata)")
     p.add_argument(
         "--shape-iterations",
-        type=cli.count,
+        type=int,
         help=f"Baumberg iterations of the shape estimate at inference (default: {SHAPE_ITERATIONS}, as in training)",
     )
 
@@ -318,6 +324,8 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
         model, ckpt = load_checkpoint(args.checkpoint)
         if args.recipe:
             check_recipe(ckpt, RECIPES[args.recipe])
+        if args.shape_iterations is not None:
+            check_shape_iterations(args.shape_iterations, "--shape-iterations")
         if args.calibration:
             read_ps(args.calibration)
         for target in targets.values():

@@ -8,6 +8,7 @@ the intensity normalisation and the three views too and training and inference c
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields
 
@@ -38,6 +39,10 @@ def resample_matrix(src: int, dst: int) -> np.ndarray:
         edge = np.clip(centres, 0, src - 1)
         weights = np.clip(1.0 - np.abs(np.arange(src)[None, :] - edge[:, None]), 0.0, None)
     return (weights / weights.sum(axis=1, keepdims=True)).astype(np.float32)
+
+
+def _whole(value: object) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
 
 
 def _conv(cin: int, cout: int, kernel: int, stride: int = 1) -> list[nn.Module]:
@@ -92,9 +97,12 @@ class Architecture:
                 if not isinstance(value, bool):
                     raise ValueError(f"{f.name} must be true or false, got {value!r}")
             elif isinstance(f.default, int):
-                if not isinstance(value, int) or isinstance(value, bool):
+                if not _whole(value):
                     raise ValueError(f"{f.name} must be a whole number, got {value!r}")
+                object.__setattr__(self, f.name, int(value))
             else:
+                if not (isinstance(value, (tuple, list)) and len(value) == len(f.default) and all(map(_whole, value))):
+                    raise ValueError(f"{f.name} must be {len(f.default)} whole numbers, got {value!r}")
                 object.__setattr__(self, f.name, tuple(int(v) for v in value))
         if len(set(self.pool_after)) != 2 or not set(self.pool_after) <= {1, 2, 3}:
             raise ValueError(f"pool_after must name two of the bank convolutions 1, 2, 3; got {self.pool_after}")

@@ -114,6 +114,7 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
         "architecture": net.architecture(),
         "support": info.support,
         "max_anisotropy": info.max_anisotropy,
+        "shape_iterations": info.shape_iterations,  # an inference setting, kept by a re-export
         "loss": info.metadata.get("loss", DEFAULT_LOSS),  # what a fine-tune and a re-export carry on with
     }
     with atomic_file(args.out, args.overwrite) as partial:

@@ -121,6 +121,8 @@ def test_bad_inputs(extractor, image, keypoints, error, message):
         ({"max_anisotropy": float("nan")}, ValueError),
         ({"shape_iterations": 0}, ValueError),
         ({"shape_iterations": 1.0}, TypeError),
+        ({"shape_iterations": True}, TypeError),
+        ({"shape_iterations": 11}, ValueError),
         ({"oriented": "no"}, TypeError),
         ({"oriented": None}, TypeError),
         ({"detector": "sift"}, TypeError),
@@ -225,6 +227,7 @@ def _edited_model(tmp_path, **entries):
         ({"max_anisotropy": "-3"}, "cvmrdesc.max_anisotropy = -3"),
         ({"shape_iterations": "1.5"}, "cvmrdesc.shape_iterations = 1.5 is not a positive int"),
         ({"shape_iterations": "0"}, "cvmrdesc.shape_iterations = 0 is not a positive int"),
+        ({"shape_iterations": "1e9"}, "cvmrdesc.shape_iterations = 1000000000 is above 10"),
     ],
 )
 def test_inconsistent_model_metadata_fails_at_load_naming_file_and_key(tmp_path, entries, message):
@@ -347,7 +350,6 @@ def test_each_network_cuts_patches_with_its_own_shape_iterations(photo):
     fast = MRDescExtractor.create(variant="fast", precision="fp32", num_threads=1)
     standard = MRDescExtractor.create(precision="fp32", num_threads=1)
     assert fast.model_info.shape_iterations == fast.patch_sampler(to_gray_float(photo)).shape_iterations == 1
-    assert "shape_iterations" not in standard.model_info.metadata
     assert standard.model_info.shape_iterations == standard.patch_sampler(to_gray_float(photo)).shape_iterations == 3
     keypoints = cv2.SIFT_create(30).detect(photo, None)
     three = MRDescExtractor.create(variant="fast", precision="fp32", num_threads=1, shape_iterations=3)

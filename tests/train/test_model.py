@@ -93,6 +93,10 @@ def test_small_views_are_the_same_regions_at_32_pixels():
         ({"view_size": 128}, "view_size must be 8 to 96"),
         ({"view_size": 32.0}, "view_size must be a whole number"),
         ({"view_size": True}, "view_size must be a whole number"),
+        ({"first_conv": (3,)}, "first_conv must be 2 whole numbers"),
+        ({"first_conv": (3.7, 1)}, "first_conv must be 2 whole numbers"),
+        ({"first_conv": (3, True)}, "first_conv must be 2 whole numbers"),
+        ({"first_conv": 3}, "first_conv must be 2 whole numbers"),
     ],
 )
 def test_view_size_and_first_conv_are_checked(change, message):
