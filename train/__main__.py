@@ -160,7 +160,7 @@ def parser() -> argparse.ArgumentParser:
     _command(commands, "import-onnx", onnx_import, "a trainable checkpoint of an exported model", [cli.overwrite()])
     evaluate = commands.add_parser("evaluate", help="evaluate descriptors (homography, pairs, reconstruct)")
     tasks = evaluate.add_subparsers(title="tasks", required=True, metavar="TASK")
-    describing = [cli.describers(), cli.support(), cli.max_anisotropy(), cli.overwrite()]
+    describing = [cli.describers(), cli.support(), cli.max_anisotropy(), cli.shape_iterations(), cli.overwrite()]
     _command(tasks, "homography", homography, "matching score on homography sequences", describing)
     _command(tasks, "pairs", pairs, "FPR95 and ROC on labelled patch pairs", [cli.describers(), cli.overwrite()])
     _command(tasks, "reconstruct", reconstruct, "COLMAP reconstruction of Strecha-layout scenes", describing)

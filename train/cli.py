@@ -30,6 +30,15 @@ def max_anisotropy(default: float | None = None, unset: str = "the model's") -> 
     return p
 
 
+def shape_iterations() -> argparse.ArgumentParser:
+    """``--shape-iterations``: Baumberg iterations of MRDesc's affine shape estimate (default: the model's)."""
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument(
+        "--shape-iterations", type=int, help="Baumberg iterations of the affine shape estimate (default: the model's)"
+    )
+    return p
+
+
 def describers() -> argparse.ArgumentParser:
     """``--model`` and ``--weights-dir``: where the evaluated descriptors' weights come from."""
     p = argparse.ArgumentParser(add_help=False)

@@ -93,6 +93,7 @@ def test_homography_cli_on_a_generated_sequence(tmp_path, photo):
 
 
 def test_registry_passes_the_patch_geometry_to_mrdesc(photo):
+    """max_anisotropy and shape_iterations reach the extractor of every MRDesc describer."""
     from cvmrdesc import MRDescExtractor
     from train.evaluate.descriptors import make
 
@@ -110,6 +111,12 @@ def test_registry_passes_the_patch_geometry_to_mrdesc(photo):
             extractor = MRDescExtractor.create(precision=precision, max_anisotropy=2.5, variant=variant)
         np.testing.assert_allclose(shaped, extractor.compute(photo, keypoints)[1], atol=1e-5)
         assert np.abs(square - shaped).max() > 1e-3
+        twice = make(name, shape_iterations=2)(photo, keypoints)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            extractor = MRDescExtractor.create(precision=precision, shape_iterations=2, variant=variant)
+        np.testing.assert_allclose(twice, extractor.compute(photo, keypoints)[1], atol=1e-5)
+        assert np.abs(twice - make(name)(photo, keypoints)).max() > 1e-3  # the model's own count differs from 2
 
 
 @pytest.mark.parametrize("name", ["mrdesc", "mrdesc-int8"])

@@ -3,9 +3,9 @@
 (:func:`make_patches`, patch-pair evaluation).
 
 Adding a descriptor is one factory decorated with :func:`register` (and :func:`register_patches`); each
-factory takes the options it needs from ``model_path``, ``support``, ``max_anisotropy``, ``weights_dir``
-and ignores the others. torch and onnxruntime are imported by the factories that need them, so that
-the registry itself loads without the ``train`` extra.
+factory takes the options it needs from ``model_path``, ``support``, ``max_anisotropy``,
+``shape_iterations``, ``weights_dir`` and ignores the others. torch and onnxruntime are imported by the
+factories that need them, so that the registry itself loads without the ``train`` extra.
 """
 
 from __future__ import annotations
@@ -106,35 +106,34 @@ def _compute(feature: cv2.Feature2D) -> Describe:
     return describe
 
 
-def _mrdesc(
-    precision: str, model_path: str | None, support: float | None, max_anisotropy: float | None, variant: str
-) -> Describe:
+PATCH_OPTIONS = ("support", "max_anisotropy", "shape_iterations")  # MRDesc's, None: the model's
+
+
+def _patch_options(options: dict) -> dict:
+    return {key: options.get(key) for key in PATCH_OPTIONS}
+
+
+def _mrdesc(precision: str, model_path: str | None, variant: str, options: dict) -> Describe:
     """An MRDesc extractor at a fixed ``precision``, whatever the providers, so figures do not depend on the
-    machine (int8 unfused where its fused kernels saturate)."""
+    machine (int8 unfused where its fused kernels saturate), with the :data:`PATCH_OPTIONS` of ``options``."""
     from cvmrdesc import MRDescExtractor
 
     with _unfused_int8_quietly():
         extractor = MRDescExtractor.create(
-            model_path=model_path, support=support, precision=precision, max_anisotropy=max_anisotropy, variant=variant
+            model_path=model_path, precision=precision, variant=variant, **_patch_options(options)
         )
     return _compute(extractor)
 
 
 @register("mrdesc")
-def mrdesc(
-    model_path: str | None = None,
-    support: float | None = None,
-    max_anisotropy: float | None = None,
-    variant: str = "standard",
-    **_,
-) -> Describe:
-    return _mrdesc("fp32", model_path, support, max_anisotropy, variant)
+def mrdesc(model_path: str | None = None, variant: str = "standard", **options) -> Describe:
+    return _mrdesc("fp32", model_path, variant, options)
 
 
 @register("mrdesc-fast")
-def mrdesc_fast(support: float | None = None, max_anisotropy: float | None = None, **_) -> Describe:
+def mrdesc_fast(model_path: str | None = None, **options) -> Describe:
     """The shipped fast network (``variant="fast"``), fp32 like ``mrdesc``; ``--model`` goes to ``mrdesc``."""
-    return mrdesc(support=support, max_anisotropy=max_anisotropy, variant="fast")
+    return mrdesc(**options, variant="fast")
 
 
 @contextlib.contextmanager
@@ -149,31 +148,24 @@ def _unfused_int8_quietly() -> Iterator[None]:
 
 
 @register("mrdesc-int8")
-def mrdesc_int8(
-    model_path: str | None = None,
-    support: float | None = None,
-    max_anisotropy: float | None = None,
-    variant: str = "standard",
-    **_,
-) -> Describe:
+def mrdesc_int8(model_path: str | None = None, variant: str = "standard", **options) -> Describe:
     """The statically quantized sibling (``precision="int8"``): the shipped one, or the ``model_path`` model.
     Where the CPU's fused int8 kernels saturate it runs unfused (:func:`cvmrdesc.runtime.unfused_int8`)."""
-    return _mrdesc("int8", model_path, support, max_anisotropy, variant)
+    return _mrdesc("int8", model_path, variant, options)
 
 
 @register("mrdesc-fast-int8")
-def mrdesc_fast_int8(support: float | None = None, max_anisotropy: float | None = None, **_) -> Describe:
+def mrdesc_fast_int8(model_path: str | None = None, **options) -> Describe:
     """The fast network's int8 file, as ``mrdesc-int8``; ``--model`` goes to ``mrdesc-int8``."""
-    return mrdesc_int8(support=support, max_anisotropy=max_anisotropy, variant="fast")
+    return mrdesc_int8(**options, variant="fast")
 
 
 @register("mrdesc-openvino")
-def mrdesc_openvino(support: float | None = None, max_anisotropy: float | None = None, **_) -> Describe:
+def mrdesc_openvino(**options) -> Describe:
     """The shipped fp32 model on OpenVINO at its own arithmetic (bfloat16 on CPUs with AMX)."""
     from cvmrdesc import MRDescExtractor
 
-    extractor = MRDescExtractor.create(backend="openvino", support=support, max_anisotropy=max_anisotropy)
-    return _compute(extractor)
+    return _compute(MRDescExtractor.create(backend="openvino", **_patch_options(options)))
 
 
 @register("sift")
