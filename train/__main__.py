@@ -99,8 +99,8 @@ def _trained_as(args, result_json: Path) -> bool:
 
 
 def _exported_as(args, models: list[Path]) -> bool:
-    """Every model records the recipe ``args`` name, the SHA-256 of the checkpoint as it is now and the shape
-    iterations ``args`` ask for."""
+    """Every model records the recipe ``args`` name, the SHA-256 of the checkpoint as it is now, and the shape
+    iterations and the support (where given) ``args`` ask for."""
     if not Path(args.checkpoint).is_file():
         return False
     digest = file_sha256(args.checkpoint)
@@ -110,6 +110,8 @@ def _exported_as(args, models: list[Path]) -> bool:
         if metadata.get("recipe") != args.recipe or metadata.get("checkpoint_sha256") != digest:
             return False
         if metadata.get("shape_iterations", SHAPE_ITERATIONS) != iterations:
+            return False
+        if args.support is not None and metadata.get("support") != args.support:
             return False
     return True
 

@@ -204,7 +204,7 @@ def model_metadata(
         TypeError, ValueError: ``shape_iterations`` is no count from 1 to 10.
     """
     config = ckpt["config"]
-    training_support = ckpt.get("support", config.get("support"))
+    training_support = ckpt.get("support", config.get("support"))  # config: imports by older code
     sampling = config.get("sampling", config.get("recipe", ""))  # "recipe" in checkpoints from before
     loss = config.get("loss", DEFAULT_LOSS)
     return {
@@ -212,7 +212,7 @@ def model_metadata(
         "patch_size": PATCH_SIZE,
         "support": support or training_support,
         "training_support": training_support,
-        "max_anisotropy": ckpt.get("max_anisotropy", 1.0),
+        "max_anisotropy": ckpt.get("max_anisotropy", config.get("max_anisotropy", 1.0)),
         "shape_iterations": check_shape_iterations(
             config.get("shape_iterations", SHAPE_ITERATIONS) if shape_iterations is None else shape_iterations
         ),

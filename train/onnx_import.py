@@ -112,12 +112,12 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     net = network_from_onnx(args.model, patches)
     config = {
         "architecture": net.architecture(),
-        "support": info.support,
-        "max_anisotropy": info.max_anisotropy,
         "shape_iterations": info.shape_iterations,  # an inference setting, kept by a re-export
         "loss": info.metadata.get("loss", DEFAULT_LOSS),  # what a fine-tune and a re-export carry on with
     }
     with atomic_file(args.out, args.overwrite) as partial:
         source = f"{args.model.name} {info.version}"
-        torch.save({"model": net.state_dict(), "config": config, "source": source}, partial)
+        # the patch geometry where a trained checkpoint has it, so a re-export and a resumed run read it there
+        geometry = {"support": info.support, "max_anisotropy": info.max_anisotropy}
+        torch.save({"model": net.state_dict(), "config": config, **geometry, "source": source}, partial)
     print(f"wrote {args.out}: MRDesc {info.version} with rebuilt batch norms, {len(patches)} calibration patches")

@@ -16,7 +16,7 @@ from tests.helpers import REPO, train_command
 from train.__main__ import parser, run_recipe, stage_complete
 from train.cli import add_dataclass_arguments, dataclass_from_arguments
 from train.model import Architecture, MRDescNet
-from train.recipes import MULTIVIEW, RECIPES, VALIDATION
+from train.recipes import MULTIVIEW, RECIPES, VALIDATION, Stage
 from train.training import TrainConfig, check_options
 
 COMMANDS = ("scene", "recut", "train", "export", "evaluate", "bench", "recipe")
@@ -210,10 +210,10 @@ def test_recipe_export_stage_is_done_only_for_the_current_checkpoint(tmp_path):
     models = [Path(out.format(data=data, work=work)) for out in stage.outputs]
     models[0].parent.mkdir(parents=True)
 
-    def write(recipe: str, digest: str) -> None:
+    def write(recipe: str, digest: str, **metadata) -> None:
         for path in models:
             onnx.save(helper.make_model(graph), str(path))
-            _write_metadata(path, {"recipe": recipe, "checkpoint_sha256": digest})
+            _write_metadata(path, {"recipe": recipe, "checkpoint_sha256": digest, **metadata})
 
     write("mrdesc-0.2.0", file_sha256(checkpoint))
     assert stage_complete(stage, data, work)
@@ -222,6 +222,11 @@ def test_recipe_export_stage_is_done_only_for_the_current_checkpoint(tmp_path):
     write("mrdesc-0.2.0", file_sha256(checkpoint))
     checkpoint.write_bytes(b"weights of a rerun")  # exported from an earlier best.pt
     assert not stage_complete(stage, data, work)
+    write("mrdesc-0.2.0", file_sha256(checkpoint))
+    with_support = Stage((*stage.command, "--support", "7"), stage.outputs)
+    assert not stage_complete(with_support, data, work)  # the models keep the training support
+    write("mrdesc-0.2.0", file_sha256(checkpoint), support=7.0)
+    assert stage_complete(with_support, data, work)
 
 
 def test_recipe_stops_on_a_missing_data_folder_before_the_first_stage(tmp_path, capsys, monkeypatch):

@@ -54,5 +54,8 @@ def test_a_unit_length_triplet_model_is_rebuilt_with_its_normalisation_and_loss(
         ours = net.eval()(torch.from_numpy(patches[:16, None])).numpy()
     assert net.spec.unit_length and np.abs(ours - reference).max() < 1e-4
     main(["import-onnx", str(path), "--out", str(tmp_path / "unit.pt")])
-    config = load_weights(tmp_path / "unit.pt", keys=("config",))["config"]
-    assert config["loss"] == "triplet" and config["architecture"]["unit_length"] is True
+    imported = load_weights(tmp_path / "unit.pt", keys=("config", "support", "max_anisotropy"))
+    assert imported["config"]["loss"] == "triplet" and imported["config"]["architecture"]["unit_length"] is True
+    # a re-export keeps the patch geometry the model was trained on
+    again = model_metadata(imported, net)
+    assert (again["support"], again["max_anisotropy"]) == (9.0, 3.0)
