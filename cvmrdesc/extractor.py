@@ -68,7 +68,7 @@ class MRDescExtractor:
         backend: ``"onnxruntime"``, or ``"openvino"`` (extra ``cvmrdesc[openvino]``; the same model file;
             with ``precision="auto"`` bfloat16 on CPUs with AMX, see :class:`cvmrdesc.runtime.OpenVINOSession`).
         variant: which shipped network (leave it out with ``model_path``): ``"standard"`` (the most correct
-            matches) or ``"fast"`` (a third of the multiply-adds, distilled from it; docs/MODEL.md).
+            matches) or ``"fast"`` (a quarter of the multiply-adds, distilled from it; docs/MODEL.md).
         shape_iterations: Baumberg iterations of the affine shape estimate (1 to 10; no effect with
             ``max_anisotropy`` 1); the model's (its metadata) when None: 1 for the fast network, 3 for the
             standard one, the iterations of their training patches (docs/MODEL.md, "Shape iterations").

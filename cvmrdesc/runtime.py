@@ -4,7 +4,7 @@ The exported model carries what inference needs (patch size, support factor, des
 version) in its ONNX metadata, so the runtime never hard-codes the training set-up.
 
 The package ships two networks (``variant``): ``standard``, the most correct matches, and ``fast``, a
-network of a third of the multiply-adds distilled from it (docs/MODEL.md). Each comes three times, all
+network of a quarter of the multiply-adds distilled from it (docs/MODEL.md). Each comes three times, all
 with float32 input and output: ``mrdesc.onnx`` (fp32), ``mrdesc-fp16.onnx`` (fp16 weights and
 arithmetic, for GPUs) and ``mrdesc-int8.onnx`` (statically quantized, QDQ); ``mrdesc-fast*.onnx``
 likewise. ``precision="auto"`` takes fp16 under the CUDA provider; under the CPU provider it times fp32

@@ -184,17 +184,26 @@ TRAIN_050 = training(
 
 EXPORT_050 = export("mrdesc-0.5.0", "triplet-scratch", "photos-tilt-aa3")
 
+FAST_NETWORK = "--bank-channels 8 16 32 --head-channels 64 32 --head-kernels 1 1"
+
+
+def fast_distill(run: str, network: str, minutes: int) -> Stage:
+    """A fast network trained on 0.5.0's scenes with 0.5.0's descriptors as a second target."""
+    return training(
+        run,
+        ["photos-tilt-aa3", *(name + "-aa3" for name in MULTIVIEW_050)],
+        VALIDATION + "-aa3",
+        f"--loss triplet --unit-length {network} --teacher {{work}}/models/mrdesc-0.5.0/mrdesc.onnx"
+        " --distill-weight 1 --in-batch-pairs 1024 --lr 1e-3 --select matching-score --val-pairs 48 --threads 2"
+        f" --epoch-batches 200 --minutes {minutes}",
+    )
+
+
 # the fast network: a third of 0.5.0's multiply-adds (a bank of 8, 16 and 32 channels, a 1x1 head of 64 and
-# 32), trained on 0.5.0's data with 0.5.0's descriptors as a second target (the shipped one distilled the
-# packaged 0.5.0 model; a rebuild distils its own)
-TRAIN_FAST_050 = training(
-    "fast-distill",
-    ["photos-tilt-aa3", *(name + "-aa3" for name in MULTIVIEW_050)],
-    VALIDATION + "-aa3",
-    "--loss triplet --unit-length --bank-channels 8 16 32 --head-channels 64 32 --head-kernels 1 1"
-    " --teacher {work}/models/mrdesc-0.5.0/mrdesc.onnx --distill-weight 1 --in-batch-pairs 1024 --lr 1e-3"
-    " --select matching-score --val-pairs 48 --threads 2 --epoch-batches 200 --minutes 80",
-)
+# 32); the shipped ones distilled the packaged 0.5.0 model, a rebuild distils its own
+TRAIN_FAST_050 = fast_distill("fast-distill", FAST_NETWORK, 80)
+# fast-0.5.1: its three views at 32 x 32 and a 3x3 stride-1 first convolution (1.3x the inference speed)
+TRAIN_FAST_051 = fast_distill("fast32-distill", FAST_NETWORK + " --view-size 32 --first-conv 3 1", 70)
 
 RECIPES = {
     recipe.name: recipe
@@ -238,6 +247,19 @@ RECIPES = {
                 export("mrdesc-fast-0.5.0", "fast-distill", "photos-tilt-aa3", "mrdesc-fast", "--shape-iterations 1"),
             ),
             "a third of 0.5.0's multiply-adds, 80 minutes from scratch with 0.5.0 as teacher beside the triplet loss",
+        ),
+        Recipe(
+            "mrdesc-fast-0.5.1",
+            "fast-0.5.1",
+            (
+                *SCENES_050,
+                TRAIN_050,
+                EXPORT_050,
+                TRAIN_FAST_051,
+                # one shape iteration at inference: validation 0.535 against 0.530 with three
+                export("mrdesc-fast-0.5.1", "fast32-distill", "photos-tilt-aa3", "mrdesc-fast", "--shape-iterations 1"),
+            ),
+            "fast-0.5.0 with 32 x 32 views and a 3x3 first convolution, 70 minutes with 0.5.0 as teacher",
         ),
     )
 }

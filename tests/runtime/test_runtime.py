@@ -28,14 +28,14 @@ def test_shipped_model_metadata(variant):
 @pytest.mark.parametrize("variant", VARIANTS)
 @pytest.mark.parametrize("precision", ["fp16", "int8"])
 def test_shipped_precisions_agree_with_fp32(precision, variant):
-    patches = np.random.default_rng(0).random((16, 96, 96), np.float32)
-    reference = DescriptorSession(precision="fp32", num_threads=1, variant=variant).run(patches)
+    fp32 = DescriptorSession(precision="fp32", num_threads=1, variant=variant)
+    patches = real_patches(fp32.info.support, 256, fp32.info.max_anisotropy)  # the export's parity check
+    reference = fp32.run(patches)
     session = DescriptorSession(precision=precision, num_threads=1, variant=variant)
     assert session.path == default_model_path(precision, variant) and session.info.metadata["precision"] == precision
     out = session.run(patches)
-    assert out.shape == (16, 128) and out.dtype == np.float32
-    tolerance = {"fp16": 1e-2, "int8": 0.1}[precision]
-    assert np.abs(out - reference).max() / np.abs(reference).max() < tolerance
+    assert out.shape == (256, 128) and out.dtype == np.float32
+    assert np.abs(out - reference).max() / np.abs(reference).max() < TOLERANCES[precision]
 
 
 def test_the_variants_are_different_networks_and_an_unknown_one_is_refused():
