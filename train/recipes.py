@@ -187,23 +187,22 @@ EXPORT_050 = export("mrdesc-0.5.0", "triplet-scratch", "photos-tilt-aa3")
 FAST_NETWORK = "--bank-channels 8 16 32 --head-channels 64 32 --head-kernels 1 1"
 
 
-def fast_distill(run: str, network: str, minutes: int) -> Stage:
-    """A fast network trained on 0.5.0's scenes with 0.5.0's descriptors as a second target."""
-    return training(
+def fast_recipe(version: str, run: str, network: str, minutes: int, summary: str) -> Recipe:
+    """0.5.0's chain, then a fast ``network`` trained on its scenes with 0.5.0's descriptors as a second
+    target, exported to run one shape iteration (validation: 0.534 against 0.531 with three for fast-0.5.0,
+    0.535 against 0.530 for fast-0.5.1)."""
+    name = "mrdesc-" + version
+    distill = training(
         run,
-        ["photos-tilt-aa3", *(name + "-aa3" for name in MULTIVIEW_050)],
+        ["photos-tilt-aa3", *(scene + "-aa3" for scene in MULTIVIEW_050)],
         VALIDATION + "-aa3",
         f"--loss triplet --unit-length {network} --teacher {{work}}/models/mrdesc-0.5.0/mrdesc.onnx"
         " --distill-weight 1 --in-batch-pairs 1024 --lr 1e-3 --select matching-score --val-pairs 48 --threads 2"
         f" --epoch-batches 200 --minutes {minutes}",
     )
+    fast_export = export(name, run, "photos-tilt-aa3", "mrdesc-fast", "--shape-iterations 1")
+    return Recipe(name, version, (*SCENES_050, TRAIN_050, EXPORT_050, distill, fast_export), summary)
 
-
-# the fast network: a third of 0.5.0's multiply-adds (a bank of 8, 16 and 32 channels, a 1x1 head of 64 and
-# 32); the shipped ones distilled the packaged 0.5.0 model, a rebuild distils its own
-TRAIN_FAST_050 = fast_distill("fast-distill", FAST_NETWORK, 80)
-# fast-0.5.1: its three views at 32 x 32 and a 3x3 stride-1 first convolution (1.3x the inference speed)
-TRAIN_FAST_051 = fast_distill("fast32-distill", FAST_NETWORK + " --view-size 32 --first-conv 3 1", 70)
 
 RECIPES = {
     recipe.name: recipe
@@ -235,30 +234,21 @@ RECIPES = {
             (*SCENES_050, TRAIN_050, EXPORT_050),
             "HardNet's triplet loss on unit-length descriptors, 1,024-pair batches, 120 minutes from scratch",
         ),
-        Recipe(
-            "mrdesc-fast-0.5.0",
+        # a third of 0.5.0's multiply-adds (a bank of 8, 16 and 32 channels, a 1x1 head of 64 and 32); the
+        # shipped fast models distilled the packaged 0.5.0 model, a rebuild distils its own
+        fast_recipe(
             "fast-0.5.0",
-            (
-                *SCENES_050,
-                TRAIN_050,
-                EXPORT_050,
-                TRAIN_FAST_050,
-                # one shape iteration at inference: validation 0.534 against 0.531 with three
-                export("mrdesc-fast-0.5.0", "fast-distill", "photos-tilt-aa3", "mrdesc-fast", "--shape-iterations 1"),
-            ),
+            "fast-distill",
+            FAST_NETWORK,
+            80,
             "a third of 0.5.0's multiply-adds, 80 minutes from scratch with 0.5.0 as teacher beside the triplet loss",
         ),
-        Recipe(
-            "mrdesc-fast-0.5.1",
+        # its three views at 32 x 32 and a 3x3 stride-1 first convolution (1.3x the inference speed)
+        fast_recipe(
             "fast-0.5.1",
-            (
-                *SCENES_050,
-                TRAIN_050,
-                EXPORT_050,
-                TRAIN_FAST_051,
-                # one shape iteration at inference: validation 0.535 against 0.530 with three
-                export("mrdesc-fast-0.5.1", "fast32-distill", "photos-tilt-aa3", "mrdesc-fast", "--shape-iterations 1"),
-            ),
+            "fast32-distill",
+            FAST_NETWORK + " --view-size 32 --first-conv 3 1",
+            70,
             "fast-0.5.0 with 32 x 32 views and a 3x3 first convolution, 70 minutes with 0.5.0 as teacher",
         ),
     )
