@@ -446,6 +446,9 @@ def map_images(
         options.random_seed = seed
         # multithreaded bundle adjustment sums in a timing-dependent order, which changes which points survive
         options.num_threads = 1
+        # the structure-less fallback of pycolmap 4.2.1 re-registered two of lund's images in turn for 13
+        # minutes (2026-12-18; COLMAP PR #4152 gives it a trial limit); without it lund maps in 4 minutes
+        options.structure_less_registration_fallback = False
         models = pycolmap.incremental_mapping(database_path, image_dir, models_dir, options)
     else:
         options = pycolmap.GlobalPipelineOptions()
