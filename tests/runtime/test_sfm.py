@@ -436,3 +436,19 @@ def test_help_shows_the_pipeline_defaults_without_pycolmap_installed():
     shown, conf = " ".join(done.stdout.split()), sfm.DEFAULT_CONF
     for value in (*conf["extract"].values(), *conf["match"].values(), *conf["reconstruct"].values()):
         assert value is None or f"(default {value}" in shown
+
+
+def test_incremental_mapping_runs_without_the_structure_less_fallback(tmp_path, monkeypatch):
+    """pycolmap 4.2.1's structure-less fallback re-registered two of lund's images in turn for 13 minutes
+    (docs/MODEL.md, Training data): the mapper every pipeline shares must leave it off."""
+    seen = {}
+
+    def mapping(database_path, image_dir, models_dir, options):
+        seen["options"] = options
+        return {}
+
+    monkeypatch.setattr(pycolmap, "incremental_mapping", mapping)
+    model = sfm.map_images(tmp_path / "database.db", tmp_path, tmp_path, "incremental", seed=3)
+    assert model.num_reg_images() == 0  # no model: an empty reconstruction, not None
+    assert seen["options"].structure_less_registration_fallback is False
+    assert seen["options"].random_seed == 3
