@@ -174,9 +174,10 @@ SCENES_050 = (
     *(sfm_scene(name, "--max-anisotropy 3", "-aa3") for name in (*MULTIVIEW_050, VALIDATION)),
     PHOTOS_TILT_AA3,
 )
+TRAINING_SCENES_050 = ["photos-tilt-aa3", *(name + "-aa3" for name in MULTIVIEW_050)]
 TRAIN_050 = training(
     "triplet-scratch",
-    ["photos-tilt-aa3", *(name + "-aa3" for name in MULTIVIEW_050)],
+    TRAINING_SCENES_050,
     VALIDATION + "-aa3",
     "--loss triplet --unit-length --in-batch-pairs 1024 --lr 1e-3 --select matching-score --val-pairs 48"
     " --threads 2 --epoch-batches 200 --minutes 120",
@@ -194,7 +195,7 @@ def fast_recipe(version: str, run: str, network: str, minutes: int, summary: str
     name = "mrdesc-" + version
     distill = training(
         run,
-        ["photos-tilt-aa3", *(scene + "-aa3" for scene in MULTIVIEW_050)],
+        TRAINING_SCENES_050,
         VALIDATION + "-aa3",
         f"--loss triplet --unit-length {network} --teacher {{work}}/models/mrdesc-0.5.0/mrdesc.onnx"
         " --distill-weight 1 --in-batch-pairs 1024 --lr 1e-3 --select matching-score --val-pairs 48 --threads 2"
