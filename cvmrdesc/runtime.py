@@ -223,10 +223,14 @@ def unfused_int8(options: ort.SessionOptions) -> ort.SessionOptions:
 
 def _caller_outside_package() -> int:
     """The ``stacklevel`` of the first caller outside cvmrdesc, for the function that warns: the warning then
-    names the user's line, whichever of the package's entry points was called."""
+    names the user's line, whichever of the package's entry points was called. Under ``python -m cvmrdesc``
+    the package is the program and the first caller outside it is runpy, so the package's outermost line is
+    named instead."""
     frame, level = sys._getframe(2), 2
     while frame is not None and frame.f_code.co_filename.startswith(_PACKAGE):
         frame, level = frame.f_back, level + 1
+    if frame is not None and frame.f_globals.get("__name__") == "runpy":
+        level -= 1
     return level
 
 

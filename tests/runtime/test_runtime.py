@@ -1,4 +1,5 @@
 import warnings
+from pathlib import Path
 
 import numpy as np
 import onnx
@@ -101,6 +102,24 @@ def test_without_vnni_auto_is_fp32_untimed_and_int8_asked_for_warns(monkeypatch)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         DescriptorSession(precision="int8", num_threads=1)
+
+
+def test_a_warning_under_python_m_names_the_package_line_not_runpys():
+    # python -m cvmrdesc: runpy calls __main__.py, whose call into the package warns
+    main = str(Path(runtime.__file__).parent / "__main__.py")
+    package: dict = {"__name__": "cvmrdesc.__main__", "runtime": runtime, "warnings": warnings}
+    source = (
+        "def warn():\n    warnings.warn('x', stacklevel=runtime._caller_outside_package())\n\ndef main():\n    warn()\n"
+    )
+    exec(compile(source, main, "exec"), package)
+    runpy: dict = {"__name__": "runpy", "main": package["main"]}
+    exec(compile("def run_module():\n    main()\n", "<frozen runpy>", "exec"), runpy)
+    with pytest.warns(UserWarning) as record:
+        runpy["run_module"]()
+    assert (record[0].filename, record[0].lineno) == (main, 5)  # main()'s call, not runpy's line
+    with pytest.warns(UserWarning) as record:
+        package["main"]()  # called from here, outside the package: this line is named
+    assert record[0].filename == __file__
 
 
 @pytest.mark.parametrize("variant", ["standard", "fast"])
