@@ -140,6 +140,20 @@ def rotation_matrices(theta: np.ndarray | float) -> np.ndarray:
     return np.stack([np.stack([cos, -sin], -1), np.stack([sin, cos], -1)], -2)
 
 
+def normalised_angles(theta: np.ndarray, shapes: np.ndarray) -> np.ndarray:
+    """(N,) keypoint directions (radians, image) -> (N,) radians of the same directions in each region's
+    affine-normalised frame (``shapes``: (N, 2, 2) rows of :meth:`PatchSampler.affine_shapes`)."""
+    direction = np.linalg.solve(shapes, np.stack([np.cos(theta), np.sin(theta)], -1)[..., None])[..., 0]
+    return np.arctan2(direction[:, 1], direction[:, 0])
+
+
+def image_angles(omega: np.ndarray, shapes: np.ndarray) -> np.ndarray:
+    """The inverse of :func:`normalised_angles`: (N,) radians in the normalised frames -> (N,) radians in
+    the image."""
+    direction = (shapes @ np.stack([np.cos(omega), np.sin(omega)], -1)[..., None])[..., 0]
+    return np.arctan2(direction[:, 1], direction[:, 0])
+
+
 def symmetric_eigen(matrices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Eigen-decomposition of (N, 2, 2) symmetric positive definite matrices, in closed form.
 
@@ -355,7 +369,6 @@ class PatchSampler:
                     f"shapes must be ({len(geometry)}, 2, 2) for {len(geometry)} keypoints, got {shapes.shape}"
                 )
             # keep the keypoint direction: the patch x axis maps onto (cos theta, sin theta) in the image
-            direction = np.linalg.solve(shapes, np.stack([np.cos(theta), np.sin(theta)], -1)[..., None])[..., 0]
-            linear = shapes @ rotation_matrices(np.arctan2(direction[:, 1], direction[:, 0]))
+            linear = shapes @ rotation_matrices(normalised_angles(theta, shapes))
         scale = self.support * size / self.patch_size  # image pixels per patch pixel
         return self._warp(x, y, scale[:, None, None] * linear, self.patch_size)

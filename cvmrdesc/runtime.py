@@ -167,7 +167,7 @@ def fastest_cpu_precision(options: ort.SessionOptions, providers: list[str], var
 
 
 def _time_cpu_precisions(options: ort.SessionOptions, providers: list[str], variant: str) -> str:
-    sessions = {p: _open(default_model_path(p, variant), options, providers) for p in ("fp32", "int8")}
+    sessions = {p: load_onnx(default_model_path(p, variant), options, providers) for p in ("fp32", "int8")}
     size = int(sessions["fp32"].get_inputs()[0].shape[-1])
     patches = np.random.default_rng(0).random((_TIMING_PATCHES, 1, size, size), dtype=np.float32)
     seconds = {precision: _seconds_per_batch(session, patches) for precision, session in sessions.items()}
@@ -234,11 +234,24 @@ def _caller_outside_package() -> int:
     return level
 
 
-def _open(path: Path, options: ort.SessionOptions, providers: list[str]) -> ort.InferenceSession:
+def load_onnx(path: Path, options: ort.SessionOptions, providers: list[str]) -> ort.InferenceSession:
+    """An onnxruntime session of ``path``; a file onnxruntime cannot load is a ValueError naming it."""
     try:
         return ort.InferenceSession(str(path), options, providers=providers)
     except Exception as error:  # onnxruntime raises its own unexported types for bad files
         raise ValueError(f"{path} is not an ONNX model onnxruntime can load: {error}") from error
+
+
+def model_metadata(session: ort.InferenceSession) -> dict:
+    """A model's ``cvmrdesc.*`` metadata, the prefix removed, JSON values decoded (others kept as text)."""
+    meta = {}
+    for key, value in session.get_modelmeta().custom_metadata_map.items():
+        if key.startswith(META_PREFIX):
+            try:
+                meta[key[len(META_PREFIX) :]] = json.loads(value)
+            except json.JSONDecodeError:
+                meta[key[len(META_PREFIX) :]] = value
+    return meta
 
 
 class DescriptorSession:
@@ -296,11 +309,11 @@ class DescriptorSession:
         if model_path is None and precision == "auto" and providers[0] == "CPUExecutionProvider":
             resolved = fastest_cpu_precision(options, providers, variant)
             path = default_model_path(resolved, variant)
-        self.session = _open(path, options, providers)
+        self.session = load_onnx(path, options, providers)
         if model_path is None and precision == "auto" and self.session.get_providers()[0] != providers[0]:
             # the CUDA provider was asked for but did not load: the CPU runs the fp32 model instead
             resolved, path = "fp32", default_model_path("fp32", variant)
-            self.session = _open(path, options, providers)
+            self.session = load_onnx(path, options, providers)
         self.path, self.precision = path, resolved
         self.info = self._read_info()
         on_cpu = self.providers[0] == "CPUExecutionProvider"
@@ -316,14 +329,7 @@ class DescriptorSession:
         self._check_output()
 
     def _read_info(self) -> ModelInfo:
-        raw = self.session.get_modelmeta().custom_metadata_map
-        meta = {}
-        for key, value in raw.items():
-            if key.startswith(META_PREFIX):
-                try:
-                    meta[key[len(META_PREFIX) :]] = json.loads(value)
-                except json.JSONDecodeError:
-                    meta[key[len(META_PREFIX) :]] = value
+        meta = model_metadata(self.session)
         missing = {"version", "patch_size", "support", "descriptor_size"} - meta.keys()
         if missing:
             raise ValueError(f"{self.path} is not a cvmrdesc model: metadata lacks {sorted(missing)}")

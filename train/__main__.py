@@ -5,7 +5,8 @@
 - ``train``: train MRDescNet on PS scenes (one option per :class:`train.training.TrainConfig` field);
 - ``export``: ONNX models (fp32, fp16, int8) of a checkpoint, parity-checked;
 - ``import-onnx``: the reverse, a checkpoint to fine-tune from an exported model (its batch norms rebuilt);
-- ``evaluate homography|pairs|reconstruct``: matching score, FPR95, COLMAP reconstruction;
+- ``evaluate homography|photos|pairs|reconstruct``: matching score (sequences, warped held-out photos), FPR95,
+  COLMAP reconstruction;
 - ``bench``: benchmarks/bench_compute.py's throughput and memory figures (from the repository root);
 - ``recipe NAME``: rebuild a shipped model end to end (:mod:`train.recipes`), resuming where it stopped.
 
@@ -25,7 +26,7 @@ from cvmrdesc.patches import SHAPE_ITERATIONS
 from train import cli, export, onnx_import, recipes, training
 from train.checkpoint import file_sha256
 from train.data import recut, sfm, single_image
-from train.evaluate import homography, pairs, reconstruct
+from train.evaluate import homography, pairs, photos, reconstruct
 
 
 def _command(subparsers, name: str, module, help: str, parents: list) -> None:
@@ -160,10 +161,17 @@ def parser() -> argparse.ArgumentParser:
         [cli.support(None, "the training one"), cli.overwrite()],
     )
     _command(commands, "import-onnx", onnx_import, "a trainable checkpoint of an exported model", [cli.overwrite()])
-    evaluate = commands.add_parser("evaluate", help="evaluate descriptors (homography, pairs, reconstruct)")
+    evaluate = commands.add_parser("evaluate", help="evaluate descriptors (homography, photos, pairs, reconstruct)")
     tasks = evaluate.add_subparsers(title="tasks", required=True, metavar="TASK")
     describing = [cli.describers(), cli.support(), cli.max_anisotropy(), cli.shape_iterations(), cli.overwrite()]
     _command(tasks, "homography", homography, "matching score on homography sequences", describing)
+    _command(
+        tasks,
+        "photos",
+        photos,
+        "matching score on warped held-out photos (training's validation)",
+        [*describing, cli.seed()],
+    )
     _command(tasks, "pairs", pairs, "FPR95 and ROC on labelled patch pairs", [cli.describers(), cli.overwrite()])
     _command(tasks, "reconstruct", reconstruct, "COLMAP reconstruction of Strecha-layout scenes", describing)
     bench = commands.add_parser(

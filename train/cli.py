@@ -54,10 +54,10 @@ def overwrite() -> argparse.ArgumentParser:
     return p
 
 
-def seed() -> argparse.ArgumentParser:
+def seed(default: int = 0) -> argparse.ArgumentParser:
     """``--seed``: what fixes every random choice of a command."""
     p = argparse.ArgumentParser(add_help=False)
-    p.add_argument("--seed", type=int, default=0, help="fixes every random choice (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=default, help="fixes every random choice (default: %(default)s)")
     return p
 
 

@@ -115,35 +115,47 @@ class _Half(nn.Module):
         return self.model(patches.half()).float()
 
 
-def export(model: MRDescNet, out: str | Path, metadata: dict, half: bool = False) -> None:
-    """Write ``model`` as ONNX (input ``patches`` N x 1 x 96 x 96 float32, output ``descriptors`` N x 128
-    float32), fp16 inside when ``half``."""
+def export_graph(
+    model: nn.Module, out: str | Path, metadata: dict, patch_size: int, names: tuple[str, str], doc: str
+) -> None:
+    """Write ``model`` as ONNX: input ``names[0]`` (n, 1, patch_size, patch_size) float32, output ``names[1]``
+    (n, ...), a dynamic batch, and its ``cvmrdesc.*`` metadata (checked by onnx)."""
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    example = torch.zeros(2, 1, PATCH_SIZE, PATCH_SIZE)
+    example = torch.zeros(2, 1, patch_size, patch_size)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # tracer warnings about the shape check, which holds at export
         torch.onnx.export(
-            _Half(model.eval()) if half else model.eval(),
+            model,
             (example,),
             str(out),
-            input_names=["patches"],
-            output_names=["descriptors"],
-            dynamic_axes={"patches": {0: "n"}, "descriptors": {0: "n"}},
+            input_names=[names[0]],
+            output_names=[names[1]],
+            dynamic_axes={names[0]: {0: "n"}, names[1]: {0: "n"}},
             opset_version=17,
             dynamo=False,
         )
-    _write_metadata(out, metadata)
+    _write_metadata(out, metadata, doc)
 
 
-def _write_metadata(path: Path, metadata: dict) -> None:
+def export(model: MRDescNet, out: str | Path, metadata: dict, half: bool = False) -> None:
+    """Write ``model`` as ONNX (input ``patches`` N x 1 x 96 x 96 float32, output ``descriptors`` N x 128
+    float32), fp16 inside when ``half``."""
+    graph = _Half(model.eval()) if half else model.eval()
+    export_graph(graph, out, metadata, PATCH_SIZE, ("patches", "descriptors"), _DESCRIPTOR_DOC)
+
+
+_DESCRIPTOR_DOC = "cvmrdesc multi-resolution descriptor (Mitra et al.)"
+
+
+def _write_metadata(path: Path, metadata: dict, doc: str = _DESCRIPTOR_DOC) -> None:
     """Replace the ``cvmrdesc.*`` metadata of an ONNX file (values JSON-encoded) and check the model."""
     proto = onnx.load(str(path))
     del proto.metadata_props[:]
     for key, value in metadata.items():
         entry = proto.metadata_props.add()
         entry.key, entry.value = META_PREFIX + key, json.dumps(value)
-    proto.doc_string = "cvmrdesc multi-resolution descriptor (Mitra et al.)"
+    proto.doc_string = doc
     onnx.checker.check_model(proto)
     onnx.save(proto, str(path))
 

@@ -160,28 +160,34 @@ def scene_geometry(folders: list[str]) -> tuple[float, float]:
     return geometries.pop()
 
 
-def validation_photos(config: TrainConfig) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """(source, warped, H) triples of the held-out photos, fixed by the seed, warped by ``VALIDATION_WARP``.
+def held_out_warps(
+    photos: str | Path, every: int, max_side: int, count: int, seed: int
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(source, warped, H) triples of the first ``count`` photos held out by ``every`` (at most ``max_side``
+    pixels), each warped once by ``VALIDATION_WARP`` with photometric noise, fixed by ``seed``."""
+    _, held_out = holdout_split(list_images(photos), every)
+    pairs = []
+    for i, path in enumerate(held_out[:count]):
+        image = load_gray(path, max_side)
+        if image is None:
+            continue
+        rng = np.random.default_rng([seed, 10**6 + i])
+        H = random_homography(rng, image.shape[1], image.shape[0], **VALIDATION_WARP)
+        warped = photometric_noise(rng, cv2.warpPerspective(image, H, image.shape[::-1]))
+        pairs.append((image, warped, H))
+    return pairs
 
-    The hold-out rule and photo size are those the single-image training scene was built with (its
-    ``scene.json``), so validation never sees a training photo.
-    """
+
+def validation_photos(config: TrainConfig) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """:func:`held_out_warps` of the held-out photos, with the hold-out rule and photo size the
+    single-image training scene was built with (its ``scene.json``), so validation never sees a training
+    photo."""
     if not config.val_photos:
         return []
     single = [info for info in map(SceneInfo.read, config.scenes) if info.kind == "single-image"]
     every = single[0].holdout_every if single else config.holdout_every
     max_side = single[0].max_side if single else config.max_side
-    _, held_out = holdout_split(list_images(config.val_photos), every)
-    pairs = []
-    for i, path in enumerate(held_out[: config.val_pairs]):
-        image = load_gray(path, max_side)
-        if image is None:
-            continue
-        rng = np.random.default_rng([config.seed, 10**6 + i])
-        H = random_homography(rng, image.shape[1], image.shape[0], **VALIDATION_WARP)
-        warped = photometric_noise(rng, cv2.warpPerspective(image, H, image.shape[::-1]))
-        pairs.append((image, warped, H))
-    return pairs
+    return held_out_warps(config.val_photos, every, max_side, config.val_pairs, config.seed)
 
 
 def matching_score(

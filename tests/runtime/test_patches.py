@@ -2,7 +2,16 @@ import cv2
 import numpy as np
 import pytest
 
-from cvmrdesc.patches import PATCH_SIZE, PatchSampler, keypoint_geometry, symmetric_eigen, to_gray_float
+from cvmrdesc.patches import (
+    PATCH_SIZE,
+    PatchSampler,
+    image_angles,
+    keypoint_geometry,
+    normalised_angles,
+    rotation_matrices,
+    symmetric_eigen,
+    to_gray_float,
+)
 
 
 def test_to_gray_float_depths_and_channels(photo):
@@ -202,3 +211,14 @@ def test_precomputed_shapes_and_iterations_are_checked(photo):
         sampler(geo, sampler.affine_shapes(geo[:1]))
     with pytest.raises(ValueError, match="shape_iterations"):
         PatchSampler(gray, 9, max_anisotropy=3, shape_iterations=0)
+
+
+def test_normalised_and_image_angles_are_inverse_and_plain_for_round_regions():
+    rng = np.random.default_rng(3)
+    stretch = np.diag([1.6, 1 / 1.6])
+    turn = rotation_matrices(rng.uniform(0, np.pi, 50))
+    shapes = turn @ stretch @ turn.transpose(0, 2, 1)  # symmetric, determinant 1
+    theta = rng.uniform(-np.pi, np.pi, 50)
+    omega = normalised_angles(theta, shapes)
+    np.testing.assert_allclose(np.cos(image_angles(omega, shapes) - theta), 1.0, atol=1e-12)
+    np.testing.assert_allclose(normalised_angles(theta, np.tile(np.eye(2), (50, 1, 1))), theta, atol=1e-12)
