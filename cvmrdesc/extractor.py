@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 
 from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
+from cvmrdesc.refiner import GeometryRefiner
 from cvmrdesc.runtime import (
     DescriptorSession,
     available_cores,
@@ -29,8 +30,9 @@ class MRDescExtractor:
     """Describe OpenCV keypoints with the multi-resolution descriptor network (Mitra et al.).
 
     A drop-in for ``cv2.SIFT_create().compute``: ``compute(image, keypoints)`` returns the keypoints
-    it was given, unchanged and in order, and an (N, 128) float32 matrix whose row i describes
-    keypoint i, to be matched with ``cv2.NORM_L2`` (``cv2.BFMatcher``, FLANN).
+    it was given, unchanged and in order (with ``refine_geometry``, the same points with refined angles and
+    sizes), and an (N, 128) float32 matrix whose row i describes keypoint i, to be matched with
+    ``cv2.NORM_L2`` (``cv2.BFMatcher``, FLANN).
 
     Each keypoint's support region is a square of side ``support * kp.size`` pixels centred on
     ``kp.pt`` and turned by ``kp.angle``, first stretched to the region's affine shape when
@@ -72,6 +74,11 @@ class MRDescExtractor:
         shape_iterations: Baumberg iterations of the affine shape estimate (1 to 10; no effect with
             ``max_anisotropy`` 1); the model's (its metadata) when None: 1 for the fast network, 3 for the
             standard one, the iterations of their training patches (docs/MODEL.md, "Shape iterations").
+        refine_geometry: correct each keypoint's angle and size with the learned geometry refiner
+            (:class:`cvmrdesc.refiner.GeometryRefiner`) before describing it; compute() then returns the
+            refined keypoints. More correct matches across wide baselines (docs/MODEL.md, "Geometry
+            refiner"), for a second, smaller network per keypoint. Needs ``oriented`` and no ``fixed_size``.
+        refiner_path: the refiner's ONNX file with ``refine_geometry``; the shipped one when None.
 
     Raises:
         TypeError, ValueError: an option of the wrong type or out of range (the message names it);
@@ -93,6 +100,8 @@ class MRDescExtractor:
         backend: str = "onnxruntime",
         variant: str = "standard",
         shape_iterations: int | None = None,
+        refine_geometry: bool = False,
+        refiner_path: str | Path | None = None,
     ):
         self.batch_size = check_integer("batch_size", batch_size, minimum=1)
         if not isinstance(oriented, (bool, np.bool_)):
@@ -128,6 +137,25 @@ class MRDescExtractor:
         self.fixed_size = fixed_size
         self.patch_size = info.patch_size
         self.detector = detector if detector is not None else cv2.SIFT_create()
+        self.refiner = self._geometry_refiner(refine_geometry, refiner_path)
+
+    def _geometry_refiner(self, refine_geometry: bool, refiner_path: str | Path | None) -> GeometryRefiner | None:
+        """The refiner asked for, checked against this extractor's patches; None without ``refine_geometry``."""
+        if not isinstance(refine_geometry, (bool, np.bool_)):
+            raise TypeError(f"refine_geometry must be True or False, got {refine_geometry!r}")
+        if not refine_geometry:
+            if refiner_path is not None:
+                raise ValueError("refiner_path is used with refine_geometry=True only")
+            return None
+        if not self.oriented or self.fixed_size is not None:
+            raise ValueError("refine_geometry corrects kp.angle and kp.size: it needs oriented=True and no fixed_size")
+        refiner = GeometryRefiner(refiner_path)
+        if refiner.max_anisotropy != self.max_anisotropy:
+            raise ValueError(
+                f"refine_geometry: the refiner {refiner.path.name} reads affine shapes capped at "
+                f"{refiner.max_anisotropy}, this extractor's max_anisotropy is {self.max_anisotropy}"
+            )
+        return refiner
 
     @classmethod
     def create(cls, **kwargs) -> MRDescExtractor:
@@ -186,8 +214,9 @@ class MRDescExtractor:
             descriptors: optional output buffer, used when it is a C-contiguous float32 (N, 128) array.
 
         Returns:
-            ``(keypoints, descriptors)``: the same keypoints as a tuple, and (N, 128) float32 C-contiguous
-            descriptors, row i for keypoint i ((0, 128) for no keypoints, as SIFT returns).
+            ``(keypoints, descriptors)``: the same keypoints as a tuple (with ``refine_geometry``, new ones at
+            the same points with the refined size and angle, where the region shows the image), and (N, 128)
+            float32 C-contiguous descriptors, row i for keypoint i ((0, 128) for no keypoints, as SIFT returns).
 
         Raises:
             TypeError: ``image`` is not a numpy array of a supported dtype, or an item is not a cv2.KeyPoint.
@@ -207,6 +236,7 @@ class MRDescExtractor:
         ):
             out = np.empty((n, dim), np.float32)
         sampler = self.patch_sampler(gray)
+        refiner_sampler = self.refiner.sampler(gray) if self.refiner is not None else None
         shown = sampler.describable(geometry)
         out[~shown] = 0.0  # regions that show none of the image: SIFT's zero rows, 1 from every unit-length one
         rows = np.flatnonzero(shown)
@@ -217,6 +247,10 @@ class MRDescExtractor:
 
         def describe(chunk: np.ndarray) -> None:
             shapes = sampler.affine_shapes(geometry[chunk])  # each row on its own: any chunking gives the same
+            if refiner_sampler is not None:
+                # the shapes are kept: estimating them again at the refined sizes doubles their cost, for 0.0013
+                # of validation matching score (docs/MODEL.md, "Geometry refiner")
+                geometry[chunk] = self.refiner.refine(refiner_sampler, geometry[chunk], shapes)
             for start in range(0, len(chunk), self.batch_size):
                 batch = chunk[start : start + self.batch_size]
                 out[batch] = self._session.run(sampler(geometry[batch], shapes[start : start + self.batch_size]))
@@ -227,6 +261,11 @@ class MRDescExtractor:
         else:  # OpenCV and onnxruntime release the GIL: the chunks run on all the cores
             with ThreadPoolExecutor(min(self.workers, len(chunks))) as pool:
                 list(pool.map(describe, chunks))  # list: re-raises a chunk's error here
+        if self.refiner is not None:
+            keypoints = tuple(
+                cv2.KeyPoint(k.pt[0], k.pt[1], g[2], g[3], k.response, k.octave, k.class_id) if ok else k
+                for k, g, ok in zip(keypoints, geometry, shown)
+            )
         return keypoints, out
 
     def patch_sampler(self, gray: np.ndarray) -> PatchSampler:

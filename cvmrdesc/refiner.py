@@ -1,0 +1,99 @@
+"""Keypoint geometry refinement: a small network reads each keypoint's region in the affine-normalised frame
+and corrects the keypoint's orientation and size before it is described (docs/MODEL.md, "Geometry refiner").
+
+SIFT's orientation is a gradient histogram's peak and its size a DoG scale; between wide-baseline views both
+disagree with what the view change predicts (in 0.5.0's validation a median of 6.9 degrees in the normalised
+frame, and 26% of keypoints off by more than 15). The refiner was trained (``python -m train refiner``) on
+pairs of independently detected SIFT keypoints in warped photos to turn and scale each region so that the
+two regions of a pair agree. Its ONNX file says the region it reads in its metadata: ``cvmrdesc.support``
+(region side in ``kp.size``), ``cvmrdesc.patch_size`` and ``cvmrdesc.max_anisotropy`` (the affine shape cap
+of the shapes it reads, which must be the descriptor's).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+from cvmrdesc.patches import PatchSampler, image_angles, normalised_angles
+from cvmrdesc.runtime import META_PREFIX, check_threads, load_onnx, model_metadata
+
+REFINER_FILE = "geometry-refiner.onnx"
+REFINER_KIND = "geometry-refiner"
+_MODELS = Path(__file__).parent / "models"
+
+
+class GeometryRefiner:
+    """An onnxruntime session over a geometry refiner model.
+
+    Args:
+        model_path: ONNX file; the shipped ``models/geometry-refiner.onnx`` when None.
+        num_threads: intra-op threads (0: one per core).
+        providers: onnxruntime execution providers; the CPU when None (the network is small).
+
+    Attributes:
+        support, patch_size, max_anisotropy: the region the model reads (its metadata).
+        version: the model's version (metadata ``cvmrdesc.version``), or None.
+
+    Raises:
+        FileNotFoundError: the model file does not exist.
+        ValueError: the file is not a loadable ONNX model, is not a geometry refiner (metadata
+            ``cvmrdesc.kind``), or its input or output shape disagrees with its metadata.
+    """
+
+    def __init__(self, model_path: str | Path | None = None, num_threads: int = 1, providers: list[str] | None = None):
+        self.path = Path(model_path) if model_path is not None else _MODELS / REFINER_FILE
+        if not self.path.is_file():
+            raise FileNotFoundError(f"geometry refiner model not found: {self.path}")
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = check_threads(num_threads)
+        options.inter_op_num_threads = 1
+        self.session = load_onnx(self.path, options, providers or ["CPUExecutionProvider"])
+        meta = model_metadata(self.session)
+        if meta.get("kind") != REFINER_KIND:
+            raise ValueError(
+                f"{self.path} is not a geometry refiner: metadata {META_PREFIX}kind is {meta.get('kind')!r}"
+            )
+        try:
+            self.support = float(meta["support"])
+            self.patch_size = int(meta["patch_size"])
+            self.max_anisotropy = float(meta["max_anisotropy"])
+        except (KeyError, TypeError, ValueError) as error:
+            raise ValueError(
+                f"{self.path}: refiner metadata support, patch_size, max_anisotropy unreadable ({error})"
+            ) from None
+        self.version = meta.get("version")
+        self._input = self.session.get_inputs()[0].name
+        blank = np.zeros((1, 1, self.patch_size, self.patch_size), np.float32)
+        shape = np.shape(self.session.run(None, {self._input: blank})[0])
+        if shape != (1, 3):
+            raise ValueError(f"{self.path}: output shape {shape} for one {self.patch_size}-pixel patch, not (1, 3)")
+
+    def sampler(self, gray: np.ndarray) -> PatchSampler:
+        """The sampler of the refiner's regions on an (H, W) float32 grey image (one per image, thread-safe)."""
+        return PatchSampler(gray, self.support, patch_size=self.patch_size, max_anisotropy=self.max_anisotropy)
+
+    def refine(self, sampler: PatchSampler, geometry: np.ndarray, shapes: np.ndarray) -> np.ndarray:
+        """Refined keypoint geometry.
+
+        Args:
+            sampler: :meth:`sampler` of the image.
+            geometry: (N, 4) float64 ``x y size angle`` (pixels, degrees; angle -1 is read as 0).
+            shapes: (N, 2, 2) affine shapes of these keypoints (:meth:`PatchSampler.affine_shapes` with
+                the refiner's ``max_anisotropy``), reused for the refined keypoints' patches.
+
+        Returns:
+            (N, 4) float64: the same points; sizes scaled by the predicted factor (0.5x to 2x) and angles
+            (degrees in [0, 360)) turned by the predicted rotation of the normalised frame.
+        """
+        geometry = np.array(geometry, np.float64).reshape(-1, 4)
+        if len(geometry) == 0:
+            return geometry
+        geometry[:, 3] = np.where(geometry[:, 3] == -1, 0.0, geometry[:, 3])
+        out = self.session.run(None, {self._input: sampler(geometry, shapes)[:, None]})[0].astype(np.float64)
+        omega = normalised_angles(np.deg2rad(geometry[:, 3]), shapes) + np.arctan2(out[:, 1], out[:, 0])
+        geometry[:, 3] = np.degrees(image_angles(omega, shapes)) % 360.0
+        geometry[:, 2] *= np.exp(out[:, 2])
+        return geometry

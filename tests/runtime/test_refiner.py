@@ -1,0 +1,141 @@
+"""The geometry refiner at runtime: what it corrects, how the extractor uses it, and its errors."""
+
+import cv2
+import numpy as np
+import pytest
+
+from cvmrdesc import MRDescExtractor
+from cvmrdesc.patches import keypoint_geometry, to_gray_float
+from cvmrdesc.refiner import GeometryRefiner
+from cvmrdesc.runtime import default_model_path
+
+
+@pytest.fixture(scope="module")
+def refiner() -> GeometryRefiner:
+    return GeometryRefiner()
+
+
+@pytest.fixture(scope="module")
+def keypoints(photo) -> tuple:
+    return cv2.SIFT_create(400).detect(photo, None)
+
+
+def _refined(refiner: GeometryRefiner, photo: np.ndarray, geometry: np.ndarray) -> np.ndarray:
+    gray = to_gray_float(photo)
+    sampler = refiner.sampler(gray)
+    return refiner.refine(sampler, geometry, sampler.affine_shapes(geometry))
+
+
+def test_the_shipped_refiner_reads_the_region_of_its_training(refiner):
+    assert (refiner.support, refiner.patch_size, refiner.max_anisotropy) == (6.0, 32, 3.0)
+
+
+def test_refine_undoes_a_turn_of_the_keypoint_angle(refiner, photo, keypoints):
+    # trained to make its corrections covariant: a keypoint turned by 10 degrees is turned back
+    geometry = keypoint_geometry(keypoints)
+    turned = geometry.copy()
+    turned[:, 3] = (turned[:, 3] + 10.0) % 360
+    gap = (_refined(refiner, photo, turned)[:, 3] - _refined(refiner, photo, geometry)[:, 3] + 180) % 360 - 180
+    assert np.median(np.abs(gap)) < 5.0  # without the refiner the gap is 10 degrees everywhere
+    assert abs(np.median(gap)) < 3.0  # a sign error would double the turn instead of undoing it
+
+
+def test_refine_undoes_a_change_of_the_keypoint_size(refiner, photo, keypoints):
+    geometry = keypoint_geometry(keypoints)
+    grown = geometry.copy()
+    grown[:, 2] *= 1.25
+    ratio = np.log(_refined(refiner, photo, grown)[:, 2] / _refined(refiner, photo, geometry)[:, 2])
+    assert abs(np.median(ratio)) < 0.5 * np.log(1.25)  # without the refiner: log 1.25 everywhere
+
+
+def test_refine_keeps_points_and_returns_angles_in_range(refiner, photo, keypoints):
+    geometry = keypoint_geometry(keypoints)
+    refined = _refined(refiner, photo, geometry)
+    np.testing.assert_array_equal(refined[:, :2], geometry[:, :2])
+    assert ((refined[:, 3] >= 0) & (refined[:, 3] < 360)).all()
+    assert ((refined[:, 2] >= geometry[:, 2] / 2.01) & (refined[:, 2] <= geometry[:, 2] * 2.01)).all()
+    assert _refined(refiner, photo, geometry[:0]).shape == (0, 4)
+
+
+def test_compute_with_refine_geometry_returns_refined_keypoints_in_order(photo, keypoints):
+    plain = MRDescExtractor(precision="fp32", num_threads=2)
+    refining = MRDescExtractor(precision="fp32", num_threads=2, refine_geometry=True)
+    outside = cv2.KeyPoint(-500.0, -500.0, 2.0, 10.0)  # a region that shows nothing: left as it is, zero row
+    given = (*keypoints, outside)
+    kept, plain_desc = plain.compute(photo, given)
+    refined, desc = refining.compute(photo, given)
+    assert len(refined) == len(given) and desc.shape == plain_desc.shape
+    assert [k.pt for k in refined] == [k.pt for k in given]
+    assert refined[-1] is outside and not desc[-1].any()
+    changed = np.array([(r.size, r.angle) != (k.size, k.angle) for r, k in zip(refined[:-1], keypoints)])
+    assert changed.mean() > 0.9
+    assert kept == given  # the plain extractor's keypoints stay the caller's
+
+
+def _warp_disagreement(H: np.ndarray, first: tuple, second: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """For each keypoint of ``first`` with keypoints of ``second`` within 2 px of its image under ``H``: the
+    angle (degrees) between its direction mapped by H's local Jacobian and the nearest of theirs, and the
+    absolute log ratio of that one's size to its size mapped by the Jacobian's scale."""
+    points = np.float64([k.pt for k in second])
+    angles, log_sizes = [], []
+    for k in first:
+        x, y = k.pt
+        w = H[2] @ (x, y, 1.0)
+        mapped = (H[:2] @ (x, y, 1.0)) / w
+        jacobian = (H[:2, :2] - np.outer(mapped, H[2, :2])) / w
+        direction = jacobian @ (np.cos(np.deg2rad(k.angle)), np.sin(np.deg2rad(k.angle)))
+        near = np.flatnonzero(np.linalg.norm(points - mapped, axis=1) < 2)
+        if len(near):
+            gaps = np.abs(
+                (np.array([second[i].angle for i in near]) - np.degrees(np.arctan2(*direction[::-1])) + 180) % 360 - 180
+            )
+            angles.append(gaps.min())
+            size = k.size * np.sqrt(abs(np.linalg.det(jacobian)))
+            log_sizes.append(abs(np.log(second[near[gaps.argmin()]].size / size)))
+    return np.array(angles), np.array(log_sizes)
+
+
+def test_refined_keypoints_of_two_views_agree_better_with_the_warp_between_them(photo):
+    # what it was trained for: independently detected keypoints of a tilted view turned and scaled alike
+    from tests.helpers import warp_about_centre
+
+    H = warp_about_centre(photo.shape, 30.0, 0.8, tilt=1.5)
+    view = cv2.warpPerspective(photo, H, photo.shape[::-1])
+    detector = cv2.SIFT_create(800)
+    k1, k2 = detector.detect(photo, None), detector.detect(view, None)
+    refining = MRDescExtractor(precision="fp32", num_threads=2, refine_geometry=True)
+    (r1, _), (r2, _) = refining.compute(photo, k1), refining.compute(view, k2)
+    sift_angles, sift_sizes = _warp_disagreement(H, k1, k2)
+    refined_angles, refined_sizes = _warp_disagreement(H, r1, r2)
+    assert len(sift_angles) > 100
+    assert np.median(refined_angles) < 0.75 * np.median(sift_angles)
+    assert np.median(refined_sizes) < 0.85 * np.median(sift_sizes)
+
+
+@pytest.mark.parametrize(
+    ("options", "error", "message"),
+    [
+        ({"refine_geometry": "yes"}, TypeError, "refine_geometry must be True or False"),
+        ({"refiner_path": "x.onnx"}, ValueError, "refiner_path is used with refine_geometry=True only"),
+        ({"refine_geometry": True, "oriented": False}, ValueError, "needs oriented=True"),
+        ({"refine_geometry": True, "fixed_size": 32.0}, ValueError, "no fixed_size"),
+        ({"refine_geometry": True, "max_anisotropy": 1.0}, ValueError, "capped at 3.0"),
+        ({"refine_geometry": True, "refiner_path": "/nonexistent/r.onnx"}, FileNotFoundError, "/nonexistent/r.onnx"),
+    ],
+)
+def test_bad_refiner_options_are_named(options, error, message):
+    with pytest.raises(error, match=message):
+        MRDescExtractor(precision="fp32", **options)
+
+
+def test_a_descriptor_model_is_not_taken_for_a_refiner():
+    path = default_model_path("fp32")
+    with pytest.raises(ValueError, match=f"{path.name} is not a geometry refiner"):
+        GeometryRefiner(path)
+
+
+def test_a_file_that_is_not_onnx_is_refused_with_its_name(tmp_path):
+    path = tmp_path / "refiner.onnx"
+    path.write_bytes(b"not a model")
+    with pytest.raises(ValueError, match="refiner.onnx is not an ONNX model"):
+        GeometryRefiner(path)
