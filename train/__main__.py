@@ -3,6 +3,7 @@
 - ``scene sfm|photos``: build a PS scene by structure from motion, or from warped photographs;
 - ``recut``: cut a multi-view scene's patches again with another patch geometry;
 - ``train``: train MRDescNet on PS scenes (one option per :class:`train.training.TrainConfig` field);
+- ``refiner``: train the keypoint geometry refiner on warped photos and export it (:mod:`train.refiner`);
 - ``export``: ONNX models (fp32, fp16, int8) of a checkpoint, parity-checked;
 - ``import-onnx``: the reverse, a checkpoint to fine-tune from an exported model (its batch norms rebuilt);
 - ``evaluate homography|photos|pairs|reconstruct``: matching score (sequences, warped held-out photos), FPR95,
@@ -23,7 +24,7 @@ import sys
 from pathlib import Path
 
 from cvmrdesc.patches import SHAPE_ITERATIONS
-from train import cli, export, onnx_import, recipes, training
+from train import cli, export, onnx_import, recipes, refiner, training
 from train.checkpoint import file_sha256
 from train.data import recut, sfm, single_image
 from train.evaluate import homography, pairs, photos, reconstruct
@@ -62,6 +63,8 @@ def stage_complete(stage: recipes.Stage, data: str | Path, work: str | Path) -> 
             return _trained_as(args, outputs[0])
         if stage.command[0] == "export":
             return _exported_as(args, outputs)
+        if stage.command[0] == "refiner":
+            return _refiner_made_as(args, outputs[0])
         return _built_as(stage.command[:2], args, outputs[0])
     except (OSError, ValueError, KeyError, TypeError):  # unreadable or foreign records
         return False
@@ -117,6 +120,14 @@ def _exported_as(args, models: list[Path]) -> bool:
     return True
 
 
+def _refiner_made_as(args, model: Path) -> bool:
+    """The refiner records the training options and ``--init`` checkpoint ``args`` give, and their recipe."""
+    if args.init and not Path(args.init).is_file():
+        return False
+    metadata = export.read_metadata(model)
+    return metadata.get("training") == refiner.training_conf(args) and metadata.get("recipe") == args.recipe
+
+
 def run_recipe(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     """Run (or, with ``--dry-run``, print) the stages of a recipe, skipping those whose outputs are complete
     (judged when the stage comes: an earlier stage run again can make a later one stale). Before the
@@ -153,6 +164,8 @@ def parser() -> argparse.ArgumentParser:
     geometry = [cli.support(None, "the scene's"), cli.max_anisotropy(1.0), cli.overwrite()]
     _command(commands, "recut", recut, "cut a multi-view scene's patches again (no SfM)", geometry)
     _command(commands, "train", training, "train MRDescNet on PS scenes", [cli.overwrite()])
+    refining = [cli.seed(7), cli.overwrite()]
+    _command(commands, "refiner", refiner, "train the keypoint geometry refiner on warped photos", refining)
     _command(
         commands,
         "export",

@@ -8,15 +8,16 @@ stage resumes from its ``last.pt``); ``--dry-run`` prints it. ``DATA`` is the sh
 and its stages as written here, with the placeholders ``{data}`` and ``{work}`` (no machine's paths).
 
 The chains are those docs/MODEL.md describes (0.2.0 from scratch, 0.3.0 and 0.4.0 fine-tunes of their
-predecessors, 0.5.0 from scratch again, and the fast network distilled from 0.5.0). A rerun matches them
-in recipe and data, not bit for bit: 0.2.0's validation predates the tilt in
+predecessors, 0.5.0 from scratch again, the fast network distilled from 0.5.0, and the geometry refiner).
+A rerun matches them in recipe and data, not bit for bit: 0.2.0's validation predates the tilt in
 ``train.training.VALIDATION_WARP`` and its run was stopped and resumed a few times; 0.5.0's run trained
 its first 30.5 minutes under a 600-minute cosine budget, then resumed under this 120-minute one. 0.4.0
 recuts its ``-aa3`` scenes from 0.2.0's and 0.5.0 builds them directly under the same names, so the two
 chains need separate ``WORK`` folders (a build refuses an existing scene).
 A stage is complete when its outputs exist and record that they were made by the stage as written now:
 a scene's ``scene.json`` its build options, a run's ``result.json`` its whole training config, the
-three models the recipe's name and the SHA-256 of the checkpoint they were exported from.
+three models the recipe's name and the SHA-256 of the checkpoint they were exported from, a refiner its
+training options, ``--init`` checkpoint's SHA-256 and recipe.
 It describes the chains; ``train.__main__`` checks and runs them.
 """
 
@@ -26,6 +27,7 @@ import shlex
 from dataclasses import dataclass
 from pathlib import Path
 
+from cvmrdesc.refiner import REFINER_FILE
 from cvmrdesc.runtime import MODEL_SUFFIXES
 
 MULTIVIEW = ("castle-P30", "dino-sparse-ring", "et", "fern", "kermit", "lund", "monstree", "temple-ring")
@@ -205,6 +207,29 @@ def fast_recipe(version: str, run: str, network: str, minutes: int, summary: str
     return Recipe(name, version, (*SCENES_050, TRAIN_050, EXPORT_050, distill, fast_export), summary)
 
 
+def refiner(run: str, options: str) -> Stage:
+    """A geometry refiner run on the training photos in ``WORK/runs/RUN`` (:mod:`train.refiner`)."""
+    command = ("refiner", PHOTOS, "--out", "{work}/runs/" + run, *shlex.split(options))
+    return Stage(command, ("{work}/runs/" + run + "/" + REFINER_FILE,))
+
+
+# the shipped refiner: wide augmentation first, then a narrower one at half the learning rate (chosen on
+# validation, docs/MODEL.md "Geometry refiner"); it reads 0.5.0's affine shapes (cap 3), not its weights
+REFINER_10 = Recipe(
+    "geometry-refiner-1.0",
+    "1.0",
+    (
+        refiner("refiner-wide", "--minutes 15 --augment-turn 45 --augment-log-size 0.35 --lr 1e-3"),
+        refiner(
+            "refiner",
+            "--minutes 20 --init {work}/runs/refiner-wide/last.pt --augment-turn 15 --augment-log-size 0.25"
+            " --lr 5e-4 --recipe geometry-refiner-1.0",
+        ),
+    ),
+    "keypoint angle and size corrections, 15 + 20 minutes on SIFT pairs of warped training photos",
+)
+REFINER_RECIPES = (REFINER_10.name,)
+
 RECIPES = {
     recipe.name: recipe
     for recipe in (
@@ -252,5 +277,6 @@ RECIPES = {
             70,
             "fast-0.5.0 with 32 x 32 views and a 3x3 first convolution, 70 minutes with 0.5.0 as teacher",
         ),
+        REFINER_10,
     )
 }

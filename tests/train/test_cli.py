@@ -194,25 +194,37 @@ def test_recipe_skips_only_stages_whose_outputs_record_the_stage(tmp_path, capsy
     assert stage_complete(train_stage, args.data, args.work)
 
 
-def test_recipe_export_stage_is_done_only_for_the_current_checkpoint(tmp_path):
+def _save_identity_model(path: Path) -> None:
+    """A one-node ONNX model, to carry the metadata of a stage's export."""
     from onnx import TensorProto, helper
 
+    x, y = (helper.make_tensor_value_info(name, TensorProto.FLOAT, [1]) for name in "xy")
+    onnx.save(
+        helper.make_model(helper.make_graph([helper.make_node("Identity", ["x"], ["y"])], "g", [x], [y])), str(path)
+    )
+
+
+def _write_stage_input(stage: Stage, option: str, data: Path, work: Path, content: bytes) -> Path:
+    """Write the file that ``option`` of ``stage`` names (a checkpoint it reads)."""
+    path = Path(stage.argv(data, work)[stage.command.index(option) + 1])
+    path.parent.mkdir(parents=True)
+    path.write_bytes(content)
+    return path
+
+
+def test_recipe_export_stage_is_done_only_for_the_current_checkpoint(tmp_path):
     from train.checkpoint import file_sha256
     from train.export import _write_metadata
 
     stage = RECIPES["mrdesc-0.2.0"].stages[-1]
     data, work = tmp_path / "data", tmp_path / "work"
-    checkpoint = Path(stage.argv(data, work)[stage.command.index("--checkpoint") + 1])
-    checkpoint.parent.mkdir(parents=True)
-    checkpoint.write_bytes(b"weights of the run")
-    x, y = (helper.make_tensor_value_info(name, TensorProto.FLOAT, [1]) for name in "xy")
-    graph = helper.make_graph([helper.make_node("Identity", ["x"], ["y"])], "g", [x], [y])
+    checkpoint = _write_stage_input(stage, "--checkpoint", data, work, b"weights of the run")
     models = [Path(out.format(data=data, work=work)) for out in stage.outputs]
     models[0].parent.mkdir(parents=True)
 
     def write(recipe: str, digest: str, **metadata) -> None:
         for path in models:
-            onnx.save(helper.make_model(graph), str(path))
+            _save_identity_model(path)
             _write_metadata(path, {"recipe": recipe, "checkpoint_sha256": digest, **metadata})
 
     write("mrdesc-0.2.0", file_sha256(checkpoint))
@@ -247,15 +259,17 @@ def test_recipe_needs_data_and_work_to_run(tmp_path, capsys):
     assert exit_info.value.code == 2 and "--data" in capsys.readouterr().err
 
 
-def test_export_stage_outputs_are_the_files_export_writes():
+def test_last_stage_outputs_are_the_files_its_command_writes():
     from pathlib import Path
 
+    from cvmrdesc.refiner import REFINER_FILE
     from train.export import sibling_paths
 
     for recipe in RECIPES.values():
         stage = recipe.stages[-1]
         out = Path(stage.argv("d", "w")[stage.command.index("--out") + 1])
-        assert [str(p) for p in sibling_paths(out).values()] == [o.format(data="d", work="w") for o in stage.outputs]
+        written = [out / REFINER_FILE] if stage.command[0] == "refiner" else sibling_paths(out).values()
+        assert [str(p) for p in written] == [o.format(data="d", work="w") for o in stage.outputs]
 
 
 def test_bench_forwards_every_argument_to_bench_compute(monkeypatch):
@@ -288,3 +302,31 @@ def test_a_photo_scene_built_by_its_stage_is_complete_and_one_of_other_options_i
     assert not stage_complete(stage, data, work)
     train_command([*argv[: argv.index("--processes")], "--overwrite"])  # as the stage says (processes aside)
     assert stage_complete(stage, data, work)
+
+
+def test_recipe_refiner_stage_is_done_only_when_its_model_records_the_stage(tmp_path):
+    from train.checkpoint import file_sha256
+    from train.export import _write_metadata
+
+    stage = RECIPES["geometry-refiner-1.0"].stages[-1]
+    data, work = tmp_path / "data", tmp_path / "work"
+    init = _write_stage_input(stage, "--init", data, work, b"weights of the first stage")
+    model = Path(stage.outputs[0].format(data=data, work=work))
+    model.parent.mkdir(parents=True)
+    conf = {"minutes": 20.0, "augment_turn": 15.0, "augment_log_size": 0.25, "lr": 5e-4, "seed": 7}
+    conf |= {"photos": "photos", "init_sha256": file_sha256(init)}
+
+    def write(recipe: str | None, **changes) -> None:
+        _save_identity_model(model)
+        _write_metadata(model, {"recipe": recipe, "training": {**conf, **changes}})
+
+    assert not stage_complete(stage, data, work)  # no model yet
+    write("geometry-refiner-1.0")
+    assert stage_complete(stage, data, work)
+    write(None)  # the same training, exported without the recipe
+    assert not stage_complete(stage, data, work)
+    write("geometry-refiner-1.0", lr=1e-3)
+    assert not stage_complete(stage, data, work)
+    write("geometry-refiner-1.0")
+    init.write_bytes(b"weights of a rerun of the first stage")
+    assert not stage_complete(stage, data, work)

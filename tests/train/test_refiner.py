@@ -1,0 +1,124 @@
+"""Training the geometry refiner: its pair targets, and the command end to end on bundled photos."""
+
+import re
+
+import cv2
+import numpy as np
+import pytest
+from skimage import data
+
+import cvmrdesc
+from cvmrdesc.files import OutputExistsError
+from cvmrdesc.patches import PatchSampler, to_gray_float
+from cvmrdesc.refiner import REFINER_FILE, GeometryRefiner
+from tests.helpers import train_command, warp_about_centre
+from train.data.single_image import detect
+from train.export import read_metadata
+from train.geometry import project
+from train.refiner import (
+    MAX_ANISOTROPY,
+    REFINER_SUPPORT,
+    frame_mismatch,
+    keypoint_pairs,
+    patch_frames,
+)
+from train.refiner_net import REFINER_PATCH
+
+
+def _exact_view(photo: np.ndarray, angle: float, scale: float) -> tuple:
+    """A rotated and scaled view, and the photo's SIFT keypoints mapped into it exactly."""
+    H = warp_about_centre(photo.shape, angle, scale)
+    view = cv2.warpPerspective(photo, H, photo.shape[::-1], flags=cv2.INTER_LINEAR)
+    source = detect(cv2.SIFT_create(300), photo).astype(np.float64)
+    inside = np.all((project(H, source[:, :2]) > 60) & (project(H, source[:, :2]) < 450), axis=1)
+    source = source[inside]
+    warped = np.c_[project(H, source[:, :2]), source[:, 2] * scale, (source[:, 3] + angle) % 360]
+    return H, view, source, warped
+
+
+def test_keypoint_pairs_pair_each_keypoint_with_its_exact_image(photo):
+    H, _, source, warped = _exact_view(photo, 30.0, 1.2)
+    i, j, J = keypoint_pairs(source, warped, H)
+    assert len(i) == len(source)
+    np.testing.assert_array_equal(i, j)  # SIFT's repeated keypoints told apart by their angle
+    np.testing.assert_allclose(np.sqrt(np.abs(np.linalg.det(J))), 1.2, rtol=1e-3)
+
+
+def test_frame_mismatch_is_nil_for_exactly_mapped_keypoints_and_undoes_a_turn(photo):
+    H, view, source, warped = _exact_view(photo, 30.0, 1.2)
+    i, j, J = keypoint_pairs(source, warped, H)
+
+    def mismatch(second: np.ndarray, cap: float) -> tuple:
+        samplers = [
+            PatchSampler(to_gray_float(im), REFINER_SUPPORT, REFINER_PATCH, max_anisotropy=cap) for im in (photo, view)
+        ]
+        return frame_mismatch(patch_frames(samplers[0], source[i])[2], patch_frames(samplers[1], second)[2], J)
+
+    turn, log_size = mismatch(warped[j], MAX_ANISOTROPY)
+    assert np.median(np.abs(np.degrees(turn))) < 2.0 and np.median(np.abs(log_size)) < 0.02
+    off = warped[j].copy()
+    off[:, 2] *= 1.1  # the second keypoint too large and turned 20 degrees further: its correction must undo it
+    off[:, 3] = (off[:, 3] + 20.0) % 360
+    turn, log_size = mismatch(off, 1.0)  # round regions: the normalised frame turns as the image does
+    np.testing.assert_allclose(np.degrees(turn), -20.0, atol=0.5)
+    np.testing.assert_allclose(log_size, -np.log(1.1), atol=0.01)
+    turn, _ = mismatch(off, MAX_ANISOTROPY)  # affine regions: by less or more, but always back
+    assert (np.degrees(turn) < 0).mean() > 0.95
+
+
+@pytest.fixture(scope="module")
+def photos(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("photos")
+    for name in ("astronaut", "coffee", "chelsea", "rocket", "immunohistochemistry"):
+        cv2.imwrite(str(folder / f"{name}.png"), cv2.cvtColor(getattr(data, name)(), cv2.COLOR_RGB2BGR))
+    return folder
+
+
+def test_refiner_command_trains_exports_resumes_and_refuses_an_existing_output(photos, tmp_path, capsys, photo):
+    out = tmp_path / "run"
+    options = ["--out", out, "--minutes", "0.05", "--processes", "1", "--threads", "1"]
+    train_command(["refiner", photos, *options])
+    printed = capsys.readouterr().out
+    assert "keypoint pairs" in printed and f"wrote {out / REFINER_FILE}" in printed
+    refiner = GeometryRefiner(out / REFINER_FILE)
+    gray = to_gray_float(photo)
+    geometry = detect(cv2.SIFT_create(50), photo).astype(np.float64)
+    sampler = refiner.sampler(gray)
+    assert refiner.refine(sampler, geometry, sampler.affine_shapes(geometry)).shape == geometry.shape
+    metadata = read_metadata(out / REFINER_FILE)
+    assert metadata["version"] == f"{cvmrdesc.__version__}+dev" and metadata["recipe"] is None
+    assert metadata["training"] == {
+        "minutes": 0.05,
+        "augment_turn": 45.0,
+        "augment_log_size": 0.35,
+        "lr": 1e-3,
+        "seed": 7,
+        "photos": photos.name,
+        "init_sha256": None,
+    }
+    assert metadata["training_steps"] >= 1 and metadata["training_pairs"] > 100
+    with pytest.raises(OutputExistsError, match="pass --overwrite"):
+        train_command(["refiner", photos, *options])
+    with pytest.raises(SystemExit):  # a resumed run keeps its options
+        train_command(["refiner", photos, *options[:2], "--minutes", "0.05", "--resume", "--lr", "5e-4"])
+    assert "was trained with other lr" in capsys.readouterr().err
+    train_command(["refiner", photos, *options[:2], "--minutes", "0.05", "--resume"])
+    printed = capsys.readouterr().out
+    assert "keypoint pairs" not in printed and "wrote" in printed  # trained out: exported, no data built
+    train_command(["refiner", photos, *options[:2], "--minutes", "0.1", "--resume", "--processes", "1"])
+    assert "keypoint pairs" in capsys.readouterr().out  # a longer budget: trained on
+    assert read_metadata(out / REFINER_FILE)["training"]["minutes"] == 0.1
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--minutes", "0"], "--minutes must be > 0"),
+        (["--resume"], "no .*last.pt to go on from"),
+        (["--resume", "--init", "x.pt"], "leave out --init"),
+    ],
+)
+def test_bad_refiner_options_are_named_before_any_work(photos, tmp_path, capsys, argv, message):
+    with pytest.raises(SystemExit):
+        train_command(["refiner", photos, "--out", tmp_path / "run", *argv])
+    assert re.search(message, capsys.readouterr().err)
