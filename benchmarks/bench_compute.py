@@ -1,7 +1,7 @@
 """compute() throughput and memory of MRDesc against SIFT's, VGG's and TFeat's, measured in one run.
 
     python -m benchmarks.bench_compute [IMAGE] [--keypoints 2000 8000] [--precisions fp32 int8]
-        [--variants standard fast] [--weights-dir DIR] [--model NAME=FILE.onnx ...] [--sweep]
+        [--variants standard fast] [--weights-dir DIR] [--model NAME=FILE.onnx ...] [--refined] [--sweep]
         [--memory-keypoints 100000] [--json out.json [--overwrite]]
 
 For each keypoint count: descriptors/s and ms per image of every describer (MRDesc in each precision,
@@ -9,7 +9,8 @@ SIFT, VGG, and TFeat in torch when ``--weights-dir`` has its weights), MRDesc's 
 time split into image conversion, patch sampling (the affine shape estimation within it shown apart) and
 inference, each stage timed alone: with onnxruntime both run on one core, and compute() runs as many
 chunks of keypoints at once as it has cores, so the shares are of its CPU time. ``--model`` adds MRDesc
-with another ONNX file (a candidate network, ``mrdesc-NAME``) to the timings and the split. ``--sweep``
+with another ONNX file (a candidate network, ``mrdesc-NAME``) to the timings and the split, ``--refined``
+the fp32 model with the geometry refiner (``mrdesc-refined``; its split adds ``refinement``). ``--sweep``
 also times compute() over batch sizes and thread counts. Peak memory is
 measured in a fresh process for MRDesc in each precision and for SIFT (resident-set high-water mark
 while describing ``--memory-keypoints`` keypoints, and the mark before, after loading). The machine is
@@ -98,12 +99,17 @@ def stage_split(extractor: MRDescExtractor, image: np.ndarray, keypoints, repeat
     geometry = keypoint_geometry(keypoints)
     gray = to_gray_float(image)
     patches = extractor.patch_sampler(gray)(geometry)
-    return {
+    stages = {
         "conversion_s": best_time(lambda: (to_gray_float(image), keypoint_geometry(keypoints)), repeat),
         "sampling_s": best_time(lambda: extractor.patch_sampler(gray)(geometry), repeat),
         "shape_s": best_time(lambda: extractor.patch_sampler(gray).affine_shapes(geometry), repeat),
         "inference_s": best_time(lambda: extractor.session.run_batched(patches, extractor.batch_size), repeat),
     }
+    if extractor.refiner is not None:
+        shapes = extractor.patch_sampler(gray).affine_shapes(geometry)
+        refine = extractor.refiner.refine
+        stages["refinement_s"] = best_time(lambda: refine(extractor.refiner.sampler(gray), geometry, shapes), repeat)
+    return stages
 
 
 def sweep(image: np.ndarray, keypoints, precision: str, repeat: int) -> list[dict]:
@@ -161,6 +167,8 @@ def describers(args, candidates: dict[str, str]) -> dict:
         found[name] = MRDescExtractor.create(
             precision=precision, num_threads=args.threads, backend=backend, variant=variant
         )
+    if args.refined:
+        found["mrdesc-refined"] = MRDescExtractor.create(num_threads=args.threads, refine_geometry=True)
     for name, path in candidates.items():
         found[name] = MRDescExtractor(model_path=path, num_threads=args.threads)
     found["sift"] = cv2.SIFT_create()
@@ -196,6 +204,9 @@ def main() -> None:
     parser.add_argument("--weights-dir", help="folder with tfeat-liberty.params (TFeat in torch; needs [train])")
     parser.add_argument(
         "--model", action="append", default=[], metavar="NAME=FILE", help="also MRDesc with this ONNX file"
+    )
+    parser.add_argument(
+        "--refined", action="store_true", help="also MRDesc fp32 with the geometry refiner (mrdesc-refined)"
     )
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--threads", type=int, default=0, help="MRDesc's and OpenCV's threads (0 = all cores)")
@@ -241,7 +252,7 @@ def main() -> None:
         for name in mrdesc:
             ratios = {other: rate[name] / rate[other] for other in rate if not other.startswith("mrdesc")}
             stages = stage_split(found[name], image, keypoints, args.repeat)
-            total = stages["conversion_s"] + stages["sampling_s"] + stages["inference_s"]
+            total = sum(v for k, v in stages.items() if k != "shape_s")  # the shape estimate is part of sampling
             row[name].update(ratios={f"to_{k}": v for k, v in ratios.items()}, stages=stages)
             print(f"  {name} / " + ", ".join(f"{k} = {v:.2f}" for k, v in ratios.items()))
             print(

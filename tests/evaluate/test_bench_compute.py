@@ -44,3 +44,12 @@ def test_int8_timings_say_when_int8_runs_unfused():
     done = bench("--precisions", "fp32", "int8")
     assert done.returncode == 0, done.stderr
     assert ("int8 runs unfused here" in done.stdout) == int8_saturates()  # its timing is not the fused kernels'
+
+
+def test_the_refined_extractor_is_timed_with_its_refinement_stage(tmp_path):
+    out = tmp_path / "figures.json"
+    done = bench("--refined", "--json", out)
+    assert done.returncode == 0, done.stderr
+    row = json.loads(out.read_text())["runs"][0]
+    assert row["mrdesc-refined"]["stages"]["refinement_s"] > 0 and "refinement_s" not in row["mrdesc-fp32"]["stages"]
+    assert "mrdesc-refined stages:" in done.stdout and "refinement" in done.stdout

@@ -113,14 +113,20 @@ def _patch_options(options: dict) -> dict:
     return {key: options.get(key) for key in PATCH_OPTIONS}
 
 
-def _mrdesc(precision: str, model_path: str | None, variant: str, options: dict) -> Describe:
+def _mrdesc(
+    precision: str, model_path: str | None, variant: str, options: dict, refine_geometry: bool = False
+) -> Describe:
     """An MRDesc extractor at a fixed ``precision``, whatever the providers, so figures do not depend on the
     machine (int8 unfused where its fused kernels saturate), with the :data:`PATCH_OPTIONS` of ``options``."""
     from cvmrdesc import MRDescExtractor
 
     with _unfused_int8_quietly():
         extractor = MRDescExtractor.create(
-            model_path=model_path, precision=precision, variant=variant, **_patch_options(options)
+            model_path=model_path,
+            precision=precision,
+            variant=variant,
+            refine_geometry=refine_geometry,
+            **_patch_options(options),
         )
     return _compute(extractor)
 
@@ -128,6 +134,13 @@ def _mrdesc(precision: str, model_path: str | None, variant: str, options: dict)
 @register("mrdesc")
 def mrdesc(model_path: str | None = None, variant: str = "standard", **options) -> Describe:
     return _mrdesc("fp32", model_path, variant, options)
+
+
+@register("mrdesc-refined")
+def mrdesc_refined(model_path: str | None = None, **options) -> Describe:
+    """``mrdesc`` with the shipped geometry refiner correcting each keypoint's angle and size first (the
+    matching reads only the points, which the refiner keeps)."""
+    return _mrdesc("fp32", model_path, "standard", options, refine_geometry=True)
 
 
 @register("mrdesc-fast")
