@@ -66,6 +66,13 @@ def _parser() -> argparse.ArgumentParser:
         help=f"shipped network: standard (the most correct matches) or fast (default {extract_default['variant']})",
     )
     extract.add_argument(
+        "--refine-geometry",
+        action="store_true",
+        default=None,
+        help="correct keypoint angles and sizes with the learned geometry refiner before describing: more "
+        f"correct matches across wide baselines, slower (default {extract_default['refine_geometry']})",
+    )
+    extract.add_argument(
         "--batch-size", type=int, help=f"patches per inference call (default {extract_default['batch_size']})"
     )
     match = argparse.ArgumentParser(add_help=False)

@@ -136,6 +136,8 @@ def check_conf(conf: dict) -> None:
     if extract["precision"] not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {extract['precision']!r}")
     check_variant(extract["variant"])
+    if not isinstance(extract["refine_geometry"], bool):
+        raise ValueError(f"refine_geometry must be True or False, got {extract['refine_geometry']!r}")
     parse_pairs(match["pairs"])
     if match["ratio"] is not None:
         check_real("ratio", match["ratio"], "in (0, 1]", lambda v: 0 < v <= 1)
@@ -221,10 +223,12 @@ class ImageDescriber:
                 batch_size=self.conf["batch_size"],
                 num_threads=self.num_threads,
                 detector=detector,
+                refine_geometry=self.conf["refine_geometry"],
             )
-            if self._extractor.model_info.version != self.conf["model"]:
+            versions = _model_versions(self._extractor)
+            if any(versions[key] != self.conf[key] for key in versions):
                 raise RuntimeError(
-                    f"this worker has MRDesc {self._extractor.model_info.version}, the run {self.conf['model']}: "
+                    f"this worker has models {versions}, the run { ({key: self.conf[key] for key in versions}) }: "
                     "install the same cvmrdesc on every node"
                 )
         gray = read_image(path, GRAY_FILE)
@@ -232,15 +236,27 @@ class ImageDescriber:
         return Features.from_keypoints(keypoints, descriptors, gray.shape)
 
 
+def _model_versions(extractor: MRDescExtractor) -> dict[str, str | None]:
+    """The versions of the networks an extractor runs: ``model``, and ``refiner`` when it refines."""
+    versions = {"model": extractor.model_info.version}
+    if extractor.refiner is not None:
+        versions["refiner"] = extractor.refiner.version
+    return versions
+
+
 def extraction_config(extract_conf: dict) -> dict:
-    """What makes a features file: the extract options with the precision resolved here, and the model."""
-    extractor = MRDescExtractor(precision=extract_conf["precision"], variant=extract_conf["variant"])
+    """What makes a features file: the extract options with the precision resolved here, and the models."""
+    extractor = MRDescExtractor(
+        precision=extract_conf["precision"],
+        variant=extract_conf["variant"],
+        refine_geometry=extract_conf["refine_geometry"],
+    )
     return {
-        # rows do not depend on the batch size; the model version names the network, so files written before
-        # there were variants resume
-        **{key: value for key, value in extract_conf.items() if key not in ("batch_size", "variant")},
+        # rows do not depend on the batch size; the model versions name the networks (the refiner's is there
+        # only when it refines), so files written before there were variants or a refiner resume
+        **{k: v for k, v in extract_conf.items() if k not in ("batch_size", "variant", "refine_geometry")},
         "precision": extractor.session.precision,
-        "model": extractor.model_info.version,
+        **_model_versions(extractor),
     }
 
 

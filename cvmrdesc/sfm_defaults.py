@@ -16,6 +16,8 @@ DEFAULT_CONF = {
         "precision": "auto",
         "variant": "standard",
         "batch_size": 32,
+        # opt-in: the refiner's second network costs time per keypoint (docs/MODEL.md, "Geometry refiner")
+        "refine_geometry": False,
     },
     "match": {"pairs": "exhaustive", "ratio": None},
     "reconstruct": {"camera_model": "SIMPLE_RADIAL", "camera_mode": "per_image", "mapper": "incremental", "seed": 0},

@@ -194,6 +194,7 @@ def test_pairs_file(tmp_path):
         ({"extract": {"num_keypoints": 0}}, "num_keypoints"),
         ({"extract": {"colour": True}}, "unknown extract options"),
         ({"extract": {"variant": "tiny"}}, "variant must be one of"),
+        ({"extract": {"refine_geometry": "yes"}}, "refine_geometry must be True or False"),
         ({"reconstruct": {"camera_model": "FISHY"}}, "camera_model"),
         ({"reconstruct": {"mapper": "magic"}}, "mapper"),
         ({"match": {"ratio": 1.5}}, "ratio"),
@@ -292,6 +293,21 @@ def test_a_features_file_is_extended_only_by_its_own_network(tmp_path, corner):
         sfm.extract(images, features, fast, progress=False)
     sfm.extract(images, tmp_path / "fast.h5", fast, progress=False)
     assert json.loads(read_config(tmp_path / "fast.h5"))["model"].startswith("fast-")
+
+
+def test_refined_features_record_the_refiner_and_keep_other_files_apart(tmp_path, corner):
+    images, features = extracted_two_of(corner, tmp_path)
+    refined_conf = {"extract": {**FEW["extract"], "refine_geometry": True}}
+    with pytest.raises(OutputExistsError, match="other settings"):  # made without the refiner
+        sfm.extract(images, features, refined_conf, progress=False)
+    sfm.extract(images, tmp_path / "refined.h5", refined_conf, progress=False)
+    recorded = json.loads(read_config(tmp_path / "refined.h5"))
+    assert recorded["refiner"] == MRDescExtractor(refine_geometry=True).refiner.version
+    assert "refiner" not in json.loads(read_config(features))
+    name = sorted(p.name for p in images.iterdir())[0]
+    plain, refined = (read_features(path, name).to_keypoints() for path in (features, tmp_path / "refined.h5"))
+    assert [k.pt for k in plain] == [k.pt for k in refined]  # the same detections, other angles and sizes
+    assert np.mean([abs(a.size - b.size) > 1e-3 * a.size for a, b in zip(plain, refined)]) > 0.9
 
 
 def test_reconstruct_global_single_camera(tmp_path, corner):
