@@ -2,7 +2,7 @@
 
 ``python -m train refiner PHOTOS --out DIR [--minutes 15] [--init CHECKPOINT] [--augment-turn 45]
 [--augment-log-size 0.35] [--lr 1e-3] [--threads 2] [--processes 2] [--seed 7] [--recipe NAME]
-[--resume | --overwrite]``
+[--overwrite]``
 
 Data: the training photos of PHOTOS (the validation hold-out, every 20th, left out), each warped twice by
 the validation's family of viewpoint changes (:data:`train.training.VALIDATION_WARP`); SIFT detected
@@ -18,9 +18,10 @@ keypoints teach covariance too.
 Loss: ``1 - cos`` of the turn residual and the absolute log-size residual of each pair, plus 0.05 times
 a pull of each correction towards undoing the augmentation alone (SIFT's own geometry), which fixes the
 free common offset. Adam, cosine learning rate over ``--minutes``. DIR gets ``last.pt`` (weights,
-optimizer, step, elapsed minutes and the training options; written atomically every 200 steps, resumed
-from with ``--resume``, which refuses other options but a longer budget, and only exported when the
-budget is spent) and, at the end, ``geometry-refiner.onnx`` (parity-checked against torch). Its
+optimizer, step, elapsed minutes and the training options; written atomically every 200 steps and at
+the end). A DIR that holds ``last.pt`` is a run to resume, as ``train train`` does: the same options
+(and ``--init`` file) only, ``--minutes`` aside, so a longer budget trains on; ``--overwrite`` starts afresh.
+At the end of the budget DIR gets ``geometry-refiner.onnx`` (parity-checked against torch). Its
 metadata records the training options, the ``--init`` checkpoint's SHA-256, steps and pairs, and with
 ``--recipe`` the recipe's version, name and stages (:mod:`train.recipes`); without, the version is
 ``cvmrdesc.__version__ + "+dev"``.
@@ -40,9 +41,16 @@ import torch
 
 import cvmrdesc
 from cvmrdesc.files import atomic_file, check_output
-from cvmrdesc.patches import PatchSampler, image_angles, normalised_angles, rotation_matrices, to_gray_float
+from cvmrdesc.patches import (
+    SHAPE_ITERATIONS,
+    PatchSampler,
+    image_angles,
+    normalised_angles,
+    rotation_matrices,
+    to_gray_float,
+)
 from cvmrdesc.refiner import REFINER_FILE, REFINER_KIND
-from train.checkpoint import file_sha256, load_weights
+from train.checkpoint import CheckpointError, file_sha256, load_weights
 from train.data.ps import to_uint8
 from train.data.single_image import detect, holdout_split, list_images, load_gray, photometric_noise
 from train.export import export_graph
@@ -53,6 +61,9 @@ from train.training import VALIDATION_WARP
 
 REFINER_SUPPORT = 6.0  # region side in units of kp.size
 MAX_ANISOTROPY = 3.0  # 0.5.0's affine shape cap: the refiner reads the descriptor's shapes
+# half the predicted turn and three quarters of the predicted log-size, applied at inference: validation 0.5561
+# against 0.5532 at full correction (0.5554-0.5558 at the neighbouring 0.4 to 0.6 and 0.6 to 0.9)
+TURN_GAIN, SIZE_GAIN = 0.5, 0.75
 CUTS = 4  # augmented cuts per keypoint
 PAIRS_PER_WARP = 100
 ANCHOR_WEIGHT = 0.05
@@ -219,7 +230,7 @@ def fit(model: RefinerNet, data: dict, out: Path, conf: dict, state: dict | None
     held = min(HELD_OUT_PAIRS, len(order) // 10)  # small data sets (tests) keep most pairs for training
     held_out, training = order[:held], order[held:]
     start = time.time() - elapsed * 60
-    while (elapsed := (time.time() - start) / 60) < minutes:
+    while elapsed < minutes:
         for group in optimizer.param_groups:
             group["lr"] = float(lr * 0.5 * (1 + np.cos(np.pi * elapsed / minutes)))  # a plain float: weights-only
         model.train()
@@ -229,14 +240,15 @@ def fit(model: RefinerNet, data: dict, out: Path, conf: dict, state: dict | None
         (turn_loss + size_loss + ANCHOR_WEIGHT * anchor).backward()
         optimizer.step()
         step += 1
-        if step % SAVE_EVERY == 0 or (time.time() - start) / 60 >= minutes:
+        elapsed = (time.time() - start) / 60  # one reading for the save and the loop: the last step is saved
+        if step % SAVE_EVERY == 0 or elapsed >= minutes:
             model.eval()
             with torch.no_grad():
                 first = np.zeros(len(held_out), np.int64)
                 held = pair_losses(model, data, held_out, (first, first))
             print(f"step {step}, {elapsed:.1f} min: held-out turn {held[0]:.4f}, log-size {held[1]:.4f}", flush=True)
             saved = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step, "conf": conf}
-            _save(out / "last.pt", {**saved, "pairs": len(data["turn"]), "elapsed": (time.time() - start) / 60})
+            _save(out / "last.pt", {**saved, "pairs": len(data["turn"]), "elapsed": elapsed})
     return step
 
 
@@ -253,6 +265,9 @@ def export_refiner(model: RefinerNet, path: Path, record: dict, overwrite: bool 
         "patch_size": REFINER_PATCH,
         "support": REFINER_SUPPORT,
         "max_anisotropy": MAX_ANISOTROPY,
+        "shape_iterations": SHAPE_ITERATIONS,
+        "turn_gain": TURN_GAIN,
+        "size_gain": SIZE_GAIN,
         **record,
     }
     patches = np.random.default_rng(0).random((16, 1, REFINER_PATCH, REFINER_PATCH), dtype=np.float32)
@@ -281,7 +296,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="run folder: last.pt and geometry-refiner.onnx")
     p.add_argument("--minutes", type=float, default=15.0, help="training wall clock (default: %(default)s)")
     p.add_argument("--init", help="start from this run's last.pt weights (a checkpoint of this command)")
-    p.add_argument("--resume", action="store_true", help="go on from --out's last.pt (its budget and step)")
     p.add_argument("--augment-turn", type=float, default=45.0, help="cut turns, degrees (default: %(default)s)")
     p.add_argument("--augment-log-size", type=float, default=0.35, help="cut log-scales (default: %(default)s)")
     p.add_argument("--lr", type=float, default=1e-3, help="Adam's peak learning rate (default: %(default)s)")
@@ -291,16 +305,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _resumed_state(out: Path, conf: dict, p: argparse.ArgumentParser) -> dict:
-    """``out/last.pt``, refused when it records another training conf than ``conf``."""
-    state = load_weights(out / "last.pt", keys=("model", "optimizer", "step", "elapsed"))
-    recorded = state.get("conf")
-    if recorded is not None:  # runs before the record: their command line is all there is
-        # a longer budget goes on training; every other option must be the run's
-        differ = sorted(key for key in conf if key not in ("minutes", "init_sha256") and recorded.get(key) != conf[key])
-        if differ:
-            p.error(f"--resume: {out / 'last.pt'} was trained with other {', '.join(differ)}: {recorded}")
-        conf["init_sha256"] = recorded.get("init_sha256")
+    """``out/last.pt``, refused when it records another training conf than ``conf`` (``minutes`` aside)."""
+    state = load_weights(out / "last.pt", keys=("model", "optimizer", "step", "elapsed", "conf"))
+    differ = sorted(key for key in conf if key != "minutes" and state["conf"].get(key) != conf[key])
+    if differ:
+        p.error(
+            f"--out {out} holds a run trained with other {', '.join(differ)} ({state['conf']}): "
+            "give its options to resume it, or --overwrite to train afresh"
+        )
+    if state["elapsed"] >= conf["minutes"] and (out / REFINER_FILE).is_file():
+        p.error(f"--out {out}: trained for {state['elapsed']:.1f} minutes and exported; a longer --minutes goes on")
     return state
+
+
+def _initial_weights(model: RefinerNet, path: str, p: argparse.ArgumentParser) -> None:
+    """Load ``--init``'s weights into ``model``, naming the file when they are not a refiner's."""
+    try:
+        model.load_state_dict(load_weights(path, keys=("model",))["model"])
+    except CheckpointError as error:
+        p.error(f"--init: {error}")
+    except RuntimeError as error:  # another network's state dict
+        p.error(f"--init {path}: not a geometry refiner checkpoint ({str(error).splitlines()[0]})")
 
 
 def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
@@ -312,18 +337,13 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
             p.error(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
     if args.threads < 1 or args.processes < 1:
         p.error("--threads and --processes must be >= 1")
-    if args.resume and args.init:
-        p.error("--resume goes on from --out's last.pt: leave out --init")
-    if args.resume and not (out / "last.pt").is_file():
-        p.error(f"--resume: no {out / 'last.pt'} to go on from")
-    if not args.resume:
-        check_output(out, inputs=[photos], overwrite=args.overwrite)
-    check_output(out / REFINER_FILE, overwrite=args.overwrite or args.resume)
+    resuming = (out / "last.pt").is_file() and not args.overwrite
+    check_output(out, inputs=[photos], overwrite=args.overwrite or resuming)  # a run's own folder resumes
     model = RefinerNet()
     if args.init:
-        model.load_state_dict(load_weights(args.init, keys=("model",))["model"])
+        _initial_weights(model, args.init, p)
     conf = training_conf(args)
-    state = _resumed_state(out, conf, p) if args.resume else None
+    state = _resumed_state(out, conf, p) if resuming else None
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     out.mkdir(parents=True, exist_ok=True)
@@ -344,5 +364,6 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
         "recipe": recipe.name if recipe else None,
         "stages": recipe.commands() if recipe else None,
     }
-    difference = export_refiner(model, out / REFINER_FILE, record, overwrite=args.overwrite or args.resume)
+    # the run's own product: a resumed run with a longer budget replaces it, as train train its best.pt
+    difference = export_refiner(model, out / REFINER_FILE, record, overwrite=True)
     print(f"wrote {out / REFINER_FILE} (parity with torch {difference:.1e})")

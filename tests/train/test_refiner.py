@@ -97,25 +97,30 @@ def test_refiner_command_trains_exports_resumes_and_refuses_an_existing_output(p
         "init_sha256": None,
     }
     assert metadata["training_steps"] >= 1 and metadata["training_pairs"] > 100
-    with pytest.raises(OutputExistsError, match="pass --overwrite"):
+    with pytest.raises(SystemExit):  # the same run again: nothing left to train, its export kept
         train_command(["refiner", photos, *options])
+    assert "exported; a longer --minutes goes on" in capsys.readouterr().err
     with pytest.raises(SystemExit):  # a resumed run keeps its options
-        train_command(["refiner", photos, *options[:2], "--minutes", "0.05", "--resume", "--lr", "5e-4"])
-    assert "was trained with other lr" in capsys.readouterr().err
-    train_command(["refiner", photos, *options[:2], "--minutes", "0.05", "--resume"])
+        train_command(["refiner", photos, *options, "--lr", "5e-4"])
+    assert "trained with other lr" in capsys.readouterr().err
+    (out / REFINER_FILE).unlink()  # stopped between training and export
+    train_command(["refiner", photos, *options])
     printed = capsys.readouterr().out
-    assert "keypoint pairs" not in printed and "wrote" in printed  # trained out: exported, no data built
-    train_command(["refiner", photos, *options[:2], "--minutes", "0.1", "--resume", "--processes", "1"])
+    assert "keypoint pairs" not in printed and f"wrote {out / REFINER_FILE}" in printed  # exported, no data built
+    train_command(["refiner", photos, *options[:2], "--minutes", "0.1", "--processes", "1", "--threads", "1"])
     assert "keypoint pairs" in capsys.readouterr().out  # a longer budget: trained on
     assert read_metadata(out / REFINER_FILE)["training"]["minutes"] == 0.1
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("not a run")
+    with pytest.raises(OutputExistsError, match="pass --overwrite"):  # a folder that is not a run
+        train_command(["refiner", photos, "--out", tmp_path / "other", *options[2:]])
 
 
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
         (["--minutes", "0"], "--minutes must be > 0"),
-        (["--resume"], "no .*last.pt to go on from"),
-        (["--resume", "--init", "x.pt"], "leave out --init"),
+        (["--init", "/nonexistent/x.pt"], "--init: /nonexistent/x.pt: no such file"),
     ],
 )
 def test_bad_refiner_options_are_named_before_any_work(photos, tmp_path, capsys, argv, message):
