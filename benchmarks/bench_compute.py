@@ -168,7 +168,9 @@ def describers(args, candidates: dict[str, str]) -> dict:
             precision=precision, num_threads=args.threads, backend=backend, variant=variant
         )
     if args.refined:
-        found["mrdesc-refined"] = MRDescExtractor.create(num_threads=args.threads, refine_geometry=True)
+        found["mrdesc-refined"] = MRDescExtractor.create(
+            precision="fp32", num_threads=args.threads, refine_geometry=True
+        )
     for name, path in candidates.items():
         found[name] = MRDescExtractor(model_path=path, num_threads=args.threads)
     found["sift"] = cv2.SIFT_create()

@@ -150,11 +150,13 @@ class MRDescExtractor:
         if not self.oriented or self.fixed_size is not None:
             raise ValueError("refine_geometry corrects kp.angle and kp.size: it needs oriented=True and no fixed_size")
         refiner = GeometryRefiner(refiner_path)
-        if refiner.max_anisotropy != self.max_anisotropy:
-            raise ValueError(
-                f"refine_geometry: the refiner {refiner.path.name} reads affine shapes capped at "
-                f"{refiner.max_anisotropy}, this extractor's max_anisotropy is {self.max_anisotropy}"
-            )
+        # it reads the descriptor's shapes (they are estimated once), so they must be the ones it was trained on
+        for name in ("max_anisotropy", "shape_iterations"):
+            if getattr(refiner, name) != getattr(self, name):
+                raise ValueError(
+                    f"refine_geometry: the refiner {refiner.path.name} reads affine shapes of {name} "
+                    f"{getattr(refiner, name)}, this extractor's {name} is {getattr(self, name)}"
+                )
         return refiner
 
     @classmethod
@@ -251,6 +253,9 @@ class MRDescExtractor:
                 # the shapes are kept: estimating them again at the refined sizes doubles their cost, for 0.0013
                 # of validation matching score (docs/MODEL.md, "Geometry refiner")
                 geometry[chunk] = self.refiner.refine(refiner_sampler, geometry[chunk], shapes)
+                shown[chunk] = kept = sampler.describable(geometry[chunk])  # a shrunk region may show nothing
+                out[chunk[~kept]] = 0.0
+                chunk, shapes = chunk[kept], shapes[kept]
             for start in range(0, len(chunk), self.batch_size):
                 batch = chunk[start : start + self.batch_size]
                 out[batch] = self._session.run(sampler(geometry[batch], shapes[start : start + self.batch_size]))

@@ -1,18 +1,23 @@
 """The geometry refiner at runtime: what it corrects, how the extractor uses it, and its errors."""
 
+import shutil
+
 import cv2
 import numpy as np
 import pytest
 
 from cvmrdesc import MRDescExtractor
-from cvmrdesc.patches import keypoint_geometry, to_gray_float
+from cvmrdesc.patches import keypoint_geometry, normalised_angles, to_gray_float
 from cvmrdesc.refiner import GeometryRefiner
 from cvmrdesc.runtime import default_model_path
 
 
 @pytest.fixture(scope="module")
 def refiner() -> GeometryRefiner:
-    return GeometryRefiner()
+    """The shipped refiner applying its network's whole correction (gains 1), whose properties are tested."""
+    whole = GeometryRefiner()
+    whole.turn_gain = whole.size_gain = 1.0
+    return whole
 
 
 @pytest.fixture(scope="module")
@@ -26,8 +31,22 @@ def _refined(refiner: GeometryRefiner, photo: np.ndarray, geometry: np.ndarray) 
     return refiner.refine(sampler, geometry, sampler.affine_shapes(geometry))
 
 
-def test_the_shipped_refiner_reads_the_region_of_its_training(refiner):
-    assert (refiner.support, refiner.patch_size, refiner.max_anisotropy) == (6.0, 32, 3.0)
+def test_the_shipped_refiner_reads_the_region_of_its_training_and_applies_part_of_its_correction():
+    shipped = GeometryRefiner()
+    assert (shipped.support, shipped.patch_size, shipped.max_anisotropy, shipped.shape_iterations) == (6.0, 32, 3.0, 3)
+    assert (shipped.turn_gain, shipped.size_gain) == (0.5, 0.75)  # chosen on validation (train.refiner)
+
+
+def test_gains_scale_the_networks_turn_and_log_size(refiner, photo, keypoints):
+    geometry = keypoint_geometry(keypoints)
+    whole = _refined(refiner, photo, geometry)
+    shipped = GeometryRefiner()
+    part = _refined(shipped, photo, geometry)
+    shapes = refiner.sampler(to_gray_float(photo)).affine_shapes(geometry)
+    turns = [normalised_angles(np.deg2rad(g[:, 3]), shapes) for g in (geometry, whole, part)]
+    gaps = [(t - turns[0] + np.pi) % (2 * np.pi) - np.pi for t in turns[1:]]
+    np.testing.assert_allclose(gaps[1], shipped.turn_gain * gaps[0], atol=1e-6)
+    np.testing.assert_allclose(np.log(part[:, 2] / geometry[:, 2]), 0.75 * np.log(whole[:, 2] / geometry[:, 2]))
 
 
 def test_refine_undoes_a_turn_of_the_keypoint_angle(refiner, photo, keypoints):
@@ -119,13 +138,38 @@ def test_refined_keypoints_of_two_views_agree_better_with_the_warp_between_them(
         ({"refiner_path": "x.onnx"}, ValueError, "refiner_path is used with refine_geometry=True only"),
         ({"refine_geometry": True, "oriented": False}, ValueError, "needs oriented=True"),
         ({"refine_geometry": True, "fixed_size": 32.0}, ValueError, "no fixed_size"),
-        ({"refine_geometry": True, "max_anisotropy": 1.0}, ValueError, "capped at 3.0"),
+        ({"refine_geometry": True, "max_anisotropy": 1.0}, ValueError, "max_anisotropy 3.0, this extractor's .* 1.0"),
+        ({"refine_geometry": True, "variant": "fast"}, ValueError, "shape_iterations 3, this extractor's .* 1"),
         ({"refine_geometry": True, "refiner_path": "/nonexistent/r.onnx"}, FileNotFoundError, "/nonexistent/r.onnx"),
     ],
 )
 def test_bad_refiner_options_are_named(options, error, message):
     with pytest.raises(error, match=message):
         MRDescExtractor(precision="fp32", **options)
+
+
+@pytest.mark.parametrize(("entry", "value"), [("support", -1.0), ("turn_gain", 2.0), ("patch_size", 48)])
+def test_refiner_metadata_out_of_range_or_against_its_graph_is_refused_with_the_file(tmp_path, entry, value):
+    from train.export import _write_metadata, read_metadata
+
+    path = tmp_path / "refiner.onnx"
+    shutil.copy(GeometryRefiner().path, path)
+    _write_metadata(path, {**read_metadata(path), entry: value}, "a refiner with a bad entry")
+    with pytest.raises(ValueError, match=f"refiner.onnx: .*{entry if entry != 'patch_size' else '48-pixel'}"):
+        GeometryRefiner(path)
+
+
+def test_compute_refines_the_same_rows_on_any_number_of_threads(photo, keypoints):
+    refined = [
+        MRDescExtractor(precision="fp32", num_threads=n, batch_size=32, refine_geometry=True).compute(photo, keypoints)
+        for n in (1, 2)
+    ]
+    assert [(k.size, k.angle) for k in refined[0][0]] == [(k.size, k.angle) for k in refined[1][0]]
+    np.testing.assert_array_equal(refined[0][1], refined[1][1])
+    shipped = GeometryRefiner()
+    geometry = keypoint_geometry(keypoints)
+    direct = _refined(shipped, photo, geometry)
+    np.testing.assert_allclose([(k.size, k.angle) for k in refined[1][0]], direct[:, 2:], atol=1e-4)
 
 
 def test_a_descriptor_model_is_not_taken_for_a_refiner():

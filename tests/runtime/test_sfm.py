@@ -304,6 +304,8 @@ def test_refined_features_record_the_refiner_and_keep_other_files_apart(tmp_path
     recorded = json.loads(read_config(tmp_path / "refined.h5"))
     assert recorded["refiner"] == MRDescExtractor(refine_geometry=True).refiner.version
     assert "refiner" not in json.loads(read_config(features))
+    with pytest.raises(OutputExistsError, match="other settings"):  # and the other way round
+        sfm.extract(images, tmp_path / "refined.h5", FEW, progress=False)
     name = sorted(p.name for p in images.iterdir())[0]
     plain, refined = (read_features(path, name).to_keypoints() for path in (features, tmp_path / "refined.h5"))
     assert [k.pt for k in plain] == [k.pt for k in refined]  # the same detections, other angles and sizes
