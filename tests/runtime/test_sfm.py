@@ -1,6 +1,7 @@
 """The COLMAP pipeline of cvmrdesc.sfm: hloc files, resumable extraction, matching, mapping, CLI, Ray."""
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -351,9 +352,11 @@ def test_ray_engine_gives_the_local_engines_files(tmp_path, corner):
             sfm.match(
                 tmp_path / engine / "features.h5", tmp_path / engine / "matches.h5", engine=engine, progress=False
             )
+            refined, two = {"extract": {**FEW["extract"], "refine_geometry": True}}, sorted(os.listdir(corner))[:2]
+            sfm.extract(corner, tmp_path / engine / "refined.h5", refined, names=two, engine=engine, progress=False)
     finally:
         ray.shutdown()
-    for name in ("features.h5", "matches.h5"):
+    for name in ("features.h5", "matches.h5", "refined.h5"):  # the workers refine as the local engine does
         local, remote = read_datasets(tmp_path / "local" / name), read_datasets(tmp_path / "ray" / name)
         assert local.keys() == remote.keys() and len(local) > 0
         assert all(np.array_equal(local[k], remote[k]) for k in local)
