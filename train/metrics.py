@@ -10,7 +10,7 @@ ground-truth correspondences).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -93,6 +93,22 @@ def match_pair(
     return PairResult(
         len(pairs), int((err < threshold).sum()), correspondences, ap, corner_error(H_est, H, shape or (0, 0))
     )
+
+
+def match_warped_pairs(
+    pairs: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]],
+    describe: Callable[[np.ndarray, Sequence[cv2.KeyPoint]], np.ndarray],
+    num_keypoints: int,
+    norm: int = cv2.NORM_L2,
+) -> list[PairResult]:
+    """:func:`match_pair` of each (source, warped, H) pair, with SIFT (``num_keypoints``) detected
+    independently in each view and ``describe(image, keypoints)`` giving their descriptors."""
+    detector = cv2.SIFT_create(num_keypoints)
+    results = []
+    for image, warped, H in pairs:
+        k1, k2 = detector.detect(image, None), detector.detect(warped, None)
+        results.append(match_pair(k1, describe(image, k1), k2, describe(warped, k2), H, norm=norm))
+    return results
 
 
 def roc_curve(distances: np.ndarray, matching: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

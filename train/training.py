@@ -60,7 +60,7 @@ from train.losses import (
     second_order_regulariser,
     triplet_margin_loss,
 )
-from train.metrics import fpr_at_recall, match_pair, pair_distances
+from train.metrics import fpr_at_recall, match_warped_pairs, pair_distances
 from train.model import Architecture, MRDescNet
 from train.sampling import SAMPLINGS, Batch, HardestInBatchSampler, MinedSampler, PatchStore, perturb, perturb_free
 from train.teacher import Teacher
@@ -197,12 +197,7 @@ def matching_score(
     if not pairs:
         return None
     describe = TorchDescriber(model, support, device=device, max_anisotropy=max_anisotropy)
-    detector = cv2.SIFT_create(num_keypoints)
-    scores = []
-    for image, warped, H in pairs:
-        k1, k2 = detector.detect(image, None), detector.detect(warped, None)
-        scores.append(match_pair(k1, describe(image, k1), k2, describe(warped, k2), H).matching_score)
-    return float(np.mean(scores))
+    return float(np.mean([r.matching_score for r in match_warped_pairs(pairs, describe, num_keypoints)]))
 
 
 def scene_fpr95(model: MRDescNet, scene, device: str) -> float | None:

@@ -14,22 +14,17 @@ import argparse
 import json
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from cvmrdesc.files import atomic_dir, check_output
 from train.evaluate.descriptors import PATCH_OPTIONS, REGISTRY, Describe, make_available, norm_of
-from train.metrics import match_pair
+from train.metrics import match_warped_pairs
 from train.training import held_out_warps
 
 
 def photo_scores(pairs: list, describe: Describe, num_keypoints: int, norm: int) -> dict:
     """Per pair and mean matching score and average precision of ``describe`` on (source, warped, H) pairs."""
-    detector = cv2.SIFT_create(num_keypoints)
-    results = []
-    for image, warped, H in pairs:
-        k1, k2 = detector.detect(image, None), detector.detect(warped, None)
-        results.append(match_pair(k1, describe(image, k1), k2, describe(warped, k2), H, norm=norm))
+    results = match_warped_pairs(pairs, describe, num_keypoints, norm)
     scores = [r.matching_score for r in results]
     precisions = [r.average_precision for r in results]
     return {
