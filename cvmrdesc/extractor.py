@@ -14,6 +14,7 @@ from cvmrdesc.refiner import GeometryRefiner
 from cvmrdesc.runtime import (
     DescriptorSession,
     available_cores,
+    check_flag,
     check_integer,
     check_real,
     check_shape_iterations,
@@ -104,8 +105,7 @@ class MRDescExtractor:
         refiner_path: str | Path | None = None,
     ):
         self.batch_size = check_integer("batch_size", batch_size, minimum=1)
-        if not isinstance(oriented, (bool, np.bool_)):
-            raise TypeError(f"oriented must be True or False, got {oriented!r}")
+        check_flag("oriented", oriented)
         if fixed_size is not None:
             fixed_size = check_real("fixed_size", fixed_size, "> 0 pixels", lambda v: v > 0)
         if support is not None:
@@ -141,9 +141,7 @@ class MRDescExtractor:
 
     def _geometry_refiner(self, refine_geometry: bool, refiner_path: str | Path | None) -> GeometryRefiner | None:
         """The refiner asked for, checked against this extractor's patches; None without ``refine_geometry``."""
-        if not isinstance(refine_geometry, (bool, np.bool_)):
-            raise TypeError(f"refine_geometry must be True or False, got {refine_geometry!r}")
-        if not refine_geometry:
+        if not check_flag("refine_geometry", refine_geometry):
             if refiner_path is not None:
                 raise ValueError("refiner_path is used with refine_geometry=True only")
             return None

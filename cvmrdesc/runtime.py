@@ -56,6 +56,13 @@ def check_integer(name: str, value: object, minimum: int) -> int:
     return int(value)
 
 
+def check_flag(name: str, value: object) -> bool:
+    """``value`` as a bool (Python's or numpy's), or a TypeError that names the option ``name``."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be True or False, got {value!r}")
+    return bool(value)
+
+
 def check_shape_iterations(value: object, name: str = "shape_iterations") -> int:
     """``value`` as a count of Baumberg iterations (1 to :data:`MAX_SHAPE_ITERATIONS`), or a TypeError /
     ValueError naming ``name``."""
