@@ -168,9 +168,10 @@ def _photo_pairs(job: tuple) -> dict | None:
             sampler = PatchSampler(
                 to_gray_float(img), REFINER_SUPPORT, patch_size=REFINER_PATCH, max_anisotropy=MAX_ANISOTROPY
             )
-            shapes, omega, frame = patch_frames(sampler, geometry.astype(np.float64))
+            geometry = geometry.astype(np.float64)
+            shapes, omega, frame = patch_frames(sampler, geometry)
             frames.append(frame)
-            cuts = augmented_cuts(sampler, geometry.astype(np.float64), shapes, omega, rng, turn, log_size)
+            cuts = augmented_cuts(sampler, geometry, shapes, omega, rng, turn, log_size)
             part.update({"patches" + side: cuts[0], "turns" + side: cuts[1], "scales" + side: cuts[2]})
         part["turn"], part["log_size"] = frame_mismatch(frames[0], frames[1], J[pick])
         parts.append(part)
