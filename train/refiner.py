@@ -1,8 +1,8 @@
 """Train the geometry refiner (:class:`train.refiner_net.RefinerNet`) and export it for the runtime.
 
 ``python -m train refiner PHOTOS --out DIR [--minutes 15] [--init CHECKPOINT] [--augment-turn 45]
-[--augment-log-size 0.35] [--lr 1e-3] [--threads 2] [--processes 2] [--seed 7] [--recipe NAME]
-[--overwrite]``
+[--augment-log-size 0.35] [--lr 1e-3] [--width 1] [--pairs-per-warp 100] [--threads 2] [--processes 2]
+[--seed 7] [--recipe NAME] [--overwrite]``
 
 Data: the training photos of PHOTOS (the validation hold-out, every 20th, left out), each warped twice by
 the validation's family of viewpoint changes (:data:`train.training.VALIDATION_WARP`); SIFT detected
@@ -65,7 +65,7 @@ MAX_ANISOTROPY = 3.0  # 0.5.0's affine shape cap: the refiner reads the descript
 # against 0.5532 at full correction (0.5554-0.5558 at the neighbouring 0.4 to 0.6 and 0.6 to 0.9)
 TURN_GAIN, SIZE_GAIN = 0.5, 0.75
 CUTS = 4  # augmented cuts per keypoint
-PAIRS_PER_WARP = 100
+PAIRS_PER_WARP = 100  # keypoint pairs kept per warp (the shipped 1.0's)
 ANCHOR_WEIGHT = 0.05
 BATCH_PAIRS = 512
 HELD_OUT_PAIRS = 2000  # pairs kept out of training for the loss printed every SAVE_EVERY steps
@@ -138,7 +138,7 @@ def augmented_cuts(
 
 def _photo_pairs(job: tuple) -> dict | None:
     """The pairs of one photo's two warps (:func:`build_pairs`), or None when it gives none."""
-    index, path, seed, turn, log_size = job
+    index, path, seed, turn, log_size, pairs_per_warp = job
     cv2.setNumThreads(1)
     image = load_gray(path, 640)
     if image is None:
@@ -161,7 +161,7 @@ def _photo_pairs(job: tuple) -> dict | None:
         i, j, J = keypoint_pairs(source, warped, H)
         if len(i) < 8:
             continue
-        pick = rng.choice(len(i), min(PAIRS_PER_WARP, len(i)), replace=False)
+        pick = rng.choice(len(i), min(pairs_per_warp, len(i)), replace=False)
         part = {}
         frames = []
         for side, img, geometry in (("1", image, source[i[pick]]), ("2", view, warped[j[pick]])):
@@ -178,15 +178,18 @@ def _photo_pairs(job: tuple) -> dict | None:
     return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]} if parts else None
 
 
-def build_pairs(photos: str | Path, seed: int, turn: float, log_size: float, processes: int) -> dict:
-    """Every training photo's pairs (module docstring) as arrays: ``patches1/2`` (P, CUTS, 32, 32) uint8,
-    ``turns1/2`` and ``scales1/2`` (P, CUTS) augmentations, ``turn`` and ``log_size`` (P,) of ``M``.
+def build_pairs(
+    photos: str | Path, seed: int, turn: float, log_size: float, processes: int, pairs_per_warp: int = PAIRS_PER_WARP
+) -> dict:
+    """Every training photo's pairs (module docstring), at most ``pairs_per_warp`` of each warp, as arrays:
+    ``patches1/2`` (P, CUTS, 32, 32) uint8, ``turns1/2`` and ``scales1/2`` (P, CUTS) augmentations, ``turn``
+    and ``log_size`` (P,) of ``M``.
 
     Raises:
         RuntimeError: no photo gave a pair.
     """
     training, _ = holdout_split(list_images(photos), 20)
-    jobs = [(index, str(path), seed, turn, log_size) for index, path in enumerate(training)]
+    jobs = [(index, str(path), seed, turn, log_size, pairs_per_warp) for index, path in enumerate(training)]
     # spawned workers: forking a process whose torch thread pool runs can deadlock
     with get_context("spawn").Pool(processes) as pool:
         results = [r for r in pool.imap(_photo_pairs, jobs, chunksize=8) if r is not None]
@@ -288,7 +291,8 @@ def export_refiner(model: RefinerNet, path: Path, record: dict, overwrite: bool 
 
 def training_conf(args: argparse.Namespace) -> dict:
     """What makes a refiner run: its options (paths as names) and its ``--init`` checkpoint's SHA-256."""
-    conf = {name: getattr(args, name) for name in ("minutes", "augment_turn", "augment_log_size", "lr", "seed")}
+    names = ("minutes", "augment_turn", "augment_log_size", "lr", "width", "pairs_per_warp", "seed")
+    conf = {name: getattr(args, name) for name in names}
     return {**conf, "photos": Path(args.photos).name, "init_sha256": file_sha256(args.init) if args.init else None}
 
 
@@ -300,6 +304,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--augment-turn", type=float, default=45.0, help="cut turns, degrees (default: %(default)s)")
     p.add_argument("--augment-log-size", type=float, default=0.35, help="cut log-scales (default: %(default)s)")
     p.add_argument("--lr", type=float, default=1e-3, help="Adam's peak learning rate (default: %(default)s)")
+    p.add_argument("--width", type=float, default=1.0, help="factor on the network's channels (default: %(default)s)")
+    p.add_argument(
+        "--pairs-per-warp", type=int, default=PAIRS_PER_WARP, help="pairs kept per warped photo (default: %(default)s)"
+    )
     p.add_argument("--threads", type=int, default=2, help="torch threads (default: %(default)s)")
     p.add_argument("--processes", type=int, default=2, help="data-building processes (default: %(default)s)")
     p.add_argument("--recipe", choices=REFINER_RECIPES, help="the recipe this run is the last stage of (metadata)")
@@ -319,12 +327,19 @@ def _resumed_state(out: Path, conf: dict, p: argparse.ArgumentParser) -> dict:
     return state
 
 
-def _initial_weights(model: RefinerNet, path: str, p: argparse.ArgumentParser) -> None:
-    """Load ``--init``'s weights into ``model``, naming the file when they are not a refiner's."""
+def _initial_weights(model: RefinerNet, path: str, width: float, p: argparse.ArgumentParser) -> None:
+    """Load ``--init``'s weights into ``model`` (of ``--width`` ``width``), naming the file when they are not a
+    refiner's of that width."""
     try:
-        model.load_state_dict(load_weights(path, keys=("model",))["model"])
+        state = load_weights(path, keys=("model",))
     except CheckpointError as error:
         p.error(f"--init: {error}")
+    conf = state.get("conf")
+    trained = conf.get("width", 1.0) if isinstance(conf, dict) else width  # 1.0's checkpoints have no width
+    if trained != width:
+        p.error(f"--init {path}: a refiner of --width {trained}, this run's is {width}")
+    try:
+        model.load_state_dict(state["model"])
     except RuntimeError as error:  # another network's state dict
         p.error(f"--init {path}: not a geometry refiner checkpoint ({str(error).splitlines()[0]})")
 
@@ -333,16 +348,16 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     photos, out = Path(args.photos), Path(args.out)
     if not photos.is_dir():
         p.error(f"photos: {photos} is not a folder")
-    for name in ("minutes", "lr", "augment_turn", "augment_log_size"):
+    for name in ("minutes", "lr", "augment_turn", "augment_log_size", "width", "pairs_per_warp"):
         if not getattr(args, name) > 0:
             p.error(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
     if args.threads < 1 or args.processes < 1:
         p.error("--threads and --processes must be >= 1")
     resuming = (out / "last.pt").is_file() and not args.overwrite
     check_output(out, inputs=[photos], overwrite=args.overwrite or resuming)  # a run's own folder resumes
-    model = RefinerNet()
+    model = RefinerNet(args.width)
     if args.init:
-        _initial_weights(model, args.init, p)
+        _initial_weights(model, args.init, args.width, p)
     conf = training_conf(args)
     state = _resumed_state(out, conf, p) if resuming else None
     torch.set_num_threads(args.threads)
@@ -352,7 +367,9 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
         model.load_state_dict(state["model"])
         steps, pairs = int(state["step"]), state.get("pairs")
     else:
-        data = build_pairs(photos, args.seed, args.augment_turn, args.augment_log_size, args.processes)
+        data = build_pairs(
+            photos, args.seed, args.augment_turn, args.augment_log_size, args.processes, args.pairs_per_warp
+        )
         pairs = len(data["turn"])
         print(f"{pairs} keypoint pairs from {photos}", flush=True)
         steps = fit(model, data, out, conf, state)

@@ -20,12 +20,17 @@ class RefinerNet(nn.Module):
     Five 3x3 convolutions with batch norm and ReLU (16, 16, 32, 32, 64 channels, stride 2 at the second and
     fourth), then an 8x8 one to the three outputs: 3.7 M multiply-adds per patch, a quarter of 0.5.0's 13.8 M.
     Each patch is normalised to zero mean and unit deviation first, inside the graph.
+
+    Args:
+        width: factor on every convolution's channels (rounded); the multiply-adds grow with its square.
     """
 
-    def __init__(self):
+    def __init__(self, width: float = 1.0):
         super().__init__()
+        if not width > 0:
+            raise ValueError(f"width must be > 0, got {width}")
         layers, cin = [], 1
-        for cout, stride in zip(_CHANNELS, _STRIDES):
+        for cout, stride in zip((max(1, round(c * width)) for c in _CHANNELS), _STRIDES):
             layers += [nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True)]
             cin = cout
         self.features = nn.Sequential(*layers)

@@ -12,6 +12,7 @@ from cvmrdesc.files import OutputExistsError
 from cvmrdesc.patches import PatchSampler, to_gray_float
 from cvmrdesc.refiner import REFINER_FILE, GeometryRefiner
 from tests.helpers import train_command, warp_about_centre
+from train.checkpoint import load_weights
 from train.data.single_image import detect
 from train.export import read_metadata
 from train.geometry import project
@@ -92,6 +93,8 @@ def test_refiner_command_trains_exports_resumes_and_refuses_an_existing_output(p
         "augment_turn": 45.0,
         "augment_log_size": 0.35,
         "lr": 1e-3,
+        "width": 1.0,
+        "pairs_per_warp": 100,
         "seed": 7,
         "photos": photos.name,
         "init_sha256": None,
@@ -107,19 +110,44 @@ def test_refiner_command_trains_exports_resumes_and_refuses_an_existing_output(p
     train_command(["refiner", photos, *options])
     printed = capsys.readouterr().out
     assert "keypoint pairs" not in printed and f"wrote {out / REFINER_FILE}" in printed  # exported, no data built
-    train_command(["refiner", photos, *options[:2], "--minutes", "0.1", "--processes", "1", "--threads", "1"])
+    longer = f"{load_weights(out / 'last.pt')['elapsed'] + 0.05:.3f}"  # past the steps taken, however slow
+    train_command(["refiner", photos, *options[:2], "--minutes", longer, "--processes", "1", "--threads", "1"])
     assert "keypoint pairs" in capsys.readouterr().out  # a longer budget: trained on
-    assert read_metadata(out / REFINER_FILE)["training"]["minutes"] == 0.1
+    assert read_metadata(out / REFINER_FILE)["training"]["minutes"] == float(longer)
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "notes.txt").write_text("not a run")
     with pytest.raises(OutputExistsError, match="pass --overwrite"):  # a folder that is not a run
         train_command(["refiner", photos, "--out", tmp_path / "other", *options[2:]])
 
 
+def test_a_wider_refiner_on_fewer_pairs_runs_in_the_runtime_and_is_only_continued_at_its_width(
+    photos, tmp_path, capsys, photo
+):
+    options = ["--minutes", "0.05", "--processes", "1", "--threads", "1"]
+    train_command(["refiner", photos, "--out", tmp_path / "narrow", *options, "--pairs-per-warp", "5"])
+    fewer = read_metadata(tmp_path / "narrow" / REFINER_FILE)["training_pairs"]
+    train_command(["refiner", photos, "--out", tmp_path / "wide", *options, "--width", "1.5"])
+    wide = tmp_path / "wide" / REFINER_FILE
+    metadata = read_metadata(wide)
+    assert metadata["training"]["width"] == 1.5 and fewer < metadata["training_pairs"]
+    assert fewer <= 5 * 2 * len(list(photos.iterdir()))  # two warps a photo
+    refiner = GeometryRefiner(wide)
+    geometry = detect(cv2.SIFT_create(50), photo).astype(np.float64)
+    sampler = refiner.sampler(to_gray_float(photo))
+    refined = refiner.refine(sampler, geometry, sampler.affine_shapes(geometry))
+    assert refined.shape == geometry.shape and np.isfinite(refined).all()
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        train_command(["refiner", photos, "--out", tmp_path / "next", *options, "--init", wide.with_name("last.pt")])
+    assert "a refiner of --width 1.5, this run's is 1.0" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
         (["--minutes", "0"], "--minutes must be > 0"),
+        (["--width", "0"], "--width must be > 0"),
+        (["--pairs-per-warp", "0"], "--pairs-per-warp must be > 0"),
         (["--init", "/nonexistent/x.pt"], "--init: /nonexistent/x.pt: no such file"),
     ],
 )
