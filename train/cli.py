@@ -40,9 +40,10 @@ def shape_iterations() -> argparse.ArgumentParser:
 
 
 def describers() -> argparse.ArgumentParser:
-    """``--model`` and ``--weights-dir``: where the evaluated descriptors' weights come from."""
+    """``--model``, ``--refiner`` and ``--weights-dir``: where the evaluated descriptors' weights come from."""
     p = argparse.ArgumentParser(add_help=False)
     p.add_argument("--model", help="ONNX model for mrdesc (default: the shipped one)")
+    p.add_argument("--refiner", help="ONNX geometry refiner for mrdesc-refined (default: the shipped one)")
     p.add_argument("--weights-dir", help="folder with tfeat-liberty.params and hardtfeat.pth")
     return p
 

@@ -1,13 +1,16 @@
 """``python -m train evaluate photos``: training's validation pairs, scored for any describer."""
 
 import json
+import shutil
 
 import cv2
 import numpy as np
 import pytest
 from skimage import data
 
+from cvmrdesc.refiner import GeometryRefiner
 from tests.helpers import train_command
+from train.export import _write_metadata, read_metadata
 from train.training import held_out_warps
 
 
@@ -45,8 +48,34 @@ def test_photos_command_scores_each_describer_and_mrdesc_beats_sift(photos, tmp_
     assert "--overwrite" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize(("argv", "message"), [(["--pairs", "0"], "--pairs must be >= 1"), ([], "is not a folder")])
-def test_photos_command_names_a_bad_option_or_folder(tmp_path, capsys, argv, message):
+def test_refiner_option_is_the_refiner_mrdesc_refined_runs(photos, tmp_path):
+    """A refiner that applies none of its corrections (gains 0) must score exactly as mrdesc alone."""
+    still = tmp_path / "still.onnx"
+    shutil.copy(GeometryRefiner().path, still)
+    gains = {"turn_gain": 0.0, "size_gain": 0.0}
+    _write_metadata(still, {**read_metadata(still), **gains}, "a refiner that corrects nothing")
+    argv = ["evaluate", "photos", photos, "--holdout-every", "2", "--keypoints", "200", "--max-side", "320"]
+    scores = {}
+    for name, extra in (("shipped", []), ("still", ["--refiner", still])):
+        train_command([*argv, "--descriptors", "mrdesc", "mrdesc-refined", *extra, "--out", tmp_path / name])
+        results = json.loads((tmp_path / name / "results.json").read_text())
+        assert results["settings"]["refiner"] == (str(still) if extra else None)
+        scores[name] = {key: value["matching_score"] for key, value in results["results"].items()}
+    assert scores["still"]["mrdesc-refined"] == scores["still"]["mrdesc"] == scores["shipped"]["mrdesc"]
+    assert scores["shipped"]["mrdesc-refined"] != scores["shipped"]["mrdesc"]
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--pairs", "0"], "--pairs must be >= 1"),
+        ([], "is not a folder"),
+        (["--refiner", "/nonexistent/r.onnx"], "--refiner /nonexistent/r.onnx: no such file"),
+        (["--model", "/nonexistent/m.onnx"], "--model /nonexistent/m.onnx: no such file"),
+    ],
+)
+def test_photos_command_names_a_bad_option_or_folder(tmp_path, photos, capsys, argv, message):
+    folder = photos if argv[:1] in (["--refiner"], ["--model"]) else tmp_path / "missing"
     with pytest.raises(SystemExit):
-        train_command(["evaluate", "photos", tmp_path / "missing", *argv])
+        train_command(["evaluate", "photos", folder, *argv])
     assert message in capsys.readouterr().err

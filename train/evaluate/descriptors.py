@@ -3,7 +3,7 @@
 (:func:`make_patches`, patch-pair evaluation).
 
 Adding a descriptor is one factory decorated with :func:`register` (and :func:`register_patches`); each
-factory takes the options it needs from ``model_path``, ``support``, ``max_anisotropy``,
+factory takes the options it needs from ``model_path``, ``refiner_path``, ``support``, ``max_anisotropy``,
 ``shape_iterations``, ``weights_dir`` and ignores the others. torch and onnxruntime are imported by the
 factories that need them, so that the registry itself loads without the ``train`` extra.
 """
@@ -113,8 +113,28 @@ def _patch_options(options: dict) -> dict:
     return {key: options.get(key) for key in PATCH_OPTIONS}
 
 
+def describer_options(args) -> dict:
+    """The keypoint describers' options from a command's ``--model``, ``--refiner`` and :data:`PATCH_OPTIONS`
+    (``--weights-dir`` aside).
+
+    Raises:
+        ValueError: ``--model`` or ``--refiner`` names no file (a missing one would otherwise skip its describer,
+            as missing ``--weights-dir`` weights do).
+    """
+    for option, path in (("--model", args.model), ("--refiner", args.refiner)):
+        if path is not None and not Path(path).is_file():
+            raise ValueError(f"{option} {path}: no such file")
+    patches = {key: getattr(args, key) for key in PATCH_OPTIONS}
+    return {"model_path": args.model, "refiner_path": args.refiner, **patches}
+
+
 def _mrdesc(
-    precision: str, model_path: str | None, variant: str, options: dict, refine_geometry: bool = False
+    precision: str,
+    model_path: str | None,
+    variant: str,
+    options: dict,
+    refine_geometry: bool = False,
+    refiner_path: str | None = None,
 ) -> Describe:
     """An MRDesc extractor at a fixed ``precision``, whatever the providers, so figures do not depend on the
     machine (int8 unfused where its fused kernels saturate), with the :data:`PATCH_OPTIONS` of ``options``."""
@@ -126,6 +146,7 @@ def _mrdesc(
             precision=precision,
             variant=variant,
             refine_geometry=refine_geometry,
+            refiner_path=refiner_path,
             **_patch_options(options),
         )
     return _compute(extractor)
@@ -137,10 +158,10 @@ def mrdesc(model_path: str | None = None, variant: str = "standard", **options) 
 
 
 @register("mrdesc-refined")
-def mrdesc_refined(model_path: str | None = None, **options) -> Describe:
-    """``mrdesc`` with the shipped geometry refiner correcting each keypoint's angle and size first (the
-    matching reads only the points, which the refiner keeps)."""
-    return _mrdesc("fp32", model_path, "standard", options, refine_geometry=True)
+def mrdesc_refined(model_path: str | None = None, refiner_path: str | None = None, **options) -> Describe:
+    """``mrdesc`` with the geometry refiner (``--refiner``, the shipped one by default) correcting each
+    keypoint's angle and size first (the matching reads only the points, which the refiner keeps)."""
+    return _mrdesc("fp32", model_path, "standard", options, refine_geometry=True, refiner_path=refiner_path)
 
 
 @register("mrdesc-fast")

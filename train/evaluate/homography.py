@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from cvmrdesc.files import IMAGE_SUFFIXES, atomic_dir, check_output, read_image
-from train.evaluate.descriptors import PATCH_OPTIONS, REGISTRY, Describe, make_available, norm_of
+from train.evaluate.descriptors import PATCH_OPTIONS, REGISTRY, Describe, describer_options, make_available, norm_of
 from train.metrics import PairResult, match_pair
 
 
@@ -190,9 +190,8 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
             check_output(args.out, args.sequences, args.overwrite)
     except (ValueError, OSError) as error:
         p.error(str(error))
-    options = {"model_path": args.model, **{key: getattr(args, key) for key in PATCH_OPTIONS}}
     try:
-        found = make_available(args.descriptors, weights_dir=args.weights_dir, **options)
+        found = make_available(args.descriptors, weights_dir=args.weights_dir, **describer_options(args))
     except ValueError as error:
         p.error(str(error))
     results = evaluate(args, sequences, found)
@@ -201,7 +200,7 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     print(table)
     if not args.out:
         return
-    keys = ("keypoints", "detector", "fixed_size", "threshold", *PATCH_OPTIONS)
+    keys = ("keypoints", "detector", "fixed_size", "threshold", "model", "refiner", *PATCH_OPTIONS)
     report = {"sequences": args.sequences, "pairs": pair_names, "settings": {k: getattr(args, k) for k in keys}}
     with atomic_dir(args.out, args.overwrite) as partial:
         (partial / "results.json").write_text(json.dumps({**report, "results": results}, indent=1))

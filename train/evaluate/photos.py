@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from cvmrdesc.files import atomic_dir, check_output
-from train.evaluate.descriptors import PATCH_OPTIONS, REGISTRY, Describe, make_available, norm_of
+from train.evaluate.descriptors import PATCH_OPTIONS, REGISTRY, Describe, describer_options, make_available, norm_of
 from train.metrics import match_warped_pairs
 from train.training import held_out_warps
 
@@ -60,8 +60,7 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
         pairs = held_out_warps(args.photos, args.holdout_every, args.max_side, args.pairs, args.seed)
         if not pairs:
             raise ValueError(f"photos: no readable held-out photo in {args.photos}")
-        options = {"model_path": args.model, **{key: getattr(args, key) for key in PATCH_OPTIONS}}
-        found = make_available(args.descriptors, weights_dir=args.weights_dir, **options)
+        found = make_available(args.descriptors, weights_dir=args.weights_dir, **describer_options(args))
     except (ValueError, OSError) as error:
         p.error(str(error))
     results = {name: photo_scores(pairs, describe, args.keypoints, norm_of(name)) for name, describe in found.items()}
@@ -70,7 +69,7 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     table = "\n".join(lines)
     print(table)
     if args.out:
-        keys = ("pairs", "keypoints", "holdout_every", "max_side", "seed", *PATCH_OPTIONS)
+        keys = ("pairs", "keypoints", "holdout_every", "max_side", "seed", "model", "refiner", *PATCH_OPTIONS)
         report = {"photos": args.photos, "settings": {k: getattr(args, k) for k in keys}, "results": results}
         with atomic_dir(args.out, args.overwrite) as partial:
             (partial / "results.json").write_text(json.dumps(report, indent=1))

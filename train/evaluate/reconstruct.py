@@ -32,7 +32,7 @@ import pycolmap
 
 from cvmrdesc.files import atomic_dir, check_output, list_images, read_image
 from train.data.sfm import sparse_reconstruction
-from train.evaluate.descriptors import PATCH_OPTIONS, REGISTRY, Describe, make_available
+from train.evaluate.descriptors import REGISTRY, Describe, describer_options, make_available
 
 
 @dataclass
@@ -328,9 +328,8 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
         check_output(args.out, args.scenes, args.overwrite)
     except (ValueError, OSError) as error:
         p.error(str(error))
-    options = {"model_path": args.model, **{key: getattr(args, key) for key in PATCH_OPTIONS}}
     try:
-        describers = make_available(args.descriptors, weights_dir=args.weights_dir, **options)
+        describers = make_available(args.descriptors, weights_dir=args.weights_dir, **describer_options(args))
     except ValueError as error:
         p.error(str(error))
     results = []
