@@ -151,6 +151,9 @@ def test_pose_errors_of_one_turned_camera():
     assert errors["rotation_error_mean_deg"] == pytest.approx(10 / 4)
     assert errors["rotation_error_median_deg"] == pytest.approx(0, abs=1e-9)
     assert errors["position_error_mean"] == pytest.approx(0, abs=1e-9)
+    # three of the six pairs hold camera 1, each 10 degrees off
+    assert errors["relative_rotation_error_mean_deg"] == pytest.approx(10 / 2)
+    assert errors["relative_rotation_error_median_deg"] == pytest.approx(5)
 
 
 def test_pose_errors_of_moved_centres():

@@ -138,13 +138,23 @@ def pose_errors(
 
     The estimated centres are mapped onto the true ones by :func:`similarity_alignment`; the rotation error
     (degrees) compares the aligned world-to-camera rotations and the position error is the distance of the
-    aligned centre to the true one, in ground-truth units. All four values are None with fewer than 3 such
-    images, where the alignment is undetermined.
+    aligned centre to the true one, in ground-truth units. The relative rotation error (degrees) compares
+    the rotation between the two cameras of every pair of these images, so it needs no alignment, and a
+    bias that turns every camera alike in its own frame (the fixed principal point's) moves it the less, the
+    less the cameras turn between views. All six
+    values are None with fewer than 3 such images, where the alignment is undetermined.
     """
     registered = sorted(
         (image.name, image) for image in reconstruction.images.values() if image.has_pose and image.name in ground_truth
     )
-    keys = ("rotation_error_mean_deg", "rotation_error_median_deg", "position_error_mean", "position_error_median")
+    keys = (
+        "rotation_error_mean_deg",
+        "rotation_error_median_deg",
+        "position_error_mean",
+        "position_error_median",
+        "relative_rotation_error_mean_deg",
+        "relative_rotation_error_median_deg",
+    )
     if len(registered) < 3:
         return dict.fromkeys(keys)
     estimated_centres = np.array([image.projection_center() for _, image in registered])
@@ -152,9 +162,15 @@ def pose_errors(
     scale, R, t = similarity_alignment(estimated_centres, true_centres)
     position = np.linalg.norm(scale * estimated_centres @ R.T + t - true_centres, axis=1)
     # x_cam = R_est x_est = R_est R^T (x_gt - t) / scale: the estimated rotation in ground-truth coordinates
-    aligned = np.array([image.cam_from_world().rotation.matrix() @ R.T for _, image in registered])
-    rotation = rotation_error_deg(aligned, np.array([ground_truth[name].cam_from_world for name, _ in registered]))
+    estimated = np.array([image.cam_from_world().rotation.matrix() for _, image in registered])
+    true = np.array([ground_truth[name].cam_from_world for name, _ in registered])
+    rotation = rotation_error_deg(estimated @ R.T, true)
+    i, j = np.triu_indices(len(registered), 1)
+    relative = rotation_error_deg(
+        estimated[i] @ estimated[j].transpose(0, 2, 1), true[i] @ true[j].transpose(0, 2, 1)
+    )  # camera j's frame to camera i's
     values = (rotation.mean(), np.median(rotation), position.mean(), np.median(position))
+    values += (relative.mean(), np.median(relative))
     return {key: float(value) for key, value in zip(keys, values)}
 
 
@@ -177,6 +193,8 @@ class ReconstructionReport:
     rotation_error_median_deg: float | None
     position_error_mean: float | None
     position_error_median: float | None
+    relative_rotation_error_mean_deg: float | None
+    relative_rotation_error_median_deg: float | None
     time_detection_s: float
     time_description_s: float
     time_matching_s: float
@@ -290,6 +308,10 @@ ROWS = (
     ("inlier matches", lambda r: f"{r.num_inlier_matches} ({r.num_verified_pairs} pairs)"),
     ("rotation error mean / median (deg)", lambda r: _pair(r.rotation_error_mean_deg, r.rotation_error_median_deg)),
     ("position error mean / median", lambda r: _pair(r.position_error_mean, r.position_error_median)),
+    (
+        "relative rotation error mean / median (deg)",
+        lambda r: _pair(r.relative_rotation_error_mean_deg, r.relative_rotation_error_median_deg),
+    ),
     ("time detect / describe (s)", lambda r: f"{r.time_detection_s:.1f} / {r.time_description_s:.1f}"),
     ("time match (s)", lambda r: f"{r.time_matching_s:.1f}"),
     ("time verify / map (s)", lambda r: f"{r.time_verification_s:.1f} / {r.time_mapping_s:.1f}"),
