@@ -125,7 +125,8 @@ def _refiner_made_as(args, model: Path) -> bool:
     if args.init and not Path(args.init).is_file():
         return False
     metadata = export.read_metadata(model)
-    return metadata.get("training") == refiner.training_conf(args) and metadata.get("recipe") == args.recipe
+    recorded = refiner.recorded_conf(metadata["training"])
+    return recorded == refiner.training_conf(args) and metadata.get("recipe") == args.recipe
 
 
 def run_recipe(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:

@@ -296,6 +296,12 @@ def training_conf(args: argparse.Namespace) -> dict:
     return {**conf, "photos": Path(args.photos).name, "init_sha256": file_sha256(args.init) if args.init else None}
 
 
+def recorded_conf(recorded: dict) -> dict:
+    """A training conf as read from a checkpoint or model, with the options that 1.0's runs did not record yet
+    (``width`` 1, ``pairs_per_warp`` 100) filled in, so their records still compare equal."""
+    return {"width": 1.0, "pairs_per_warp": PAIRS_PER_WARP, **recorded}
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("photos", help="folder of training photographs (every 20th is held out for validation)")
     p.add_argument("--out", required=True, help="run folder: last.pt and geometry-refiner.onnx")
@@ -316,7 +322,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def _resumed_state(out: Path, conf: dict, p: argparse.ArgumentParser) -> dict:
     """``out/last.pt``, refused when it records another training conf than ``conf`` (``minutes`` aside)."""
     state = load_weights(out / "last.pt", keys=("model", "optimizer", "step", "elapsed", "conf"))
-    differ = sorted(key for key in conf if key != "minutes" and state["conf"].get(key) != conf[key])
+    recorded = recorded_conf(state["conf"])
+    differ = sorted(key for key in conf if key != "minutes" and recorded.get(key) != conf[key])
     if differ:
         p.error(
             f"--out {out} holds a run trained with other {', '.join(differ)} ({state['conf']}): "
@@ -335,7 +342,7 @@ def _initial_weights(model: RefinerNet, path: str, width: float, p: argparse.Arg
     except CheckpointError as error:
         p.error(f"--init: {error}")
     conf = state.get("conf")
-    trained = conf.get("width", 1.0) if isinstance(conf, dict) else width  # 1.0's checkpoints have no width
+    trained = recorded_conf(conf)["width"] if isinstance(conf, dict) else width
     if trained != width:
         p.error(f"--init {path}: a refiner of --width {trained}, this run's is {width}")
     try:

@@ -327,6 +327,10 @@ def test_recipe_refiner_stage_is_done_only_when_its_model_records_the_stage(tmp_
     assert not stage_complete(stage, data, work)
     write("geometry-refiner-1.0", lr=1e-3)
     assert not stage_complete(stage, data, work)
+    write("geometry-refiner-1.0", width=1.5)  # conf above is 1.0's record: no width, so 1 is taken
+    assert not stage_complete(stage, data, work)
+    write("geometry-refiner-1.0", width=1.0, pairs_per_warp=100)  # the same, recorded as runs record it now
+    assert stage_complete(stage, data, work)
     write("geometry-refiner-1.0")
     init.write_bytes(b"weights of a rerun of the first stage")
     assert not stage_complete(stage, data, work)
