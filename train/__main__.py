@@ -186,7 +186,8 @@ def parser() -> argparse.ArgumentParser:
         "matching score on warped held-out photos (training's validation)",
         [*describing, cli.seed()],
     )
-    _command(tasks, "pairs", pairs, "FPR95 and ROC on labelled patch pairs", [cli.describers(), cli.overwrite()])
+    patch_describers = [cli.describers(refiner=False), cli.overwrite()]  # fixed patches: no keypoint to refine
+    _command(tasks, "pairs", pairs, "FPR95 and ROC on labelled patch pairs", patch_describers)
     _command(tasks, "reconstruct", reconstruct, "COLMAP reconstruction of Strecha-layout scenes", describing)
     bench = commands.add_parser(
         "bench", help="compute() throughput and memory (benchmarks/bench_compute.py)", add_help=False

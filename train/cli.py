@@ -39,11 +39,13 @@ def shape_iterations() -> argparse.ArgumentParser:
     return p
 
 
-def describers() -> argparse.ArgumentParser:
-    """``--model``, ``--refiner`` and ``--weights-dir``: where the evaluated descriptors' weights come from."""
+def describers(refiner: bool = True) -> argparse.ArgumentParser:
+    """``--model``, ``--refiner`` (where keypoints are described: ``refiner``) and ``--weights-dir``: where the
+    evaluated descriptors' weights come from."""
     p = argparse.ArgumentParser(add_help=False)
     p.add_argument("--model", help="ONNX model for mrdesc (default: the shipped one)")
-    p.add_argument("--refiner", help="ONNX geometry refiner for mrdesc-refined (default: the shipped one)")
+    if refiner:
+        p.add_argument("--refiner", help="ONNX geometry refiner for mrdesc-refined (default: the shipped one)")
     p.add_argument("--weights-dir", help="folder with tfeat-liberty.params and hardtfeat.pth")
     return p
 

@@ -326,7 +326,7 @@ def _resumed_state(out: Path, conf: dict, p: argparse.ArgumentParser) -> dict:
     differ = sorted(key for key in conf if key != "minutes" and recorded.get(key) != conf[key])
     if differ:
         p.error(
-            f"--out {out} holds a run trained with other {', '.join(differ)} ({state['conf']}): "
+            f"--out {out} holds a run trained with other {', '.join(differ)} ({recorded}): "
             "give its options to resume it, or --overwrite to train afresh"
         )
     if state["elapsed"] >= conf["minutes"] and (out / REFINER_FILE).is_file():
@@ -356,7 +356,7 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     if not photos.is_dir():
         p.error(f"photos: {photos} is not a folder")
     for name in ("minutes", "lr", "augment_turn", "augment_log_size", "width", "pairs_per_warp"):
-        if not getattr(args, name) > 0:
+        if not 0 < getattr(args, name) < float("inf"):
             p.error(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
     if args.threads < 1 or args.processes < 1:
         p.error("--threads and --processes must be >= 1")

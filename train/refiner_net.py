@@ -27,8 +27,8 @@ class RefinerNet(nn.Module):
 
     def __init__(self, width: float = 1.0):
         super().__init__()
-        if not width > 0:
-            raise ValueError(f"width must be > 0, got {width}")
+        if not 0 < width < float("inf"):
+            raise ValueError(f"width must be > 0 and finite, got {width}")
         layers, cin = [], 1
         for cout, stride in zip((max(1, round(c * width)) for c in _CHANNELS), _STRIDES):
             layers += [nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True)]

@@ -130,6 +130,9 @@ def test_a_wider_refiner_on_fewer_pairs_runs_in_the_runtime_and_is_only_continue
     wide = tmp_path / "wide" / REFINER_FILE
     metadata = read_metadata(wide)
     assert metadata["training"]["width"] == 1.5 and fewer < metadata["training_pairs"]
+    weights = load_weights(wide.with_name("last.pt"))["model"]
+    channels = [weights[f"features.{3 * k}.weight"].shape[0] for k in range(5)]
+    assert channels == [24, 24, 48, 48, 96]  # 16, 16, 32, 32, 64 at width 1
     assert fewer <= 5 * 2 * len(list(photos.iterdir()))  # two warps a photo
     refiner = GeometryRefiner(wide)
     geometry = detect(cv2.SIFT_create(50), photo).astype(np.float64)
@@ -147,6 +150,7 @@ def test_a_wider_refiner_on_fewer_pairs_runs_in_the_runtime_and_is_only_continue
     [
         (["--minutes", "0"], "--minutes must be > 0"),
         (["--width", "0"], "--width must be > 0"),
+        (["--width", "inf"], "--width must be > 0"),
         (["--pairs-per-warp", "0"], "--pairs-per-warp must be > 0"),
         (["--init", "/nonexistent/x.pt"], "--init: /nonexistent/x.pt: no such file"),
     ],

@@ -10,6 +10,7 @@ factories that need them, so that the registry itself loads without the ``train`
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import warnings
 from collections.abc import Callable, Iterator, Sequence
@@ -113,17 +114,19 @@ def _patch_options(options: dict) -> dict:
     return {key: options.get(key) for key in PATCH_OPTIONS}
 
 
-def describer_options(args) -> dict:
+def describer_options(args: argparse.Namespace) -> dict:
     """The keypoint describers' options from a command's ``--model``, ``--refiner`` and :data:`PATCH_OPTIONS`
     (``--weights-dir`` aside).
 
     Raises:
-        ValueError: ``--model`` or ``--refiner`` names no file (a missing one would otherwise skip its describer,
-            as missing ``--weights-dir`` weights do).
+        ValueError: ``--model`` or ``--refiner`` is not a file (a missing one would otherwise skip its describer,
+            as missing ``--weights-dir`` weights do), or ``--refiner`` without ``mrdesc-refined`` to run it.
     """
     for option, path in (("--model", args.model), ("--refiner", args.refiner)):
         if path is not None and not Path(path).is_file():
-            raise ValueError(f"{option} {path}: no such file")
+            raise ValueError(f"{option} {path}: {'not a file' if Path(path).exists() else 'no such file'}")
+    if args.refiner is not None and "mrdesc-refined" not in args.descriptors:
+        raise ValueError("--refiner is run by mrdesc-refined only: add it to --descriptors")
     patches = {key: getattr(args, key) for key in PATCH_OPTIONS}
     return {"model_path": args.model, "refiner_path": args.refiner, **patches}
 

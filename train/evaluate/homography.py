@@ -164,8 +164,8 @@ def markdown_table(results: dict[str, dict], pair_names: list[str]) -> str:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """Own options (the describers' --model, --support, --max-anisotropy, --weights-dir and --overwrite come
-    from :mod:`train.cli`)."""
+    """Own options (the describers' --model, --refiner, --support, --max-anisotropy, --shape-iterations,
+    --weights-dir and --overwrite come from :mod:`train.cli`)."""
     p.add_argument("sequences", nargs="+", help="folders with img1..imgK + H1to2p.. or 1..K.ppm + H_1_2..")
     p.add_argument("--descriptors", nargs="+", default=["mrdesc", "sift", "rootsift"], choices=sorted(REGISTRY))
     p.add_argument("--keypoints", type=int, default=2000)

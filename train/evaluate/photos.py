@@ -36,7 +36,7 @@ def photo_scores(pairs: list, describe: Describe, num_keypoints: int, norm: int)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """Own options (the describers' --model, --weights-dir, --support, --max-anisotropy,
+    """Own options (the describers' --model, --refiner, --weights-dir, --support, --max-anisotropy,
     --shape-iterations, --seed and --overwrite come from :mod:`train.cli`)."""
     p.add_argument("photos", help="folder of photographs (every --holdout-every-th is used)")
     p.add_argument("--descriptors", nargs="+", default=["mrdesc", "sift"], choices=sorted(REGISTRY))

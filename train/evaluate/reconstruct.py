@@ -1,7 +1,7 @@
 """3D reconstruction with a descriptor on the Strecha scenes, as in Mitra et al.'s evaluation:
 
 python -m train evaluate reconstruct SCENE_DIR [SCENE_DIR...] --descriptors sift rootsift mrdesc
-    [--keypoints 4000] [--weights-dir DIR] [--out OUTDIR] [--overwrite]
+    [--keypoints 4000] [--model FILE] [--refiner FILE] [--weights-dir DIR] [--out OUTDIR] [--overwrite]
 
 Per image: OpenCV SIFT keypoints, the descriptor under test; per image pair (exhaustive): mutual nearest
 neighbours under L2; then COLMAP (pycolmap) geometric verification and incremental mapping with one shared
@@ -9,9 +9,10 @@ PINHOLE camera, initialised without any ground truth and refined by bundle adjus
 Strecha images are already undistorted (their ground-truth distortion is zero), so a radial term would only
 soak up noise. The report has the paper's table (3D points, mean reprojection error, observations, mean track
 length, inlier matches) plus images registered and the camera errors against the ground truth after a
-similarity alignment of the camera centres. The principal point stays at the image centre (COLMAP's default:
-refining it is ill-posed); on fountain-P11 the true one is 8 px away, which alone costs about 0.3 degrees of
-rotation, so rotation errors of that size are the camera model's, not the descriptor's.
+similarity alignment of the camera centres, and the relative rotation error of every pair of cameras, which
+needs no alignment. The principal point stays at the image centre (COLMAP's default: refining it is
+ill-posed); on fountain-P11 the true one is 8 px away, which alone costs about 0.3 degrees of rotation, so
+rotation errors of that size are the camera model's, not the descriptor's.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ import pycolmap
 
 from cvmrdesc.files import atomic_dir, check_output, list_images, read_image
 from train.data.sfm import sparse_reconstruction
-from train.evaluate.descriptors import REGISTRY, Describe, describer_options, make_available
+from train.evaluate.descriptors import PATCH_OPTIONS, REGISTRY, Describe, describer_options, make_available
 
 
 @dataclass
@@ -141,8 +142,8 @@ def pose_errors(
     aligned centre to the true one, in ground-truth units. The relative rotation error (degrees) compares
     the rotation between the two cameras of every pair of these images, so it needs no alignment, and a
     bias that turns every camera alike in its own frame (the fixed principal point's) moves it the less, the
-    less the cameras turn between views. All six
-    values are None with fewer than 3 such images, where the alignment is undetermined.
+    less the cameras turn between views. All six values are None with fewer than 3 such images, where the
+    alignment is undetermined.
     """
     registered = sorted(
         (image.name, image) for image in reconstruction.images.values() if image.has_pose and image.name in ground_truth
@@ -334,7 +335,8 @@ def markdown_table(reports: list[ReconstructionReport]) -> str:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """Own options (--model, --support, --max-anisotropy, --weights-dir and --overwrite come from :mod:`train.cli`)."""
+    """Own options (--model, --refiner, --support, --max-anisotropy, --shape-iterations, --weights-dir and
+    --overwrite come from :mod:`train.cli`)."""
     p.add_argument("scenes", nargs="+", help="Strecha-layout scene folders (images/*.jpg, cameras/*.camera)")
     p.add_argument("--descriptors", nargs="+", default=["sift", "rootsift", "mrdesc"], choices=sorted(REGISTRY))
     p.add_argument("--keypoints", type=int, default=4000)
@@ -361,5 +363,6 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
             reports = [reconstruct(scene, name, d, args.keypoints, work) for name, d in describers.items()]
             print(f"\n### {Path(scene).name} ({args.keypoints} SIFT keypoints)\n\n{markdown_table(reports)}")
             results += [dataclasses.asdict(r) for r in reports]
-        report = {"scenes": args.scenes, "keypoints": args.keypoints, "results": results}
+        settings = {key: getattr(args, key) for key in ("model", "refiner", *PATCH_OPTIONS)}
+        report = {"scenes": args.scenes, "keypoints": args.keypoints, "settings": settings, "results": results}
         (out / "reconstruct.json").write_text(json.dumps(report, indent=1))
