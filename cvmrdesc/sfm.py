@@ -226,10 +226,10 @@ class ImageDescriber:
                 refine_geometry=self.conf["refine_geometry"],
             )
             versions = _model_versions(self._extractor)
-            if any(versions[key] != self.conf[key] for key in versions):
+            wanted = {key: self.conf[key] for key in versions}
+            if versions != wanted:
                 raise RuntimeError(
-                    f"this worker has models {versions}, the run { ({key: self.conf[key] for key in versions}) }: "
-                    "install the same cvmrdesc on every node"
+                    f"this worker has models {versions}, the run {wanted}: install the same cvmrdesc on every node"
                 )
         gray = read_image(path, GRAY_FILE)
         keypoints, descriptors = self._extractor.detectAndCompute(gray)

@@ -66,6 +66,7 @@ MAX_ANISOTROPY = 3.0  # 0.5.0's affine shape cap: the refiner reads the descript
 TURN_GAIN, SIZE_GAIN = 0.5, 0.75
 CUTS = 4  # augmented cuts per keypoint
 PAIRS_PER_WARP = 100  # keypoint pairs kept per warp (the shipped 1.0's)
+WIDTH = 1.0  # factor on RefinerNet's channels (the shipped 1.0's)
 ANCHOR_WEIGHT = 0.05
 BATCH_PAIRS = 512
 HELD_OUT_PAIRS = 2000  # pairs kept out of training for the loss printed every SAVE_EVERY steps
@@ -299,7 +300,7 @@ def training_conf(args: argparse.Namespace) -> dict:
 def recorded_conf(recorded: dict) -> dict:
     """A training conf as read from a checkpoint or model, with the options that 1.0's runs did not record yet
     (``width`` 1, ``pairs_per_warp`` 100) filled in, so their records still compare equal."""
-    return {"width": 1.0, "pairs_per_warp": PAIRS_PER_WARP, **recorded}
+    return {"width": WIDTH, "pairs_per_warp": PAIRS_PER_WARP, **recorded}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -310,7 +311,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--augment-turn", type=float, default=45.0, help="cut turns, degrees (default: %(default)s)")
     p.add_argument("--augment-log-size", type=float, default=0.35, help="cut log-scales (default: %(default)s)")
     p.add_argument("--lr", type=float, default=1e-3, help="Adam's peak learning rate (default: %(default)s)")
-    p.add_argument("--width", type=float, default=1.0, help="factor on the network's channels (default: %(default)s)")
+    p.add_argument("--width", type=float, default=WIDTH, help="factor on the network's channels (default: %(default)s)")
     p.add_argument(
         "--pairs-per-warp", type=int, default=PAIRS_PER_WARP, help="pairs kept per warped photo (default: %(default)s)"
     )
@@ -357,7 +358,7 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
         p.error(f"photos: {photos} is not a folder")
     for name in ("minutes", "lr", "augment_turn", "augment_log_size", "width", "pairs_per_warp"):
         if not 0 < getattr(args, name) < float("inf"):
-            p.error(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+            p.error(f"--{name.replace('_', '-')} must be > 0 and finite, got {getattr(args, name)}")
     if args.threads < 1 or args.processes < 1:
         p.error("--threads and --processes must be >= 1")
     resuming = (out / "last.pt").is_file() and not args.overwrite
