@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
+import os
+import threading
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
 from pathlib import Path
 
 import cv2
@@ -23,7 +25,8 @@ from cvmrdesc.runtime import (
 )
 
 # keypoints per unit of work of compute() (a multiple of the batch size): each chunk's affine shapes are
-# estimated in one vectorised pass, then its batches sampled and described (128 to 1,024 measured alike)
+# estimated and its patches sampled in one vectorised pass each (9.4 MB of patches), then described batch
+# by batch (128 to 1,024 measured alike)
 CHUNK_KEYPOINTS = 256
 
 
@@ -49,14 +52,16 @@ class MRDescExtractor:
         fixed_size: when set, every support region is ``fixed_size`` pixels wide whatever
             ``kp.size`` is (with ``oriented=False``: the paper's "unnormalized patches"); the affine
             shape is then measured at that size too.
-        batch_size: patches per inference call; bounds memory for any number of keypoints. 32 measured
+        batch_size: patches per inference call; with the chunks of :data:`CHUNK_KEYPOINTS` it bounds memory
+            for any number of keypoints. 32 measured
             fastest on 2 CPU cores (benchmarks/bench_compute.py --sweep).
         num_threads: cores :meth:`compute` runs on; 0 = all (more than there are is clamped to them,
             with a warning). compute() samples and describes that many chunks of keypoints at once,
             each on one onnxruntime thread (OpenVINO: one stream each): onnxruntime's own threads
             scale 1.4x on 2 cores and patch sampling is serial, so this measured 1.2x faster than one
-            session on 2 threads at 2,000 keypoints and more (OpenVINO 1.1-1.3x), with the same descriptors;
-            calls of about 200 keypoints measured a few percent slower.
+            session on 2 threads at 2,000 keypoints and more (OpenVINO 1.1-1.3x), with the same descriptors.
+            The threads are started once and kept: on a tracker's frames of 190 keypoints 2 workers then
+            measured 1.24x (fast) and 1.44x (standard) the rate of 1.
         providers: onnxruntime execution providers; CUDA when available, else CPU, when None.
         detector: Feature2D used by :meth:`detect` and :meth:`detectAndCompute`; ``cv2.SIFT_create()``
             when None.
@@ -138,6 +143,9 @@ class MRDescExtractor:
         self.patch_size = info.patch_size
         self.detector = detector if detector is not None else cv2.SIFT_create()
         self.refiner = self._geometry_refiner(refine_geometry, refiner_path)
+        self._pool: ThreadPoolExecutor | None = None
+        self._pool_pid = 0
+        self._pool_lock = threading.Lock()
 
     def _geometry_refiner(self, refine_geometry: bool, refiner_path: str | Path | None) -> GeometryRefiner | None:
         """The refiner asked for, checked against this extractor's patches; None without ``refine_geometry``."""
@@ -254,22 +262,45 @@ class MRDescExtractor:
                 shown[chunk] = kept = sampler.describable(geometry[chunk])  # a shrunk region may show nothing
                 out[chunk[~kept]] = 0.0
                 chunk, shapes = chunk[kept], shapes[kept]
+            # the whole chunk in one sampler call: per-batch calls measured 7% slower at 2,000 keypoints
+            patches = sampler(geometry[chunk], shapes)
             for start in range(0, len(chunk), self.batch_size):
-                batch = chunk[start : start + self.batch_size]
-                out[batch] = self._session.run(sampler(geometry[batch], shapes[start : start + self.batch_size]))
+                batch = slice(start, start + self.batch_size)
+                out[chunk[batch]] = self._session.run(patches[batch])
 
         if self.workers == 1 or len(chunks) < 2:
             for chunk in chunks:
                 describe(chunk)
         else:  # OpenCV and onnxruntime release the GIL: the chunks run on all the cores
-            with ThreadPoolExecutor(min(self.workers, len(chunks))) as pool:
-                list(pool.map(describe, chunks))  # list: re-raises a chunk's error here
+            self._run_chunks(describe, chunks)
         if self.refiner is not None:
             keypoints = tuple(
                 cv2.KeyPoint(k.pt[0], k.pt[1], g[2], g[3], k.response, k.octave, k.class_id) if ok else k
                 for k, g, ok in zip(keypoints, geometry, shown)
             )
         return keypoints, out
+
+    def _run_chunks(self, describe: Callable[[np.ndarray], None], chunks: list[np.ndarray]) -> None:
+        """``describe`` every chunk on the thread pool; a chunk's error is raised here once no chunk runs any
+        more (those not started are dropped), so nothing writes into the caller's arrays after compute() ends."""
+        futures = [self._thread_pool().submit(describe, chunk) for chunk in chunks]
+        wait(futures, return_when=FIRST_EXCEPTION)
+        failed = [future for future in futures if future.done() and future.exception() is not None]
+        if failed:
+            for future in futures:
+                future.cancel()
+            wait(futures)
+            raise failed[0].exception()
+
+    def _thread_pool(self) -> ThreadPoolExecutor:
+        """The threads compute() runs its chunks on, started once: new threads for every call cost a
+        tracker's 190-keypoint frame 9% of its rate (docs/RESULTS.md, Speed). A forked process gets its own,
+        since a fork copies no threads."""
+        with self._pool_lock:
+            if self._pool is None or self._pool_pid != os.getpid():
+                self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="MRDescExtractor")
+                self._pool_pid = os.getpid()
+            return self._pool
 
     def patch_sampler(self, gray: np.ndarray) -> PatchSampler:
         """The sampler :meth:`compute` cuts support regions with, on an (H, W) float32 grey image."""

@@ -1,3 +1,4 @@
+import multiprocessing
 import threading
 import time
 
@@ -193,6 +194,47 @@ def test_an_error_in_a_parallel_chunk_reaches_the_caller(photo, monkeypatch):
     with pytest.raises(RuntimeError, match="inference failed"):
         extractor.compute(photo, sift_keypoints(photo, 1000))
     assert len(set(calls)) == 2 and threading.get_ident() not in calls
+    made = len(calls)
+    time.sleep(0.1)  # the chunks not started when one failed are dropped, the running ones had ended
+    assert len(calls) == made < 1000 // 32
+
+
+def test_chunks_run_on_the_same_threads_call_after_call(photo, monkeypatch):
+    monkeypatch.setattr("cvmrdesc.runtime.available_cores", lambda: 2)
+    extractor = MRDescExtractor.create(num_threads=2)
+    threads = set()
+    run = extractor.session.run
+
+    def recording(patches):
+        threads.add(threading.current_thread())
+        return run(patches)
+
+    monkeypatch.setattr(extractor.session, "run", recording)
+    keypoints = sift_keypoints(photo, 1000)
+    first = extractor.compute(photo, keypoints)[1]
+    assert len(threads) == 2
+    assert np.array_equal(extractor.compute(photo, keypoints)[1], first) and len(threads) == 2
+
+
+def _describe_in_child(extractor, photo, keypoints, results) -> None:
+    results.put(extractor.compute(photo, keypoints)[1])
+
+
+def test_a_forked_process_describes_on_threads_of_its_own(photo, monkeypatch):
+    # a fork copies the extractor's thread pool but not its threads: work sent to it would never run
+    monkeypatch.setattr("cvmrdesc.runtime.available_cores", lambda: 2)
+    extractor = MRDescExtractor.create(num_threads=2)
+    keypoints = sift_keypoints(photo, 600)
+    rows = extractor.compute(photo, keypoints)[1]  # the pool is started before the fork
+    context = multiprocessing.get_context("fork")
+    results = context.Queue()
+    child = context.Process(target=_describe_in_child, args=(extractor, photo, keypoints, results))
+    child.start()
+    try:
+        assert np.array_equal(results.get(timeout=60), rows)
+    finally:
+        child.join(10)
+        child.kill()
 
 
 def test_missing_model_file(tmp_path):
