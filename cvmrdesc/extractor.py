@@ -25,9 +25,11 @@ from cvmrdesc.runtime import (
 )
 
 # keypoints per unit of work of compute() (a multiple of the batch size): each chunk's affine shapes are
-# estimated and its patches sampled in one vectorised pass each (9.4 MB of patches), then described batch
-# by batch (128 to 1,024 measured alike)
+# estimated in one vectorised pass, then its batches sampled and described (128 to 1,024 measured alike)
 CHUNK_KEYPOINTS = 256
+# patches cut per sampler call (whole batches): sampling batch by batch between inference calls measured 7%
+# slower at 2,000 keypoints; 128 and 256 measured alike, and 128 hold 4.7 MB per worker
+SAMPLED_KEYPOINTS = 128
 
 
 class MRDescExtractor:
@@ -52,8 +54,7 @@ class MRDescExtractor:
         fixed_size: when set, every support region is ``fixed_size`` pixels wide whatever
             ``kp.size`` is (with ``oriented=False``: the paper's "unnormalized patches"); the affine
             shape is then measured at that size too.
-        batch_size: patches per inference call; with the chunks of :data:`CHUNK_KEYPOINTS` it bounds memory
-            for any number of keypoints. 32 measured
+        batch_size: patches per inference call; bounds memory for any number of keypoints. 32 measured
             fastest on 2 CPU cores (benchmarks/bench_compute.py --sweep).
         num_threads: cores :meth:`compute` runs on; 0 = all (more than there are is clamped to them,
             with a warning). compute() samples and describes that many chunks of keypoints at once,
@@ -252,6 +253,7 @@ class MRDescExtractor:
         batches_per_worker = -(-len(rows) // (self.workers * self.batch_size))
         step = self.batch_size * max(1, min(CHUNK_KEYPOINTS // self.batch_size, batches_per_worker))
         chunks = [rows[start : start + step] for start in range(0, len(rows), step)]
+        sampled = self.batch_size * max(1, SAMPLED_KEYPOINTS // self.batch_size)
 
         def describe(chunk: np.ndarray) -> None:
             shapes = sampler.affine_shapes(geometry[chunk])  # each row on its own: any chunking gives the same
@@ -262,11 +264,11 @@ class MRDescExtractor:
                 shown[chunk] = kept = sampler.describable(geometry[chunk])  # a shrunk region may show nothing
                 out[chunk[~kept]] = 0.0
                 chunk, shapes = chunk[kept], shapes[kept]
-            # the whole chunk in one sampler call: per-batch calls measured 7% slower at 2,000 keypoints
-            patches = sampler(geometry[chunk], shapes)
-            for start in range(0, len(chunk), self.batch_size):
-                batch = slice(start, start + self.batch_size)
-                out[chunk[batch]] = self._session.run(patches[batch])
+            for start in range(0, len(chunk), sampled):
+                part = slice(start, start + sampled)
+                out[chunk[part]] = self._session.run_batched(
+                    sampler(geometry[chunk[part]], shapes[part]), self.batch_size
+                )
 
         if self.workers == 1 or len(chunks) < 2:
             for chunk in chunks:
