@@ -20,7 +20,6 @@ whatever this runs on: compare figures within one run only.
 from __future__ import annotations
 
 import argparse
-import json
 import subprocess
 import sys
 import time
@@ -30,9 +29,9 @@ import cv2
 import numpy as np
 
 from benchmarks.machine import cpu_description
+from benchmarks.report import add_json_arguments, check_json, write_json
 from cvmrdesc import MRDescExtractor
 from cvmrdesc.cpu import int8_saturates
-from cvmrdesc.files import atomic_file, check_output
 from cvmrdesc.patches import keypoint_geometry, to_gray_float
 from cvmrdesc.runtime import VARIANTS
 
@@ -214,11 +213,9 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=0, help="MRDesc's and OpenCV's threads (0 = all cores)")
     parser.add_argument("--sweep", action="store_true", help="also time compute() over batch sizes and threads")
     parser.add_argument("--memory-keypoints", type=int, default=100_000, help="0 skips the memory probe")
-    parser.add_argument("--json", help="write every figure here")
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
+    add_json_arguments(parser)
     args = parser.parse_args()
-    if args.json:
-        check_output(args.json, overwrite=args.overwrite)
+    check_json(args, parser)
     if args.threads:
         cv2.setNumThreads(args.threads)
     candidates = candidate_models(args.model, list(shipped_models(args)))
@@ -273,10 +270,7 @@ def main() -> None:
                 f"memory, {memory['described']:,} keypoints, {name}: peak {memory['peak_mib']:.0f} MiB "
                 f"(loaded {memory['loaded_mib']:.0f} MiB, +{memory['increase_mib']:.0f} MiB while describing)"
             )
-    if args.json:
-        with atomic_file(args.json, overwrite=args.overwrite) as partial:
-            partial.write_text(json.dumps(report, indent=1))
-        print(f"wrote {args.json}")
+    write_json(args, report)
 
 
 if __name__ == "__main__":

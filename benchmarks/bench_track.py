@@ -20,7 +20,6 @@ same process, and the printed detection times show whether they detected alike.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -28,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.machine import cpu_description
-from cvmrdesc.files import atomic_file, check_output
+from benchmarks.report import add_json_arguments, check_json, write_json
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "samples"))
 from describers import DESCRIPTORS  # noqa: E402
@@ -113,17 +112,12 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=7, help="timed passes of every tracker (default: %(default)s)")
     parser.add_argument("--frames", type=int, default=48, help="synthetic frames (default: %(default)s)")
     parser.add_argument("--keypoints", type=int, default=1000, help="SIFT keypoints per frame (track.py's default)")
-    parser.add_argument("--json", help="write every figure here")
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
+    add_json_arguments(parser)
     args = parser.parse_args()
     for name in ("rounds", "frames", "keypoints"):
         if getattr(args, name) < 1:
             parser.error(f"--{name} must be >= 1, got {getattr(args, name)}")
-    if args.json:
-        try:
-            check_output(args.json, overwrite=args.overwrite)
-        except OSError as error:
-            parser.error(f"--json: {error}")
+    check_json(args, parser)
 
     reference = bundled_photo("coffee")
     frames, _ = planar_target_video(reference, frames=args.frames, hidden=(24, 30))  # track.py's default
@@ -140,10 +134,7 @@ def main() -> None:
             f"| {name} | {figures['frames_per_s']:.1f} | {figures['ratio_to_sift']:.2f} | {ms['detect']:.1f} | "
             f"{ms['describe']:.1f} | {ms['match']:.1f} | {figures['tracked']} |"
         )
-    if args.json:
-        with atomic_file(args.json, overwrite=args.overwrite) as partial:
-            partial.write_text(json.dumps(report, indent=1))
-        print(f"wrote {args.json}")
+    write_json(args, report)
 
 
 if __name__ == "__main__":
