@@ -285,7 +285,8 @@ class MRDescExtractor:
     def _run_chunks(self, describe: Callable[[np.ndarray], None], chunks: list[np.ndarray]) -> None:
         """``describe`` every chunk on the thread pool; a chunk's error is raised here once no chunk runs any
         more (those not started are dropped), so nothing writes into the caller's arrays after compute() ends."""
-        futures = [self._thread_pool().submit(describe, chunk) for chunk in chunks]
+        pool = self._thread_pool()
+        futures = [pool.submit(describe, chunk) for chunk in chunks]
         wait(futures, return_when=FIRST_EXCEPTION)
         failed = [future for future in futures if future.done() and future.exception() is not None]
         if failed:
@@ -296,8 +297,8 @@ class MRDescExtractor:
 
     def _thread_pool(self) -> ThreadPoolExecutor:
         """The threads compute() runs its chunks on, started once: new threads for every call cost a
-        tracker's 190-keypoint frame 9% of its rate (docs/RESULTS.md, Speed). A forked process gets its own,
-        since a fork copies no threads."""
+        tracker's 190-keypoint frames about 2 ms of 15 (docs/RESULTS.md, Speed). A forked process gets its
+        own, since a fork copies no threads."""
         with self._pool_lock:
             if self._pool is None or self._pool_pid != os.getpid():
                 self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="MRDescExtractor")
