@@ -23,6 +23,7 @@ import argparse
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -38,23 +39,27 @@ STAGES = ("detect", "describe")
 
 
 class Timed:
-    """Forwards ``detect`` and ``compute`` to a Feature2D, adding the seconds they take to ``seconds``."""
+    """Forwards ``detect`` and ``compute`` to a Feature2D (SIFT or an MRDesc extractor), adding the seconds
+    they take to ``seconds[stage]``; anything else is forwarded untimed."""
 
-    def __init__(self, feature2d, stage: str, seconds: dict[str, float]):
+    def __init__(self, feature2d: Any, stage: str, seconds: dict[str, float]):
         self.feature2d, self.stage, self.seconds = feature2d, stage, seconds
 
-    def _timed(self, method: str, *args):
+    def _timed(self, method: str, *args: Any) -> Any:
         start = time.perf_counter()
         try:
             return getattr(self.feature2d, method)(*args)
         finally:
             self.seconds[self.stage] += time.perf_counter() - start
 
-    def detect(self, *args):
+    def detect(self, *args: Any) -> Any:
         return self._timed("detect", *args)
 
-    def compute(self, *args):
+    def compute(self, *args: Any) -> Any:
         return self._timed("compute", *args)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.feature2d, name)
 
 
 def timed_tracker(reference: np.ndarray, descriptor: str, keypoints: int) -> tuple[PlanarTracker, dict[str, float]]:
@@ -74,7 +79,8 @@ def one_pass(tracker: PlanarTracker, seconds: dict[str, float], frames: list[np.
     tracked = sum(H is not None for H, _ in map(tracker, frames))
     total = time.perf_counter() - start
     per_frame = {stage: 1e3 * seconds[stage] / len(frames) for stage in STAGES}
-    per_frame["match"] = 1e3 * total / len(frames) - sum(per_frame.values())  # ratio test and homography
+    # knnMatch, ratio test, homography and the loop's own overhead
+    per_frame["match"] = 1e3 * total / len(frames) - sum(per_frame.values())
     return {"frames_per_s": len(frames) / total, "ms_per_frame": per_frame, "tracked": tracked}
 
 
@@ -123,7 +129,7 @@ def main() -> None:
     frames, _ = planar_target_video(reference, frames=args.frames, hidden=(24, 30))  # track.py's default
     runs = measure(reference, frames, ["sift", *dict.fromkeys(args.descriptors)], args.keypoints, args.rounds)
     report = {"cpu": cpu_description(), "frames": len(frames), "keypoints": args.keypoints, "descriptors": {}}
-    print(f"CPU: {report['cpu']}\n{len(frames)} synthetic frames, {args.rounds} rounds, median of each figure")
+    print(f"CPU: {report['cpu']}\n{len(frames)} synthetic frames, {args.rounds} rounds, medians (tracked: last round)")
     print("| descriptor | frames/s | ratio to SIFT | detect ms | describe ms | match ms | tracked |")
     print("|---|---|---|---|---|---|---|")
     sift_rates = np.array([run["frames_per_s"] for run in runs["sift"]])

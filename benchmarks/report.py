@@ -9,6 +9,7 @@ from cvmrdesc.files import atomic_file, check_output
 
 
 def add_json_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--json FILE`` and ``--overwrite``."""
     parser.add_argument("--json", help="write every figure here")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
 

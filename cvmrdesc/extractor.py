@@ -27,8 +27,8 @@ from cvmrdesc.runtime import (
 # keypoints per unit of work of compute() (a multiple of the batch size): each chunk's affine shapes are
 # estimated in one vectorised pass, then its batches sampled and described (128 to 1,024 measured alike)
 CHUNK_KEYPOINTS = 256
-# patches cut per sampler call (whole batches): sampling batch by batch between inference calls measured 7%
-# slower at 2,000 keypoints; 128 and 256 measured alike, and 128 hold 4.7 MB per worker
+# patches cut per sampler call (whole batches): sampling batch by batch between inference calls measured 3-7%
+# slower; 128 and 256 measured alike, and 128 hold 4.7 MB per worker
 SAMPLED_KEYPOINTS = 128
 
 
@@ -61,8 +61,9 @@ class MRDescExtractor:
             each on one onnxruntime thread (OpenVINO: one stream each): onnxruntime's own threads
             scale 1.4x on 2 cores and patch sampling is serial, so this measured 1.2x faster than one
             session on 2 threads at 2,000 keypoints and more (OpenVINO 1.1-1.3x), with the same descriptors.
-            The threads are started once and kept: on a tracker's frames of 190 keypoints 2 workers then
-            measured 1.24x (fast) and 1.44x (standard) the rate of 1.
+            The threads are started once and live as long as the extractor; calls from several threads at
+            once share them. On a tracker's frames of 190 keypoints 2 workers measured 1.24x (fast) and
+            1.44x (standard) the rate of 1 (docs/RESULTS.md, Speed).
         providers: onnxruntime execution providers; CUDA when available, else CPU, when None.
         detector: Feature2D used by :meth:`detect` and :meth:`detectAndCompute`; ``cv2.SIFT_create()``
             when None.
@@ -144,9 +145,7 @@ class MRDescExtractor:
         self.patch_size = info.patch_size
         self.detector = detector if detector is not None else cv2.SIFT_create()
         self.refiner = self._geometry_refiner(refine_geometry, refiner_path)
-        self._pool: ThreadPoolExecutor | None = None
-        self._pool_pid = 0
-        self._pool_lock = threading.Lock()
+        self._pool: tuple[ThreadPoolExecutor, int] | None = None  # and the process it was started in
 
     def _geometry_refiner(self, refine_geometry: bool, refiner_path: str | Path | None) -> GeometryRefiner | None:
         """The refiner asked for, checked against this extractor's patches; None without ``refine_geometry``."""
@@ -283,27 +282,38 @@ class MRDescExtractor:
         return keypoints, out
 
     def _run_chunks(self, describe: Callable[[np.ndarray], None], chunks: list[np.ndarray]) -> None:
-        """``describe`` every chunk on the thread pool; a chunk's error is raised here once no chunk runs any
-        more (those not started are dropped), so nothing writes into the caller's arrays after compute() ends."""
+        """``describe`` every chunk on the thread pool. After a chunk's error (or an interrupt of the wait) the
+        chunks not started are dropped, and the error is raised once the running ones have ended: nothing
+        writes into the caller's arrays after compute() returns or raises."""
+        failed = threading.Event()  # set by the failing worker itself, before it can take another chunk
+
+        def guarded(chunk: np.ndarray) -> None:
+            if failed.is_set():
+                return
+            try:
+                describe(chunk)
+            except BaseException:
+                failed.set()
+                raise
+
         pool = self._thread_pool()
-        futures = [pool.submit(describe, chunk) for chunk in chunks]
-        wait(futures, return_when=FIRST_EXCEPTION)
-        failed = [future for future in futures if future.done() and future.exception() is not None]
-        if failed:
-            for future in futures:
-                future.cancel()
+        futures = [pool.submit(guarded, chunk) for chunk in chunks]
+        try:
+            wait(futures, return_when=FIRST_EXCEPTION)
+        finally:
+            failed.set()  # an interrupted caller drops the rest too
             wait(futures)
-            raise failed[0].exception()
+        for future in futures:
+            if future.exception() is not None:
+                raise future.exception()
 
     def _thread_pool(self) -> ThreadPoolExecutor:
         """The threads compute() runs its chunks on, started once: new threads for every call cost a
         tracker's 190-keypoint frames about 2 ms of 15 (docs/RESULTS.md, Speed). A forked process gets its
-        own, since a fork copies no threads."""
-        with self._pool_lock:
-            if self._pool is None or self._pool_pid != os.getpid():
-                self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="MRDescExtractor")
-                self._pool_pid = os.getpid()
-            return self._pool
+        own, since a fork copies no threads. No lock: two calls that race here each get a working pool."""
+        if self._pool is None or self._pool[1] != os.getpid():
+            self._pool = (ThreadPoolExecutor(self.workers, thread_name_prefix="MRDescExtractor"), os.getpid())
+        return self._pool[0]
 
     def patch_sampler(self, gray: np.ndarray) -> PatchSampler:
         """The sampler :meth:`compute` cuts support regions with, on an (H, W) float32 grey image."""

@@ -1,6 +1,7 @@
 import multiprocessing
+import sys
 import threading
-import time
+from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
@@ -8,6 +9,7 @@ import onnx
 import pytest
 
 from cvmrdesc import MRDescExtractor
+from cvmrdesc.extractor import CHUNK_KEYPOINTS
 from cvmrdesc.matching import mutual_nearest
 from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
 from cvmrdesc.runtime import default_model_path
@@ -178,25 +180,43 @@ def test_chunks_described_in_parallel_give_the_sequential_rows(photo, count, mon
     assert np.array_equal(rows[::-1], parallel.compute(photo, keypoints[::-1])[1])
 
 
-def test_an_error_in_a_parallel_chunk_reaches_the_caller(photo, monkeypatch):
+def test_an_error_in_a_parallel_chunk_reaches_the_caller_once_no_chunk_runs(photo, monkeypatch):
     monkeypatch.setattr("cvmrdesc.runtime.available_cores", lambda: 2)
     extractor = MRDescExtractor.create(num_threads=2)
-    calls = []
+    image = cv2.resize(photo, (1024, 1024))
+    keypoints = sift_keypoints(image, 3000)
+    calls, lock, second_in, released = [], threading.Lock(), threading.Event(), threading.Event()
 
     def failing(patches):
-        calls.append(threading.get_ident())
-        time.sleep(0.01)  # both workers are in a chunk before the failure
-        if len(calls) >= 3:  # two threads may append before either checks
+        with lock:
+            calls.append(threading.get_ident())
+            first = len(calls) == 1
+        if first:  # fails while the other worker is inside its chunk, held there until after the failure
+            second_in.wait(10)
+            threading.Timer(0.3, released.set).start()
             raise RuntimeError("inference failed")
+        second_in.set()
+        released.wait(10)
         return np.zeros((len(patches), 128), np.float32)
 
     monkeypatch.setattr(extractor.session, "run", failing)
     with pytest.raises(RuntimeError, match="inference failed"):
-        extractor.compute(photo, sift_keypoints(photo, 1000))
+        extractor.compute(image, keypoints)
+    assert released.is_set()  # compute() raised only once the running chunk had ended
     assert len(set(calls)) == 2 and threading.get_ident() not in calls
-    made = len(calls)
-    time.sleep(0.1)  # the chunks not started when one failed are dropped, the running ones had ended
-    assert len(calls) == made < 1000 // 32
+    # the failing batch and the other chunk's batches: the chunks not started were dropped
+    batches = len(keypoints) // extractor.batch_size
+    assert len(calls) <= 1 + CHUNK_KEYPOINTS // extractor.batch_size < batches // 4
+
+
+def test_calls_from_several_threads_at_once_get_their_own_rows(photo, monkeypatch):
+    monkeypatch.setattr("cvmrdesc.runtime.available_cores", lambda: 2)
+    extractor = MRDescExtractor.create(num_threads=2)  # its threads are shared by the callers
+    keypoints = sift_keypoints(photo, 1000)
+    want = MRDescExtractor.create(num_threads=1).compute(photo, keypoints)[1]
+    with ThreadPoolExecutor(3) as callers:
+        got = list(callers.map(lambda k: extractor.compute(photo, k)[1], [keypoints, keypoints[::-1], keypoints[::2]]))
+    assert np.array_equal(got[0], want) and np.array_equal(got[1], want[::-1]) and np.array_equal(got[2], want[::2])
 
 
 def test_chunks_run_on_the_same_threads_call_after_call(photo, monkeypatch):
@@ -220,6 +240,10 @@ def _describe_in_child(extractor, photo, keypoints, results) -> None:
     results.put(extractor.compute(photo, keypoints)[1])
 
 
+@pytest.mark.skipif(
+    sys.platform != "linux" or "fork" not in multiprocessing.get_all_start_methods(), reason="needs fork (Linux)"
+)
+@pytest.mark.filterwarnings("ignore:This process .* is multi-threaded:DeprecationWarning")
 def test_a_forked_process_describes_on_threads_of_its_own(photo, monkeypatch):
     # a fork copies the extractor's thread pool but not its threads: work sent to it would never run
     monkeypatch.setattr("cvmrdesc.runtime.available_cores", lambda: 2)
@@ -235,6 +259,7 @@ def test_a_forked_process_describes_on_threads_of_its_own(photo, monkeypatch):
     finally:
         child.join(10)
         child.kill()
+        child.join()
 
 
 def test_missing_model_file(tmp_path):
