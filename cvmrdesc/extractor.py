@@ -230,6 +230,47 @@ class MRDescExtractor:
             TypeError: ``image`` is not a numpy array of a supported dtype, or an item is not a cv2.KeyPoint.
             ValueError: empty image, wrong shape or channel count, non-finite values, size <= 0.
         """
+        return self._describe(image, keypoints, descriptors, self.refiner)
+
+    def compute_hypotheses(
+        self, image: np.ndarray, keypoints: Sequence[cv2.KeyPoint]
+    ) -> tuple[tuple[cv2.KeyPoint, ...], np.ndarray]:
+        """Describe each keypoint at two geometries: its own angle and size, and the refined ones.
+
+        For two-view matching where the most correct matches matter more than time: match the pairs with
+        :func:`cvmrdesc.matching.mutual_nearest`, which takes the least of the four distances between two
+        keypoints' descriptors. On the validation photos that gave 0.5600 against :meth:`compute`'s 0.5561
+        with the refiner and 0.5471 without (docs/MODEL.md, "Two geometries per keypoint"), for twice the
+        description. ``cv2.BFMatcher`` cannot match them so.
+
+        Args:
+            image, keypoints: as :meth:`compute`.
+
+        Returns:
+            ``(keypoints, descriptors)``: the keypoints :meth:`compute` returns (the refined ones), and
+            (N, 2, 128) float32 descriptors: ``[:, 0]`` at the given keypoints' geometry, ``[:, 1]`` at the
+            refined one. A geometry whose region shows none of the image repeats the other's descriptor (all
+            zero where neither shows it).
+
+        Raises:
+            ValueError: the extractor was made without ``refine_geometry``; or as :meth:`compute`.
+        """
+        if self.refiner is None:
+            raise ValueError("compute_hypotheses needs refine_geometry=True: its second geometry is the refined one")
+        own = self._describe(image, keypoints, None, None)[1]
+        refined_keypoints, refined = self._describe(image, keypoints, None, self.refiner)
+        shown = own.any(axis=1), refined.any(axis=1)
+        own[~shown[0]], refined[~shown[1]] = refined[~shown[0]], own[~shown[1]]
+        return refined_keypoints, np.stack([own, refined], axis=1)
+
+    def _describe(
+        self,
+        image: np.ndarray,
+        keypoints: Sequence[cv2.KeyPoint],
+        descriptors: np.ndarray | None,
+        refiner: GeometryRefiner | None,
+    ) -> tuple[tuple[cv2.KeyPoint, ...], np.ndarray]:
+        """:meth:`compute`, with ``refiner`` (this extractor's, or None) correcting the geometry first."""
         gray = to_gray_float(image)
         if keypoints is None:
             raise TypeError("keypoints must be a sequence of cv2.KeyPoint, got None")
@@ -244,7 +285,7 @@ class MRDescExtractor:
         ):
             out = np.empty((n, dim), np.float32)
         sampler = self.patch_sampler(gray)
-        refiner_sampler = self.refiner.sampler(gray) if self.refiner is not None else None
+        refiner_sampler = refiner.sampler(gray) if refiner is not None else None
         shown = sampler.describable(geometry)
         out[~shown] = 0.0  # regions that show none of the image: SIFT's zero rows, 1 from every unit-length one
         rows = np.flatnonzero(shown)
@@ -259,7 +300,7 @@ class MRDescExtractor:
             if refiner_sampler is not None:
                 # the shapes are kept: estimating them again at the refined sizes doubles their cost, for 0.0013
                 # of validation matching score (docs/MODEL.md, "Geometry refiner")
-                geometry[chunk] = self.refiner.refine(refiner_sampler, geometry[chunk], shapes)
+                geometry[chunk] = refiner.refine(refiner_sampler, geometry[chunk], shapes)
                 shown[chunk] = kept = sampler.describable(geometry[chunk])  # a shrunk region may show nothing
                 out[chunk[~kept]] = 0.0
                 chunk, shapes = chunk[kept], shapes[kept]
@@ -274,7 +315,7 @@ class MRDescExtractor:
                 describe(chunk)
         else:  # OpenCV and onnxruntime release the GIL: the chunks run on all the cores
             self._run_chunks(describe, chunks)
-        if self.refiner is not None:
+        if refiner is not None:
             keypoints = tuple(
                 cv2.KeyPoint(k.pt[0], k.pt[1], g[2], g[3], k.response, k.octave, k.class_id) if ok else k
                 for k, g, ok in zip(keypoints, geometry, shown)

@@ -8,6 +8,8 @@ nothing, and at exact ties (twin descriptors, see :func:`mutual_nearest`).
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import cv2
 import numpy as np
 
@@ -29,8 +31,11 @@ def mutual_nearest(
     """Index pairs (i, j) of mutual nearest neighbours, ordered by i.
 
     Args:
-        desc1: (N, D) descriptors of image 1 (float, or uint8 for binary descriptors).
-        desc2: (M, D) descriptors of image 2.
+        desc1: (N, D) descriptors of image 1 (float, or uint8 for binary descriptors), or (N, K, D): K
+            descriptors a keypoint, one per geometry hypothesis
+            (:meth:`cvmrdesc.MRDescExtractor.compute_hypotheses`), two keypoints then being as far apart
+            as their nearest pair of hypotheses (L2 only).
+        desc2: (M, D) descriptors of image 2, or (M, L, D) with (N, K, D) ``desc1``.
         norm: ``cv2.NORM_L2``, or ``cv2.NORM_HAMMING`` for binary descriptors (through BFMatcher).
         ratio: with L2, also keep only pairs whose nearest distance is below ``ratio`` times the second
             nearest in image 2 (Lowe's test; 0.8 is his value); None keeps every mutual pair.
@@ -50,43 +55,82 @@ def mutual_nearest(
     if norm != cv2.NORM_L2:
         if ratio is not None:
             raise ValueError("the ratio test is implemented for NORM_L2 descriptors only")
+        if np.ndim(desc1) == 3 or np.ndim(desc2) == 3:
+            raise ValueError("descriptors with hypotheses (N, K, D) are matched under NORM_L2 only")
         matches = cv2.BFMatcher(norm, crossCheck=True).match(desc1, desc2)
         return np.array([(m.queryIdx, m.trainIdx) for m in matches], np.int64).reshape(-1, 2)
     if ratio is not None and not 0 < ratio <= 1:
         raise ValueError(f"ratio must be in (0, 1], got {ratio}")
-    a, b = np.asarray(desc1, np.float32), np.asarray(desc2, np.float32)
-    # zero rows (regions outside the image) take no part: a unit-length descriptor is 1 from each of them;
-    # nor do non-finite ones, as one NaN would spread through every column's best
-    rows1 = np.flatnonzero(a.any(axis=1) & np.isfinite(a).all(axis=1))
-    rows2 = np.flatnonzero(b.any(axis=1) & np.isfinite(b).all(axis=1))
+    a, b = hypotheses(desc1, desc2)
+    rows1, rows2 = _described(a), _described(b)
     if len(rows1) == 0 or len(rows2) == 0:
         return np.zeros((0, 2), np.int64)
     i, j = _mutual_rows(a[rows1], b[rows2], ratio)
     return np.c_[rows1[i], rows2[j]].astype(np.int64)
 
 
+def hypotheses(desc1: np.ndarray, desc2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Both descriptor arrays as float32 (N, K, D) and (M, L, D): a plain (N, D) array is one hypothesis a
+    keypoint.
+
+    Raises:
+        ValueError: not two or three dimensions, or descriptor lengths that differ.
+    """
+    a, b = (np.asarray(d, np.float32) for d in (desc1, desc2))
+    for name, d in (("desc1", a), ("desc2", b)):
+        if d.ndim not in (2, 3):
+            raise ValueError(f"{name} must be (N, D) or (N, K, D), got shape {d.shape}")
+    a, b = (d[:, None] if d.ndim == 2 else d for d in (a, b))
+    if a.shape[2] != b.shape[2]:
+        raise ValueError(f"descriptor lengths differ: {a.shape[2]} and {b.shape[2]}")
+    return a, b
+
+
+def _described(d: np.ndarray) -> np.ndarray:
+    """Keypoints of (N, K, D) ``d`` that take part: zero rows (regions outside the image) do not, a unit-length
+    descriptor being 1 from each of them; nor do non-finite ones, as one NaN would spread through every
+    column's best."""
+    return np.flatnonzero(d.any(axis=(1, 2)) & np.isfinite(d).all(axis=(1, 2)))
+
+
 ROWS_PER_BLOCK = 1024  # 1,024 x 24,000 float32 distances: 98 MB, where one 24,000 x 24,000 matrix is 2.3 GB
 
 
-def _mutual_rows(a: np.ndarray, b: np.ndarray, ratio: float | None) -> tuple[np.ndarray, np.ndarray]:
-    """Rows ``i`` of ``a`` and ``j`` of ``b`` that are each other's nearest (and pass the ratio test),
-    ordered by ``i``; of rows tied at a column's best distance whose nearest it is, the first.
+def _half_negative_blocks(a: np.ndarray, b: np.ndarray) -> Iterator[tuple[slice, np.ndarray]]:
+    """Minus half the squared distances between the keypoints of (N, K, D) ``a`` and (M, L, D) ``b``, a block
+    of ``a``'s keypoints at a time (:data:`ROWS_PER_BLOCK` x M distances in all): (their slice, (n, M)).
 
-    One matrix product per block of rows gives minus half the squared distances,
-    ``[a, -|a|^2/2, 1] . [b, 1, -|b|^2/2]``, so no N x M matrix is ever allocated whole and no pass
-    over a block is spent on adding norms. A column's best is kept as a value, not an index: numpy's
-    ``max(axis=0)`` is about 6x faster than ``argmax(axis=0)`` (3.4 against 22 ms for 1,024 x 12,000);
-    a row is mutual when its best value is its column's best."""
-    ones_a, ones_b = np.ones((len(a), 1), np.float32), np.ones((len(b), 1), np.float32)
-    a_aug = np.hstack([a, -0.5 * (a * a).sum(1, keepdims=True), ones_a])
-    b_aug = np.ascontiguousarray(np.hstack([b, ones_b, -0.5 * (b * b).sum(1, keepdims=True)]).T)
+    One matrix product per block, ``[a, -|a|^2/2, 1] . [b, 1, -|b|^2/2]``, so no N x M matrix is ever allocated
+    whole and no pass over a block is spent on adding norms; with hypotheses a keypoint pair's value is the
+    largest over its K x L hypothesis pairs (the least distance)."""
+    (n, per_a, dim), (m, per_b, _) = a.shape, b.shape
+    a, b = a.reshape(n * per_a, dim), b.reshape(m * per_b, dim)
+    a_aug = np.hstack([a, -0.5 * (a * a).sum(1, keepdims=True), np.ones((len(a), 1), np.float32)])
+    b_aug = np.ascontiguousarray(
+        np.hstack([b, np.ones((len(b), 1), np.float32), -0.5 * (b * b).sum(1, keepdims=True)]).T
+    )
+    step = max(1, ROWS_PER_BLOCK // (per_a * per_b))  # the block as large as without hypotheses
+    for start in range(0, n, step):
+        block = slice(start, min(start + step, n))
+        half_negative = a_aug[block.start * per_a : block.stop * per_a] @ b_aug
+        if per_a > 1 or per_b > 1:
+            half_negative = half_negative.reshape(-1, per_a, m, per_b).max(axis=(1, 3))
+        yield block, half_negative
+
+
+def _mutual_rows(a: np.ndarray, b: np.ndarray, ratio: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """Keypoints ``i`` of ``a`` and ``j`` of ``b`` ((N, K, D), (M, L, D)) that are each other's nearest (and pass
+    the ratio test), ordered by ``i``; of keypoints tied at a column's best distance whose nearest it is, the
+    first.
+
+    A column's best is kept as a value, not an index: numpy's ``max(axis=0)`` is about 6x faster than
+    ``argmax(axis=0)`` (3.4 against 22 ms for 1,024 x 12,000); a row is mutual when its best value is its
+    column's best."""
     nearest = np.empty(len(a), np.int64)
     row_best = np.empty(len(a), np.float32)
     column_best = np.full(len(b), -np.inf, np.float32)
     ratio_ok = np.ones(len(a), bool)
-    for start in range(0, len(a), ROWS_PER_BLOCK):
-        half_negative = a_aug[start : start + ROWS_PER_BLOCK] @ b_aug
-        block = slice(start, start + len(half_negative))
+    for block, half_negative in _half_negative_blocks(a, b):
         nearest[block] = half_negative.argmax(axis=1)
         at_nearest = np.arange(len(half_negative)), nearest[block]
         row_best[block] = half_negative[at_nearest]
@@ -99,6 +143,23 @@ def _mutual_rows(a: np.ndarray, b: np.ndarray, ratio: float | None) -> tuple[np.
     i = np.sort(i[first])
     i = i[ratio_ok[i]]  # after the ties, as before: a tied first row that fails leaves its column unmatched
     return i, nearest[i]
+
+
+def nearest_neighbours(desc1: np.ndarray, desc2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each keypoint of image 1's nearest in image 2 under L2, and the distance, for (N, D) or (N, K, D)
+    descriptors as :func:`mutual_nearest` takes them (every row takes part).
+
+    Returns:
+        (N,) int64 indices into ``desc2`` and (N,) float32 distances; empty when either side is empty.
+    """
+    a, b = hypotheses(desc1, desc2)
+    nearest, distance = np.zeros(len(a), np.int64), np.zeros(len(a), np.float32)
+    if len(a) == 0 or len(b) == 0:
+        return nearest[:0], distance[:0]
+    for block, half_negative in _half_negative_blocks(a, b):
+        nearest[block] = half_negative.argmax(axis=1)
+        distance[block] = np.sqrt(np.maximum(-2.0 * half_negative[np.arange(len(half_negative)), nearest[block]], 0.0))
+    return nearest, distance
 
 
 def _passes_ratio_test(best: np.ndarray, second: np.ndarray, ratio: float) -> np.ndarray:

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from cvmrdesc.matching import mutual_nearest
+from cvmrdesc.matching import mutual_nearest, nearest_neighbours
 from train.geometry import corner_error, project
 
 
@@ -75,7 +75,8 @@ def match_pair(
     shape: tuple[int, int] | None = None,
 ) -> PairResult:
     """Score one pair against the homography ``H`` (image 1 -> image 2); ``shape`` (h, w) of image 1
-    enables the homography estimate. ``desc1``, ``desc2``: (N1, D), (N2, D) descriptors, row i for keypoint i."""
+    enables the homography estimate. ``desc1``, ``desc2``: (N1, D), (N2, D) descriptors, row i for keypoint i,
+    or (N1, K, D), (N2, L, D) with geometry hypotheses (matched by their least distance)."""
     p1 = np.array([k.pt for k in kp1], np.float64).reshape(-1, 2)
     p2 = np.array([k.pt for k in kp2], np.float64).reshape(-1, 2)
     if len(p1) == 0 or len(p2) == 0:
@@ -84,14 +85,29 @@ def match_pair(
     correspondences = int((_nearest_distance(mapped, p2) < threshold).sum())
     pairs = mutual_nearest(desc1, desc2, norm)
     err = np.linalg.norm(mapped[pairs[:, 0]] - p2[pairs[:, 1]], axis=1)
-    nn = cv2.BFMatcher(norm).match(*(np.ascontiguousarray(d) for d in (desc1, desc2)))
-    nn_err = np.linalg.norm(mapped[[m.queryIdx for m in nn]] - p2[[m.trainIdx for m in nn]], axis=1)
-    ap = average_precision(np.array([m.distance for m in nn]), nn_err < threshold, correspondences)
+    query, train, distance = nearest_matches(desc1, desc2, norm)
+    nn_err = np.linalg.norm(mapped[query] - p2[train], axis=1)
+    ap = average_precision(distance, nn_err < threshold, correspondences)
     H_est = None
     if shape is not None and len(pairs) >= 4:
         H_est, _ = cv2.findHomography(p1[pairs[:, 0]], p2[pairs[:, 1]], cv2.RANSAC, threshold)
     return PairResult(
         len(pairs), int((err < threshold).sum()), correspondences, ap, corner_error(H_est, H, shape or (0, 0))
+    )
+
+
+def nearest_matches(desc1: np.ndarray, desc2: np.ndarray, norm: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every image-1 keypoint's nearest in image 2: (query, train, distance) arrays. Descriptors with
+    hypotheses ((N, K, D), :func:`cvmrdesc.matching.nearest_neighbours`) by their least distance, others by
+    ``cv2.BFMatcher``, whose figures the recorded tables have."""
+    if np.ndim(desc1) == 3:
+        train, distance = nearest_neighbours(desc1, desc2)
+        return np.arange(len(train)), train, distance
+    nn = cv2.BFMatcher(norm).match(*(np.ascontiguousarray(d) for d in (desc1, desc2)))
+    return (
+        np.array([m.queryIdx for m in nn], np.int64),
+        np.array([m.trainIdx for m in nn], np.int64),
+        np.array([m.distance for m in nn], np.float64),
     )
 
 

@@ -72,7 +72,10 @@ def test_refiner_option_is_the_refiner_mrdesc_refined_runs(photos, tmp_path):
         ([], "is not a folder"),
         (["--refiner", "/nonexistent/r.onnx"], "--refiner /nonexistent/r.onnx: no such file"),
         (["--model", "/nonexistent/m.onnx"], "--model /nonexistent/m.onnx: no such file"),
-        (["--refiner", str(GeometryRefiner().path), "--descriptors", "mrdesc"], "run by mrdesc-refined only"),
+        (
+            ["--refiner", str(GeometryRefiner().path), "--descriptors", "mrdesc"],
+            "run by mrdesc-refined and mrdesc-hypotheses only",
+        ),
     ],
 )
 def test_photos_command_names_a_bad_option_or_folder(tmp_path, photos, capsys, argv, message):

@@ -2,7 +2,7 @@ import cv2
 import numpy as np
 import pytest
 
-from cvmrdesc.matching import mutual_nearest
+from cvmrdesc.matching import mutual_nearest, nearest_neighbours
 
 
 def test_mutual_nearest_neighbours_of_known_points():
@@ -84,3 +84,42 @@ def test_a_ratio_outside_0_1_is_refused():
     for ratio in (0, -0.5, 1.5):
         with pytest.raises(ValueError, match="ratio must be in"):
             mutual_nearest(a, a, ratio=ratio)
+
+
+def _least_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N, M) least distance over the hypothesis pairs of (N, K, D) ``a`` and (M, L, D) ``b``, the slow way."""
+    return np.sqrt(((a[:, :, None, None] - b[None, None]) ** 2).sum(-1)).min(axis=(1, 3))
+
+
+def test_hypotheses_match_by_their_least_distance(monkeypatch):
+    monkeypatch.setattr("cvmrdesc.matching.ROWS_PER_BLOCK", 24)  # blocks of 12 keypoints, the last one short
+    rng = np.random.default_rng(2)
+    a = rng.standard_normal((70, 2, 8)).astype(np.float32)
+    b = np.concatenate([a[:40, ::-1] + 0.05 * rng.standard_normal((40, 2, 8)), rng.standard_normal((30, 2, 8))])
+    b = b.astype(np.float32)
+    b[:20, 1] = rng.standard_normal((20, 8))  # half the true partners keep only one hypothesis close
+    d = _least_distances(a, b)
+    nearest2, nearest1 = d.argmin(1), d.argmin(0)
+    i = np.flatnonzero(nearest1[nearest2] == np.arange(len(a)))
+    found = mutual_nearest(a, b)
+    assert found.tolist() == np.c_[i, nearest2[i]].tolist()
+    assert set(range(40)) <= set(found[:, 0].tolist()) and (found[:40, 1] == np.arange(40)).all()
+    # neither hypothesis alone finds them all, and one hypothesis a keypoint is the plain matching
+    assert all(len(mutual_nearest(a[:, k], b[:, k])) < 40 for k in (0, 1))
+    assert mutual_nearest(a[:, :1], b[:, :1]).tolist() == mutual_nearest(a[:, 0], b[:, 0]).tolist()
+    train, distance = nearest_neighbours(a, b)
+    assert train.tolist() == nearest2.tolist()
+    np.testing.assert_allclose(distance, d.min(1), rtol=1e-4, atol=1e-4)
+
+
+def test_hypotheses_that_cannot_be_matched_are_refused():
+    a = np.ones((3, 2, 8), np.float32)
+    with pytest.raises(ValueError, match="descriptor lengths differ"):
+        mutual_nearest(a, np.ones((3, 2, 4), np.float32))
+    with pytest.raises(ValueError, match=r"\(N, D\) or \(N, K, D\)"):
+        mutual_nearest(a[None], a)
+    with pytest.raises(ValueError, match="NORM_L2 only"):
+        mutual_nearest(a.astype(np.uint8), a.astype(np.uint8), cv2.NORM_HAMMING)
+    zero = a.copy()
+    zero[1] = 0.0  # a keypoint whose every hypothesis is zero (no region) takes no part
+    assert 1 not in mutual_nearest(zero, a)[:, 0]

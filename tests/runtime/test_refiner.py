@@ -183,3 +183,19 @@ def test_a_file_that_is_not_onnx_is_refused_with_its_name(tmp_path):
     path.write_bytes(b"not a model")
     with pytest.raises(ValueError, match="refiner.onnx is not an ONNX model"):
         GeometryRefiner(path)
+
+
+def test_hypotheses_are_the_descriptors_at_the_given_and_at_the_refined_geometry(photo, keypoints):
+    plain = MRDescExtractor(precision="fp32", num_threads=2)
+    refining = MRDescExtractor(precision="fp32", num_threads=2, refine_geometry=True)
+    outside = cv2.KeyPoint(-500.0, -500.0, 2.0, 10.0)  # shows nothing at either geometry: zero rows
+    given = (*keypoints, outside)
+    refined, hypotheses = refining.compute_hypotheses(photo, given)
+    assert hypotheses.shape == (len(given), 2, 128) and hypotheses.dtype == np.float32
+    np.testing.assert_array_equal(hypotheses[:, 0], plain.compute(photo, given)[1])
+    kept, desc = refining.compute(photo, given)
+    np.testing.assert_array_equal(hypotheses[:, 1], desc)
+    assert [(k.pt, k.size, k.angle) for k in refined] == [(k.pt, k.size, k.angle) for k in kept]
+    assert not hypotheses[-1].any()
+    with pytest.raises(ValueError, match="needs refine_geometry=True"):
+        plain.compute_hypotheses(photo, given)

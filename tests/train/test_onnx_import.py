@@ -15,7 +15,8 @@ from train.onnx_import import network_from_onnx
 def test_rebuilt_network_matches_onnxruntime_and_trains_from_batch_statistics():
     patches = real_patches(9.0, 512, 3.0)
     net = network_from_onnx(default_model_path(), patches)
-    reference = DescriptorSession(num_threads=1).run_batched(patches[256:], 64)  # patches the check did not see
+    # fp32 asked for: "auto" takes int8 where it times faster (seen under load on a CPU with VNNI)
+    reference = DescriptorSession(num_threads=1, precision="fp32").run_batched(patches[256:], 64)  # unseen patches
     with torch.no_grad():
         ours = net.eval()(torch.from_numpy(patches[256:, None])).numpy()
         trained = net.train()(torch.from_numpy(patches[256:, None])).numpy()

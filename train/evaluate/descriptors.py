@@ -1,4 +1,5 @@
-"""Descriptor registries for evaluation, by name: keypoint describers ``describe(image, keypoints) -> (N, D)``
+"""Descriptor registries for evaluation, by name: keypoint describers ``describe(image, keypoints) -> (N, D)``,
+or (N, K, D) with K geometry hypotheses a keypoint (``mrdesc-hypotheses``, matched by the least distance)
 (:func:`make`, homography and reconstruction evaluation) and patch describers ``describe(patches) -> (N, D)``
 (:func:`make_patches`, patch-pair evaluation).
 
@@ -21,7 +22,7 @@ import numpy as np
 
 from train.features import rootsift as root_of
 
-# grey uint8 (H, W) image and N keypoints -> (N, D) descriptors, row i for keypoint i
+# grey uint8 (H, W) image and N keypoints -> (N, D) or (N, K, D) descriptors, row i for keypoint i
 Describe = Callable[[np.ndarray, Sequence[cv2.KeyPoint]], np.ndarray]
 # (N, S, S) uint8 patches, each one whole support region -> (N, D) float32 descriptors
 DescribePatches = Callable[[np.ndarray], np.ndarray]
@@ -120,15 +121,18 @@ def describer_options(args: argparse.Namespace) -> dict:
 
     Raises:
         ValueError: ``--model`` or ``--refiner`` is not a file (a missing one would otherwise skip its describer,
-            as missing ``--weights-dir`` weights do), or ``--refiner`` without ``mrdesc-refined`` to run it.
+            as missing ``--weights-dir`` weights do), or ``--refiner`` without a describer of :data:`REFINING`.
     """
     for option, path in (("--model", args.model), ("--refiner", args.refiner)):
         if path is not None and not Path(path).is_file():
             raise ValueError(f"{option} {path}: {'not a file' if Path(path).exists() else 'no such file'}")
-    if args.refiner is not None and "mrdesc-refined" not in args.descriptors:
-        raise ValueError("--refiner is run by mrdesc-refined only: add it to --descriptors")
+    if args.refiner is not None and not set(REFINING) & set(args.descriptors):
+        raise ValueError(f"--refiner is run by {' and '.join(REFINING)} only: add one to --descriptors")
     patches = {key: getattr(args, key) for key in PATCH_OPTIONS}
     return {"model_path": args.model, "refiner_path": args.refiner, **patches}
+
+
+REFINING = ("mrdesc-refined", "mrdesc-hypotheses")  # the describers that run the geometry refiner
 
 
 def _mrdesc(
@@ -165,6 +169,27 @@ def mrdesc_refined(model_path: str | None = None, refiner_path: str | None = Non
     """``mrdesc`` with the geometry refiner (``--refiner``, the shipped one by default) correcting each
     keypoint's angle and size first (the matching reads only the points, which the refiner keeps)."""
     return _mrdesc("fp32", model_path, "standard", options, refine_geometry=True, refiner_path=refiner_path)
+
+
+@register("mrdesc-hypotheses")
+def mrdesc_hypotheses(model_path: str | None = None, refiner_path: str | None = None, **options) -> Describe:
+    """``mrdesc`` at two geometries a keypoint, its own and the refined one (``--refiner``, the shipped one by
+    default): (N, 2, 128) descriptors, matched by the least of their four distances
+    (:meth:`cvmrdesc.MRDescExtractor.compute_hypotheses`)."""
+    from cvmrdesc import MRDescExtractor
+
+    extractor = MRDescExtractor.create(
+        model_path=model_path,
+        precision="fp32",
+        refine_geometry=True,
+        refiner_path=refiner_path,
+        **_patch_options(options),
+    )
+
+    def describe(image: np.ndarray, keypoints) -> np.ndarray:
+        return extractor.compute_hypotheses(image, keypoints)[1]
+
+    return describe
 
 
 @register("mrdesc-fast")
