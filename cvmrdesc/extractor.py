@@ -259,8 +259,10 @@ class MRDescExtractor:
             raise ValueError("compute_hypotheses needs refine_geometry=True: its second geometry is the refined one")
         own = self._describe(image, keypoints, None, None)[1]
         refined_keypoints, refined = self._describe(image, keypoints, None, self.refiner)
-        shown = own.any(axis=1), refined.any(axis=1)
-        own[~shown[0]], refined[~shown[1]] = refined[~shown[0]], own[~shown[1]]
+        # a region that shrank to show nothing at the refined size; one that shows nothing at the given
+        # geometry is not refined, so it is zero at both
+        lost = ~refined.any(axis=1)
+        refined[lost] = own[lost]
         return refined_keypoints, np.stack([own, refined], axis=1)
 
     def _describe(

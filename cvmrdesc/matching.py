@@ -42,12 +42,14 @@ def mutual_nearest(
 
     With L2, all-zero rows and rows that are not finite take no part: the pairs are the mutual nearest
     neighbours among the other rows, with their original indices (so a zero row cannot take a real row's
-    partner either). Where several rows of ``desc1`` are exactly as near to a column as it gets, the
-    first of those whose own nearest is that column is its partner (BFMatcher would take the first of
-    them all, and so match none if that one's nearest were elsewhere).
+    partner either); with hypotheses such a row stands for none, and a keypoint with no other takes no
+    part. Where several rows of ``desc1`` are exactly as near to a column as it gets, the first of those
+    whose own nearest is that column is its partner (BFMatcher would take the first of them all, and so
+    match none if that one's nearest were elsewhere).
 
     Raises:
-        ValueError: ``ratio`` is not in (0, 1], or is given for binary descriptors.
+        ValueError: ``ratio`` is not in (0, 1], or is given for binary descriptors; descriptors that are not
+            (N, D) or (N, K, D), of different lengths, or with hypotheses under another norm than L2.
 
     Returns:
         (K, 2) int64.
@@ -61,15 +63,16 @@ def mutual_nearest(
         return np.array([(m.queryIdx, m.trainIdx) for m in matches], np.int64).reshape(-1, 2)
     if ratio is not None and not 0 < ratio <= 1:
         raise ValueError(f"ratio must be in (0, 1], got {ratio}")
-    a, b = hypotheses(desc1, desc2)
-    rows1, rows2 = _described(a), _described(b)
+    if len(desc1) == 0 or len(desc2) == 0:
+        return np.zeros((0, 2), np.int64)
+    (a, rows1), (b, rows2) = (_usable_keypoints(d) for d in _hypotheses(desc1, desc2))
     if len(rows1) == 0 or len(rows2) == 0:
         return np.zeros((0, 2), np.int64)
-    i, j = _mutual_rows(a[rows1], b[rows2], ratio)
+    i, j = _mutual_rows(a, b, ratio)
     return np.c_[rows1[i], rows2[j]].astype(np.int64)
 
 
-def hypotheses(desc1: np.ndarray, desc2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _hypotheses(desc1: np.ndarray, desc2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Both descriptor arrays as float32 (N, K, D) and (M, L, D): a plain (N, D) array is one hypothesis a
     keypoint.
 
@@ -86,11 +89,18 @@ def hypotheses(desc1: np.ndarray, desc2: np.ndarray) -> tuple[np.ndarray, np.nda
     return a, b
 
 
-def _described(d: np.ndarray) -> np.ndarray:
-    """Keypoints of (N, K, D) ``d`` that take part: zero rows (regions outside the image) do not, a unit-length
-    descriptor being 1 from each of them; nor do non-finite ones, as one NaN would spread through every
-    column's best."""
-    return np.flatnonzero(d.any(axis=(1, 2)) & np.isfinite(d).all(axis=(1, 2)))
+def _usable_keypoints(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The keypoints of (N, K, D) ``d`` that take part, and their indices. A hypothesis that is all zero (a region
+    outside the image: a unit-length descriptor is 1 from it) or not finite (one NaN would spread through
+    every column's best) is no hypothesis: the keypoint's first usable one stands in for it, and a keypoint
+    with none takes no part."""
+    usable = d.any(axis=2) & np.isfinite(d).all(axis=2)
+    rows = np.flatnonzero(usable.any(axis=1))
+    d, usable = d[rows], usable[rows]
+    if not usable.all():
+        keypoint, hypothesis = np.nonzero(~usable)
+        d[keypoint, hypothesis] = d[keypoint, usable.argmax(axis=1)[keypoint]]
+    return d, rows
 
 
 ROWS_PER_BLOCK = 1024  # 1,024 x 24,000 float32 distances: 98 MB, where one 24,000 x 24,000 matrix is 2.3 GB
@@ -114,7 +124,13 @@ def _half_negative_blocks(a: np.ndarray, b: np.ndarray) -> Iterator[tuple[slice,
         block = slice(start, min(start + step, n))
         half_negative = a_aug[block.start * per_a : block.stop * per_a] @ b_aug
         if per_a > 1 or per_b > 1:
-            half_negative = half_negative.reshape(-1, per_a, m, per_b).max(axis=(1, 3))
+            # pair by pair: numpy's max over two strided axes measured 14x slower than these maxima
+            pairs = half_negative.reshape(-1, per_a, m, per_b)
+            best = pairs[:, 0, :, 0].copy()
+            for k in range(per_a):
+                for j in range(per_b):
+                    np.maximum(best, pairs[:, k, :, j], out=best)
+            half_negative = best
         yield block, half_negative
 
 
@@ -147,19 +163,32 @@ def _mutual_rows(a: np.ndarray, b: np.ndarray, ratio: float | None) -> tuple[np.
 
 def nearest_neighbours(desc1: np.ndarray, desc2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Each keypoint of image 1's nearest in image 2 under L2, and the distance, for (N, D) or (N, K, D)
-    descriptors as :func:`mutual_nearest` takes them (every row takes part).
+    descriptors as :func:`mutual_nearest` takes them: unusable hypotheses are replaced as there, image 2's
+    keypoints without a usable one are no candidates, and every keypoint of image 1 gets a nearest (one
+    without a usable hypothesis is measured as all zero).
+
+    Raises:
+        ValueError: as :func:`mutual_nearest` for the shapes.
 
     Returns:
-        (N,) int64 indices into ``desc2`` and (N,) float32 distances; empty when either side is empty.
+        (N,) int64 indices into ``desc2`` and (N,) float32 distances; empty when either side is empty or
+        image 2 has no usable keypoint.
     """
-    a, b = hypotheses(desc1, desc2)
+    empty = np.zeros(0, np.int64), np.zeros(0, np.float32)
+    if len(desc1) == 0 or len(desc2) == 0:
+        return empty
+    a, b = _hypotheses(desc1, desc2)
+    b, candidates = _usable_keypoints(b)
+    if len(candidates) == 0:
+        return empty
+    filled, rows = _usable_keypoints(a)
+    a = np.zeros_like(a)
+    a[rows] = filled
     nearest, distance = np.zeros(len(a), np.int64), np.zeros(len(a), np.float32)
-    if len(a) == 0 or len(b) == 0:
-        return nearest[:0], distance[:0]
     for block, half_negative in _half_negative_blocks(a, b):
         nearest[block] = half_negative.argmax(axis=1)
         distance[block] = np.sqrt(np.maximum(-2.0 * half_negative[np.arange(len(half_negative)), nearest[block]], 0.0))
-    return nearest, distance
+    return candidates[nearest], distance
 
 
 def _passes_ratio_test(best: np.ndarray, second: np.ndarray, ratio: float) -> np.ndarray:

@@ -100,7 +100,7 @@ def nearest_matches(desc1: np.ndarray, desc2: np.ndarray, norm: int) -> tuple[np
     """Every image-1 keypoint's nearest in image 2: (query, train, distance) arrays. Descriptors with
     hypotheses ((N, K, D), :func:`cvmrdesc.matching.nearest_neighbours`) by their least distance, others by
     ``cv2.BFMatcher``, whose figures the recorded tables have."""
-    if np.ndim(desc1) == 3:
+    if np.ndim(desc1) == 3 or np.ndim(desc2) == 3:
         train, distance = nearest_neighbours(desc1, desc2)
         return np.arange(len(train)), train, distance
     nn = cv2.BFMatcher(norm).match(*(np.ascontiguousarray(d) for d in (desc1, desc2)))

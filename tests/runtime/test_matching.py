@@ -92,7 +92,7 @@ def _least_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def test_hypotheses_match_by_their_least_distance(monkeypatch):
-    monkeypatch.setattr("cvmrdesc.matching.ROWS_PER_BLOCK", 24)  # blocks of 12 keypoints, the last one short
+    monkeypatch.setattr("cvmrdesc.matching.ROWS_PER_BLOCK", 24)  # blocks of 6 keypoints, the last one short
     rng = np.random.default_rng(2)
     a = rng.standard_normal((70, 2, 8)).astype(np.float32)
     b = np.concatenate([a[:40, ::-1] + 0.05 * rng.standard_normal((40, 2, 8)), rng.standard_normal((30, 2, 8))])
@@ -123,3 +123,18 @@ def test_hypotheses_that_cannot_be_matched_are_refused():
     zero = a.copy()
     zero[1] = 0.0  # a keypoint whose every hypothesis is zero (no region) takes no part
     assert 1 not in mutual_nearest(zero, a)[:, 0]
+
+
+def test_an_unusable_hypothesis_stands_for_none():
+    rng = np.random.default_rng(3)
+    a = rng.standard_normal((30, 2, 8)).astype(np.float32)
+    a /= np.linalg.norm(a, axis=2, keepdims=True)
+    b = (a + 0.01 * rng.standard_normal(a.shape)).astype(np.float32)
+    a[:10, 1] = 0.0  # regions outside the image at one geometry: two zero rows would be at distance 0
+    b[20:, 1] = 0.0
+    b[10:20, 0] = np.nan
+    assert mutual_nearest(a, b).tolist() == [[i, i] for i in range(30)]
+    train, distance = nearest_neighbours(a, b)
+    assert train.tolist() == list(range(30)) and distance.max() < 0.1
+    b[5] = 0.0  # no usable hypothesis left: no candidate
+    assert 5 not in mutual_nearest(a, b)[:, 1] and 5 not in nearest_neighbours(a, b)[0]

@@ -189,13 +189,20 @@ def test_hypotheses_are_the_descriptors_at_the_given_and_at_the_refined_geometry
     plain = MRDescExtractor(precision="fp32", num_threads=2)
     refining = MRDescExtractor(precision="fp32", num_threads=2, refine_geometry=True)
     outside = cv2.KeyPoint(-500.0, -500.0, 2.0, 10.0)  # shows nothing at either geometry: zero rows
-    given = (*keypoints, outside)
+    # regions just touching the image, some of which show nothing once the refiner shrinks them
+    height = photo.shape[0]
+    edge = [cv2.KeyPoint(x, height / 2, float(s), 0.0) for x in (-10.0, -20.0) for s in np.linspace(1, 8, 60)]
+    given = (*keypoints, outside, *edge)
     refined, hypotheses = refining.compute_hypotheses(photo, given)
     assert hypotheses.shape == (len(given), 2, 128) and hypotheses.dtype == np.float32
     np.testing.assert_array_equal(hypotheses[:, 0], plain.compute(photo, given)[1])
     kept, desc = refining.compute(photo, given)
-    np.testing.assert_array_equal(hypotheses[:, 1], desc)
+    shown = desc.any(axis=1)
+    np.testing.assert_array_equal(hypotheses[shown, 1], desc[shown])
+    np.testing.assert_array_equal(hypotheses[~shown, 1], hypotheses[~shown, 0])  # the given geometry's instead
     assert [(k.pt, k.size, k.angle) for k in refined] == [(k.pt, k.size, k.angle) for k in kept]
-    assert not hypotheses[-1].any()
+    assert not hypotheses[len(keypoints)].any()
+    lost = hypotheses[~shown, 0].any(axis=1)
+    assert lost.any(), "no region that only the refined geometry loses: the test shows nothing"
     with pytest.raises(ValueError, match="needs refine_geometry=True"):
         plain.compute_hypotheses(photo, given)
