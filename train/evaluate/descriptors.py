@@ -16,11 +16,15 @@ import contextlib
 import warnings
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from train.features import rootsift as root_of
+
+if TYPE_CHECKING:
+    from cvmrdesc import MRDescExtractor
 
 # grey uint8 (H, W) image and N keypoints -> (N, D) or (N, K, D) descriptors, row i for keypoint i
 Describe = Callable[[np.ndarray, Sequence[cv2.KeyPoint]], np.ndarray]
@@ -135,20 +139,20 @@ def describer_options(args: argparse.Namespace) -> dict:
 REFINING = ("mrdesc-refined", "mrdesc-hypotheses")  # the describers that run the geometry refiner
 
 
-def _mrdesc(
+def _extractor(
     precision: str,
     model_path: str | None,
     variant: str,
     options: dict,
     refine_geometry: bool = False,
     refiner_path: str | None = None,
-) -> Describe:
+) -> MRDescExtractor:
     """An MRDesc extractor at a fixed ``precision``, whatever the providers, so figures do not depend on the
     machine (int8 unfused where its fused kernels saturate), with the :data:`PATCH_OPTIONS` of ``options``."""
     from cvmrdesc import MRDescExtractor
 
     with _unfused_int8_quietly():
-        extractor = MRDescExtractor.create(
+        return MRDescExtractor.create(
             model_path=model_path,
             precision=precision,
             variant=variant,
@@ -156,19 +160,20 @@ def _mrdesc(
             refiner_path=refiner_path,
             **_patch_options(options),
         )
-    return _compute(extractor)
 
 
 @register("mrdesc")
 def mrdesc(model_path: str | None = None, variant: str = "standard", **options) -> Describe:
-    return _mrdesc("fp32", model_path, variant, options)
+    return _compute(_extractor("fp32", model_path, variant, options))
 
 
 @register("mrdesc-refined")
 def mrdesc_refined(model_path: str | None = None, refiner_path: str | None = None, **options) -> Describe:
     """``mrdesc`` with the geometry refiner (``--refiner``, the shipped one by default) correcting each
     keypoint's angle and size first (the matching reads only the points, which the refiner keeps)."""
-    return _mrdesc("fp32", model_path, "standard", options, refine_geometry=True, refiner_path=refiner_path)
+    return _compute(
+        _extractor("fp32", model_path, "standard", options, refine_geometry=True, refiner_path=refiner_path)
+    )
 
 
 @register("mrdesc-hypotheses")
@@ -176,15 +181,7 @@ def mrdesc_hypotheses(model_path: str | None = None, refiner_path: str | None = 
     """``mrdesc`` at two geometries a keypoint, its own and the refined one (``--refiner``, the shipped one by
     default): (N, 2, 128) descriptors, matched by the least of their four distances
     (:meth:`cvmrdesc.MRDescExtractor.compute_hypotheses`)."""
-    from cvmrdesc import MRDescExtractor
-
-    extractor = MRDescExtractor.create(
-        model_path=model_path,
-        precision="fp32",
-        refine_geometry=True,
-        refiner_path=refiner_path,
-        **_patch_options(options),
-    )
+    extractor = _extractor("fp32", model_path, "standard", options, refine_geometry=True, refiner_path=refiner_path)
 
     def describe(image: np.ndarray, keypoints) -> np.ndarray:
         return extractor.compute_hypotheses(image, keypoints)[1]
@@ -213,7 +210,7 @@ def _unfused_int8_quietly() -> Iterator[None]:
 def mrdesc_int8(model_path: str | None = None, variant: str = "standard", **options) -> Describe:
     """The statically quantized sibling (``precision="int8"``): the shipped one, or the ``model_path`` model.
     Where the CPU's fused int8 kernels saturate it runs unfused (:func:`cvmrdesc.runtime.unfused_int8`)."""
-    return _mrdesc("int8", model_path, variant, options)
+    return _compute(_extractor("int8", model_path, variant, options))
 
 
 @register("mrdesc-fast-int8")
