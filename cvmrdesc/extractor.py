@@ -230,7 +230,8 @@ class MRDescExtractor:
             TypeError: ``image`` is not a numpy array of a supported dtype, or an item is not a cv2.KeyPoint.
             ValueError: empty image, wrong shape or channel count, non-finite values, size <= 0.
         """
-        return self._describe(image, keypoints, descriptors, self.refiner)
+        keypoints, out, _ = self._describe(image, keypoints, descriptors, self.refiner)
+        return keypoints, out
 
     def compute_hypotheses(
         self, image: np.ndarray, keypoints: Sequence[cv2.KeyPoint]
@@ -257,8 +258,7 @@ class MRDescExtractor:
         """
         if self.refiner is None:
             raise ValueError("compute_hypotheses needs refine_geometry=True: its second geometry is the refined one")
-        own = self._describe(image, keypoints, None, None)[1]
-        refined_keypoints, refined = self._describe(image, keypoints, None, self.refiner)
+        refined_keypoints, refined, own = self._describe(image, keypoints, None, self.refiner, keep_given=True)
         # a region that shrank to show nothing at the refined size; one that shows nothing at the given
         # geometry is not refined, so it is zero at both
         lost = ~refined.any(axis=1)
@@ -271,8 +271,11 @@ class MRDescExtractor:
         keypoints: Sequence[cv2.KeyPoint],
         descriptors: np.ndarray | None,
         refiner: GeometryRefiner | None,
-    ) -> tuple[tuple[cv2.KeyPoint, ...], np.ndarray]:
-        """:meth:`compute`, with ``refiner`` (this extractor's, or None) correcting the geometry first."""
+        keep_given: bool = False,
+    ) -> tuple[tuple[cv2.KeyPoint, ...], np.ndarray, np.ndarray | None]:
+        """:meth:`compute`, with ``refiner`` (this extractor's, or None) correcting the geometry first; with
+        ``keep_given`` also the (N, 128) descriptors at the given geometry, from the same pass (the same
+        grey image, pyramid and affine shapes), else None."""
         gray = to_gray_float(image)
         if keypoints is None:
             raise TypeError("keypoints must be a sequence of cv2.KeyPoint, got None")
@@ -296,9 +299,19 @@ class MRDescExtractor:
         step = self.batch_size * max(1, min(CHUNK_KEYPOINTS // self.batch_size, batches_per_worker))
         chunks = [rows[start : start + step] for start in range(0, len(rows), step)]
         sampled = self.batch_size * max(1, SAMPLED_KEYPOINTS // self.batch_size)
+        given = np.zeros((n, dim), np.float32) if keep_given else None
+
+        def describe_rows(into: np.ndarray, chunk: np.ndarray, shapes: np.ndarray) -> None:
+            for start in range(0, len(chunk), sampled):
+                part = slice(start, start + sampled)
+                into[chunk[part]] = self._session.run_batched(
+                    sampler(geometry[chunk[part]], shapes[part]), self.batch_size
+                )
 
         def describe(chunk: np.ndarray) -> None:
             shapes = sampler.affine_shapes(geometry[chunk])  # each row on its own: any chunking gives the same
+            if given is not None:
+                describe_rows(given, chunk, shapes)  # before the refiner changes geometry[chunk]
             if refiner_sampler is not None:
                 # the shapes are kept: estimating them again at the refined sizes doubles their cost, for 0.0013
                 # of validation matching score (docs/MODEL.md, "Geometry refiner")
@@ -306,11 +319,7 @@ class MRDescExtractor:
                 shown[chunk] = kept = sampler.describable(geometry[chunk])  # a shrunk region may show nothing
                 out[chunk[~kept]] = 0.0
                 chunk, shapes = chunk[kept], shapes[kept]
-            for start in range(0, len(chunk), sampled):
-                part = slice(start, start + sampled)
-                out[chunk[part]] = self._session.run_batched(
-                    sampler(geometry[chunk[part]], shapes[part]), self.batch_size
-                )
+            describe_rows(out, chunk, shapes)
 
         if self.workers == 1 or len(chunks) < 2:
             for chunk in chunks:
@@ -322,7 +331,7 @@ class MRDescExtractor:
                 cv2.KeyPoint(k.pt[0], k.pt[1], g[2], g[3], k.response, k.octave, k.class_id) if ok else k
                 for k, g, ok in zip(keypoints, geometry, shown)
             )
-        return keypoints, out
+        return keypoints, out, given
 
     def _run_chunks(self, describe: Callable[[np.ndarray], None], chunks: list[np.ndarray]) -> None:
         """``describe`` every chunk on the thread pool. After a chunk's error (or an interrupt of the wait) the
