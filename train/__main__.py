@@ -81,6 +81,8 @@ def _built_as(command: tuple[str, ...], args, scene_json: Path) -> bool:
     if args.support is not None:  # recut without --support keeps the scene's
         want["support"] = args.support
     if command[0] == "recut":
+        recorded.setdefault("shape_iterations", SHAPE_ITERATIONS)  # scenes recut before the option had 3
+        want["shape_iterations"] = args.shape_iterations
         return _same_path(recorded.get("recut_from"), args.scene) and all(recorded.get(k) == v for k, v in want.items())
     if command[1] == "sfm":
         images = Path(args.images) / "images" if (Path(args.images) / "images").is_dir() else Path(args.images)
@@ -162,7 +164,8 @@ def parser() -> argparse.ArgumentParser:
     build = [cli.support(9.0), cli.max_anisotropy(1.0), cli.seed(), cli.overwrite()]
     _command(builders, "sfm", sfm, "multi-view scene by structure from motion (pycolmap)", build)
     _command(builders, "photos", single_image, "single-image scene of warped photographs", build)
-    geometry = [cli.support(None, "the scene's"), cli.max_anisotropy(1.0), cli.overwrite()]
+    geometry = [cli.support(None, "the scene's"), cli.max_anisotropy(1.0), cli.shape_iterations(SHAPE_ITERATIONS)]
+    geometry.append(cli.overwrite())
     _command(commands, "recut", recut, "cut a multi-view scene's patches again (no SfM)", geometry)
     _command(commands, "train", training, "train MRDescNet on PS scenes", [cli.overwrite()])
     refining = [cli.seed(7), cli.overwrite()]

@@ -30,11 +30,15 @@ def max_anisotropy(default: float | None = None, unset: str = "the model's") -> 
     return p
 
 
-def shape_iterations() -> argparse.ArgumentParser:
-    """``--shape-iterations``: Baumberg iterations of MRDesc's affine shape estimate (default: the model's)."""
+def shape_iterations(default: int | None = None, unset: str = "the model's") -> argparse.ArgumentParser:
+    """``--shape-iterations``: Baumberg iterations of the affine shape estimate (``default`` None: ``unset``)."""
     p = argparse.ArgumentParser(add_help=False)
+    shown = f"default: {unset}" if default is None else "default: %(default)s"
     p.add_argument(
-        "--shape-iterations", type=int, help="Baumberg iterations of the affine shape estimate (default: the model's)"
+        "--shape-iterations",
+        type=int,
+        default=default,
+        help=f"Baumberg iterations of the affine shape estimate ({shown})",
     )
     return p
 

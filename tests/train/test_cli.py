@@ -194,6 +194,21 @@ def test_recipe_skips_only_stages_whose_outputs_record_the_stage(tmp_path, capsy
     assert stage_complete(train_stage, args.data, args.work)
 
 
+def test_a_recut_stage_is_complete_only_at_its_shape_iterations(tmp_path):
+    stage = next(s for s in RECIPES["mrdesc-0.4.0"].stages if s.command[0] == "recut")  # 3, the default
+    data, work = tmp_path / "data", tmp_path / "work"
+    args = parser().parse_args(stage.argv(data, work))
+    out = Path(stage.outputs[0].format(data=data, work=work))
+    out.parent.mkdir(parents=True)
+    recorded = {"kind": "multi-view", "support": 9.0, "max_anisotropy": 3.0, "recut_from": args.scene}
+    out.write_text(json.dumps(recorded))  # recut before the option existed: 3 iterations
+    assert stage_complete(stage, data, work)
+    out.write_text(json.dumps({**recorded, "shape_iterations": 1}))
+    assert not stage_complete(stage, data, work)
+    one = Stage((*stage.command, "--shape-iterations", "1"), stage.outputs)
+    assert stage_complete(one, data, work)
+
+
 def _save_identity_model(path: Path) -> None:
     """A one-node ONNX model, to carry the metadata of a stage's export."""
     from onnx import TensorProto, helper

@@ -52,6 +52,23 @@ def test_recut_keeps_the_scene_and_cuts_with_the_new_geometry(multiview_scene, t
     assert np.abs(affine.patches.astype(int) - original.patches).mean() > 1
 
 
+def test_recut_cuts_with_the_shape_iterations_asked_for_and_records_them(multiview_scene, tmp_path):
+    scene_dir, grays = multiview_scene
+    original = read_ps(scene_dir)
+    stats = recut_scene(scene_dir, tmp_path / "one", max_anisotropy=3, shape_iterations=1).to_dict()
+    assert stats["shape_iterations"] == 1
+    first = original.info[:, 1] == 0
+    sampler = PatchSampler(to_gray_float(grays[0]), 9, max_anisotropy=3, shape_iterations=1)
+    one = read_ps(tmp_path / "one").patches
+    np.testing.assert_array_equal(one[first], to_uint8(sampler(original.info[first, 2:6])))
+    three = recut_scene(scene_dir, tmp_path / "three", max_anisotropy=3)
+    assert three.stats["shape_iterations"] == 3
+    assert (one != read_ps(tmp_path / "three").patches).any()  # the count reaches the sampler
+    with pytest.raises(ValueError, match="shape_iterations must be >= 1"):
+        recut_scene(scene_dir, tmp_path / "zero", max_anisotropy=3, shape_iterations=0)
+    assert not (tmp_path / "zero").exists()
+
+
 def test_recut_refuses_single_image_scenes_and_changed_sources(multiview_scene, tmp_path):
     scene_dir, _ = multiview_scene
     stats = json.loads((scene_dir / "scene.json").read_text())
