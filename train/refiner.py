@@ -1,8 +1,8 @@
 """Train the geometry refiner (:class:`train.refiner_net.RefinerNet`) and export it for the runtime.
 
 ``python -m train refiner PHOTOS --out DIR [--minutes 15] [--init CHECKPOINT] [--augment-turn 45]
-[--augment-log-size 0.35] [--lr 1e-3] [--width 1] [--pairs-per-warp 100] [--threads 2] [--processes 2]
-[--seed 7] [--recipe NAME] [--overwrite]``
+[--augment-log-size 0.35] [--lr 1e-3] [--width 1] [--pairs-per-warp 100] [--shape-iterations 3] [--threads 2]
+[--processes 2] [--seed 7] [--recipe NAME] [--overwrite]``
 
 Data: the training photos of PHOTOS (the validation hold-out, every 20th, left out), each warped twice by
 the validation's family of viewpoint changes (:data:`train.training.VALIDATION_WARP`); SIFT detected
@@ -13,7 +13,8 @@ omega the keypoint direction in its normalised frame, J the warp's local Jacobia
 when both patches show the same content. Its rotation and log-scale are what the refiner's corrections
 of the two keypoints must undo. Each keypoint is cut 4 times, turned by U(-augment_turn, augment_turn)
 degrees and scaled by exp(U(-augment_log_size, augment_log_size)) in its normalised frame, so single
-keypoints teach covariance too.
+keypoints teach covariance too. A comes from ``--shape-iterations`` Baumberg iterations, the count the
+exported refiner then reads at inference, which must be its descriptor's.
 
 Loss: ``1 - cos`` of the turn residual and the absolute log-size residual of each pair, plus 0.05 times
 a pull of each correction towards undoing the augmentation alone (SIFT's own geometry), which fixes the
@@ -50,6 +51,7 @@ from cvmrdesc.patches import (
     to_gray_float,
 )
 from cvmrdesc.refiner import REFINER_FILE, REFINER_KIND
+from cvmrdesc.runtime import check_shape_iterations
 from train.checkpoint import CheckpointError, file_sha256, load_weights
 from train.data.ps import to_uint8
 from train.data.single_image import detect, holdout_split, list_images, load_gray, photometric_noise
@@ -139,7 +141,7 @@ def augmented_cuts(
 
 def _photo_pairs(job: tuple) -> dict | None:
     """The pairs of one photo's two warps (:func:`build_pairs`), or None when it gives none."""
-    index, path, seed, turn, log_size, pairs_per_warp = job
+    index, path, seed, turn, log_size, pairs_per_warp, shape_iterations = job
     cv2.setNumThreads(1)
     image = load_gray(path, 640)
     if image is None:
@@ -167,7 +169,11 @@ def _photo_pairs(job: tuple) -> dict | None:
         frames = []
         for side, img, geometry in (("1", image, source[i[pick]]), ("2", view, warped[j[pick]])):
             sampler = PatchSampler(
-                to_gray_float(img), REFINER_SUPPORT, patch_size=REFINER_PATCH, max_anisotropy=MAX_ANISOTROPY
+                to_gray_float(img),
+                REFINER_SUPPORT,
+                patch_size=REFINER_PATCH,
+                max_anisotropy=MAX_ANISOTROPY,
+                shape_iterations=shape_iterations,
             )
             geometry = geometry.astype(np.float64)
             shapes, omega, frame = patch_frames(sampler, geometry)
@@ -180,7 +186,13 @@ def _photo_pairs(job: tuple) -> dict | None:
 
 
 def build_pairs(
-    photos: str | Path, seed: int, turn: float, log_size: float, processes: int, pairs_per_warp: int = PAIRS_PER_WARP
+    photos: str | Path,
+    seed: int,
+    turn: float,
+    log_size: float,
+    processes: int,
+    pairs_per_warp: int = PAIRS_PER_WARP,
+    shape_iterations: int = SHAPE_ITERATIONS,
 ) -> dict:
     """Every training photo's pairs (module docstring), at most ``pairs_per_warp`` of each warp, as arrays:
     ``patches1/2`` (P, CUTS, 32, 32) uint8, ``turns1/2`` and ``scales1/2`` (P, CUTS) augmentations, ``turn``
@@ -190,7 +202,8 @@ def build_pairs(
         RuntimeError: no photo gave a pair.
     """
     training, _ = holdout_split(list_images(photos), 20)
-    jobs = [(index, str(path), seed, turn, log_size, pairs_per_warp) for index, path in enumerate(training)]
+    options = (seed, turn, log_size, pairs_per_warp, shape_iterations)
+    jobs = [(index, str(path), *options) for index, path in enumerate(training)]
     # spawned workers: forking a process whose torch thread pool runs can deadlock
     with get_context("spawn").Pool(processes) as pool:
         results = [r for r in pool.imap(_photo_pairs, jobs, chunksize=8) if r is not None]
@@ -257,9 +270,12 @@ def fit(model: RefinerNet, data: dict, out: Path, conf: dict, state: dict | None
     return step
 
 
-def export_refiner(model: RefinerNet, path: Path, record: dict, overwrite: bool = False) -> float:
+def export_refiner(
+    model: RefinerNet, path: Path, record: dict, overwrite: bool = False, shape_iterations: int = SHAPE_ITERATIONS
+) -> float:
     """Write ``model`` as ONNX with the metadata :class:`cvmrdesc.refiner.GeometryRefiner` reads and how it
-    was made (``record``: version, training conf, steps, pairs, recipe); returns the largest output
+    was made (``record``: version, training conf, steps, pairs, recipe), reading affine shapes of
+    ``shape_iterations`` Baumberg iterations (those it was trained on); returns the largest output
     difference from torch on random patches, relative to the largest output.
 
     Raises:
@@ -270,7 +286,7 @@ def export_refiner(model: RefinerNet, path: Path, record: dict, overwrite: bool 
         "patch_size": REFINER_PATCH,
         "support": REFINER_SUPPORT,
         "max_anisotropy": MAX_ANISOTROPY,
-        "shape_iterations": SHAPE_ITERATIONS,
+        "shape_iterations": shape_iterations,
         "turn_gain": TURN_GAIN,
         "size_gain": SIZE_GAIN,
         **record,
@@ -292,15 +308,15 @@ def export_refiner(model: RefinerNet, path: Path, record: dict, overwrite: bool 
 
 def training_conf(args: argparse.Namespace) -> dict:
     """What makes a refiner run: its options (paths as names) and its ``--init`` checkpoint's SHA-256."""
-    names = ("minutes", "augment_turn", "augment_log_size", "lr", "width", "pairs_per_warp", "seed")
+    names = ("minutes", "augment_turn", "augment_log_size", "lr", "width", "pairs_per_warp", "shape_iterations", "seed")
     conf = {name: getattr(args, name) for name in names}
     return {**conf, "photos": Path(args.photos).name, "init_sha256": file_sha256(args.init) if args.init else None}
 
 
 def recorded_conf(recorded: dict) -> dict:
     """A training conf as read from a checkpoint or model, with the options that 1.0's runs did not record yet
-    (``width`` 1, ``pairs_per_warp`` 100) filled in, so their records still compare equal."""
-    return {"width": WIDTH, "pairs_per_warp": PAIRS_PER_WARP, **recorded}
+    (``width`` 1, ``pairs_per_warp`` 100, ``shape_iterations`` 3) filled in, so their records still compare equal."""
+    return {"width": WIDTH, "pairs_per_warp": PAIRS_PER_WARP, "shape_iterations": SHAPE_ITERATIONS, **recorded}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -314,6 +330,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--width", type=float, default=WIDTH, help="factor on the network's channels (default: %(default)s)")
     p.add_argument(
         "--pairs-per-warp", type=int, default=PAIRS_PER_WARP, help="pairs kept per warped photo (default: %(default)s)"
+    )
+    p.add_argument(
+        "--shape-iterations",
+        type=int,
+        default=SHAPE_ITERATIONS,
+        help="Baumberg iterations of the affine shapes it trains on and reads, its descriptor's (default: %(default)s)",
     )
     p.add_argument("--threads", type=int, default=2, help="torch threads (default: %(default)s)")
     p.add_argument("--processes", type=int, default=2, help="data-building processes (default: %(default)s)")
@@ -361,6 +383,10 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
             p.error(f"--{name.replace('_', '-')} must be > 0 and finite, got {getattr(args, name)}")
     if args.threads < 1 or args.processes < 1:
         p.error("--threads and --processes must be >= 1")
+    try:
+        check_shape_iterations(args.shape_iterations, "--shape-iterations")
+    except ValueError as error:
+        p.error(str(error))
     resuming = (out / "last.pt").is_file() and not args.overwrite
     check_output(out, inputs=[photos], overwrite=args.overwrite or resuming)  # a run's own folder resumes
     model = RefinerNet(args.width)
@@ -375,9 +401,8 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
         model.load_state_dict(state["model"])
         steps, pairs = int(state["step"]), state.get("pairs")
     else:
-        data = build_pairs(
-            photos, args.seed, args.augment_turn, args.augment_log_size, args.processes, args.pairs_per_warp
-        )
+        augment = (args.augment_turn, args.augment_log_size)
+        data = build_pairs(photos, args.seed, *augment, args.processes, args.pairs_per_warp, args.shape_iterations)
         pairs = len(data["turn"])
         print(f"{pairs} keypoint pairs from {photos}", flush=True)
         steps = fit(model, data, out, conf, state)
@@ -391,5 +416,5 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
         "stages": recipe.commands() if recipe else None,
     }
     # the run's own product: a resumed run with a longer budget replaces it, as train train its best.pt
-    difference = export_refiner(model, out / REFINER_FILE, record, overwrite=True)
+    difference = export_refiner(model, out / REFINER_FILE, record, True, args.shape_iterations)
     print(f"wrote {out / REFINER_FILE} (parity with torch {difference:.1e})")

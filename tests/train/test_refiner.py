@@ -95,11 +95,13 @@ def test_refiner_command_trains_exports_resumes_and_refuses_an_existing_output(p
         "lr": 1e-3,
         "width": 1.0,
         "pairs_per_warp": 100,
+        "shape_iterations": 3,
         "seed": 7,
         "photos": photos.name,
         "init_sha256": None,
     }
     assert metadata["training_steps"] >= 1 and metadata["training_pairs"] > 100
+    assert metadata["shape_iterations"] == refiner.shape_iterations == 3
     with pytest.raises(SystemExit):  # the same run again: nothing left to train, its export kept
         train_command(["refiner", photos, *options])
     assert "exported; a longer --minutes goes on" in capsys.readouterr().err
@@ -124,8 +126,11 @@ def test_a_wider_refiner_on_fewer_pairs_runs_in_the_runtime_and_is_only_continue
     photos, tmp_path, capsys, photo
 ):
     options = ["--minutes", "0.05", "--processes", "1", "--threads", "1"]
-    train_command(["refiner", photos, "--out", tmp_path / "narrow", *options, "--pairs-per-warp", "5"])
+    narrow = ["--pairs-per-warp", "5", "--shape-iterations", "1"]
+    train_command(["refiner", photos, "--out", tmp_path / "narrow", *options, *narrow])
     fewer = read_metadata(tmp_path / "narrow" / REFINER_FILE)["training_pairs"]
+    one = GeometryRefiner(tmp_path / "narrow" / REFINER_FILE)  # reads the shapes it was trained on
+    assert one.shape_iterations == one.sampler(to_gray_float(photo)).shape_iterations == 1
     train_command(["refiner", photos, "--out", tmp_path / "wide", *options, "--width", "1.5"])
     wide = tmp_path / "wide" / REFINER_FILE
     metadata = read_metadata(wide)
@@ -152,6 +157,7 @@ def test_a_wider_refiner_on_fewer_pairs_runs_in_the_runtime_and_is_only_continue
         (["--width", "0"], "--width must be > 0"),
         (["--width", "inf"], "--width must be > 0"),
         (["--pairs-per-warp", "0"], "--pairs-per-warp must be > 0"),
+        (["--shape-iterations", "0"], "--shape-iterations must be >= 1"),
         (["--init", "/nonexistent/x.pt"], "--init: /nonexistent/x.pt: no such file"),
     ],
 )
