@@ -240,8 +240,8 @@ class MRDescExtractor:
 
         For two-view matching where the most correct matches matter more than time: match the pairs with
         :func:`cvmrdesc.matching.mutual_nearest`, which takes the least of the four distances between two
-        keypoints' descriptors. On the validation photos that gave 0.5600 against :meth:`compute`'s 0.5561
-        with the refiner and 0.5471 without (docs/MODEL.md, "Two geometries per keypoint"), for twice the
+        keypoints' descriptors. On the validation photos that gave 0.5624 against :meth:`compute`'s 0.5587
+        with the refiner and 0.5474 without (0.5.1 and refiner 1.1; docs/MODEL.md, "0.5.1"), for twice the
         description. ``cv2.BFMatcher`` cannot match them so.
 
         Args:

@@ -8,7 +8,8 @@ stage resumes from its ``last.pt``); ``--dry-run`` prints it. ``DATA`` is the sh
 and its stages as written here, with the placeholders ``{data}`` and ``{work}`` (no machine's paths).
 
 The chains are those docs/MODEL.md describes (0.2.0 from scratch, 0.3.0 and 0.4.0 fine-tunes of their
-predecessors, 0.5.0 from scratch again, the fast network distilled from 0.5.0, and the geometry refiner).
+predecessors, 0.5.0 from scratch again, 0.5.1 its export run at one affine shape iteration, the fast
+network distilled from 0.5.0, and the geometry refiner).
 A rerun matches them in recipe and data, not bit for bit: 0.2.0's validation predates the tilt in
 ``train.training.VALIDATION_WARP`` and its run was stopped and resumed a few times; 0.5.0's run trained
 its first 30.5 minutes under a 600-minute cosine budget, then resumed under this 120-minute one. 0.4.0
@@ -228,7 +229,23 @@ REFINER_10 = Recipe(
     ),
     "keypoint angle and size corrections, 15 + 20 minutes on SIFT pairs of warped training photos",
 )
-REFINER_RECIPES = (REFINER_10.name,)
+# 1.0's recipe on affine shapes of one Baumberg iteration, those 0.5.1 runs (docs/MODEL.md, "0.5.1")
+REFINER_11 = Recipe(
+    "geometry-refiner-1.1",
+    "1.1",
+    (
+        refiner(
+            "refiner-wide-it1", "--minutes 15 --augment-turn 45 --augment-log-size 0.35 --lr 1e-3 --shape-iterations 1"
+        ),
+        refiner(
+            "refiner-it1",
+            "--minutes 20 --init {work}/runs/refiner-wide-it1/last.pt --augment-turn 15 --augment-log-size 0.25"
+            " --lr 5e-4 --shape-iterations 1 --recipe geometry-refiner-1.1",
+        ),
+    ),
+    "1.0's recipe on one-iteration affine shapes, 0.5.1's",
+)
+REFINER_RECIPES = (REFINER_10.name, REFINER_11.name)
 
 RECIPES = {
     recipe.name: recipe
@@ -260,6 +277,17 @@ RECIPES = {
             (*SCENES_050, TRAIN_050, EXPORT_050),
             "HardNet's triplet loss on unit-length descriptors, 1,024-pair batches, 120 minutes from scratch",
         ),
+        # 0.5.0's network run with one Baumberg iteration, chosen on validation (docs/MODEL.md, "0.5.1")
+        Recipe(
+            "mrdesc-0.5.1",
+            "0.5.1",
+            (
+                *SCENES_050,
+                TRAIN_050,
+                export("mrdesc-0.5.1", "triplet-scratch", "photos-tilt-aa3", options="--shape-iterations 1"),
+            ),
+            "0.5.0's network, run with one affine shape iteration instead of three",
+        ),
         # a third of 0.5.0's multiply-adds (a bank of 8, 16 and 32 channels, a 1x1 head of 64 and 32); the
         # shipped fast models distilled the packaged 0.5.0 model, a rebuild distils its own
         fast_recipe(
@@ -278,5 +306,6 @@ RECIPES = {
             "fast-0.5.0 with 32 x 32 views and a 3x3 first convolution, 70 minutes with 0.5.0 as teacher",
         ),
         REFINER_10,
+        REFINER_11,
     )
 }

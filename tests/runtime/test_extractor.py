@@ -412,12 +412,13 @@ def test_fixed_size_ignores_keypoint_size(photo):
 
 
 def test_each_network_cuts_patches_with_its_own_shape_iterations(photo):
-    """The fast network's metadata asks for one Baumberg iteration, the standard one's has none (three, as
-    its training patches); an explicit option overrides either, and the patches follow it."""
+    """Both shipped networks' metadata ask for one Baumberg iteration (their training patches had three,
+    which a file without the entry runs); an explicit option overrides it, and the patches follow it."""
     fast = MRDescExtractor.create(variant="fast", precision="fp32", num_threads=1)
     standard = MRDescExtractor.create(precision="fp32", num_threads=1)
     assert fast.model_info.shape_iterations == fast.patch_sampler(to_gray_float(photo)).shape_iterations == 1
-    assert standard.model_info.shape_iterations == standard.patch_sampler(to_gray_float(photo)).shape_iterations == 3
+    assert standard.model_info.shape_iterations == standard.patch_sampler(to_gray_float(photo)).shape_iterations == 1
+    assert standard.model_info.metadata["shape_iterations"] == 1  # in the file, not the runtime's default
     keypoints = cv2.SIFT_create(30).detect(photo, None)
     three = MRDescExtractor.create(variant="fast", precision="fp32", num_threads=1, shape_iterations=3)
     assert three.shape_iterations == 3

@@ -9,7 +9,8 @@ import pytest
 from cvmrdesc import MRDescExtractor
 from cvmrdesc.patches import keypoint_geometry, normalised_angles, to_gray_float
 from cvmrdesc.refiner import GeometryRefiner
-from cvmrdesc.runtime import default_model_path
+from cvmrdesc.runtime import default_model_path, model_metadata
+from train.recipes import RECIPES
 
 
 @pytest.fixture(scope="module")
@@ -33,8 +34,10 @@ def _refined(refiner: GeometryRefiner, photo: np.ndarray, geometry: np.ndarray) 
 
 def test_the_shipped_refiner_reads_the_region_of_its_training_and_applies_part_of_its_correction():
     shipped = GeometryRefiner()
-    assert (shipped.support, shipped.patch_size, shipped.max_anisotropy, shipped.shape_iterations) == (6.0, 32, 3.0, 3)
+    assert (shipped.support, shipped.patch_size, shipped.max_anisotropy, shipped.shape_iterations) == (6.0, 32, 3.0, 1)
     assert (shipped.turn_gain, shipped.size_gain) == (0.5, 0.75)  # chosen on validation (train.refiner)
+    metadata = model_metadata(shipped.session)
+    assert metadata["stages"] == RECIPES[metadata["recipe"]].commands() and metadata["version"] == "1.1"
 
 
 def test_gains_scale_the_networks_turn_and_log_size(refiner, photo, keypoints):
@@ -139,7 +142,7 @@ def test_refined_keypoints_of_two_views_agree_better_with_the_warp_between_them(
         ({"refine_geometry": True, "oriented": False}, ValueError, "needs oriented=True"),
         ({"refine_geometry": True, "fixed_size": 32.0}, ValueError, "no fixed_size"),
         ({"refine_geometry": True, "max_anisotropy": 1.0}, ValueError, "max_anisotropy 3.0, this extractor's .* 1.0"),
-        ({"refine_geometry": True, "variant": "fast"}, ValueError, "shape_iterations 3, this extractor's .* 1"),
+        ({"refine_geometry": True, "shape_iterations": 3}, ValueError, "shape_iterations 1, this extractor's .* 3"),
         ({"refine_geometry": True, "refiner_path": "/nonexistent/r.onnx"}, FileNotFoundError, "/nonexistent/r.onnx"),
     ],
 )

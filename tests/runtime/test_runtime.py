@@ -10,6 +10,7 @@ from onnx import TensorProto, helper
 from cvmrdesc import MRDescExtractor, runtime
 from cvmrdesc.runtime import VARIANTS, DescriptorSession, default_model_path, default_providers, resolve_precision
 from train.export import TOLERANCES, real_patches
+from train.recipes import RECIPES
 
 
 @pytest.mark.parametrize("variant", VARIANTS)
@@ -19,7 +20,8 @@ def test_shipped_model_metadata(variant):
     assert default_model_path(variant=variant).is_file() and session.path == default_model_path(variant=variant)
     assert session.path.name == f"{VARIANTS[variant]}.onnx"
     assert info.patch_size == 96 and info.descriptor_size == 128 and info.support > 0
-    assert info.version and info.metadata["recipe"] == f"mrdesc-{info.version}" and info.metadata["stages"]
+    assert info.version and info.metadata["recipe"] == f"mrdesc-{info.version}"
+    assert info.metadata["stages"] == RECIPES[info.metadata["recipe"]].commands()  # the recipe as written now
     assert not any("/work/" in str(value) or "/root/" in str(value) for value in info.metadata.values())  # no paths
     assert session.providers[-1] == "CPUExecutionProvider"
     out = session.run(np.random.default_rng(0).random((3, 96, 96), np.float32))
