@@ -73,6 +73,13 @@ def _parser() -> argparse.ArgumentParser:
         f"correct matches across wide baselines, slower (default {extract_default['refine_geometry']})",
     )
     extract.add_argument(
+        "--hypotheses",
+        action="store_true",
+        default=None,
+        help="with --refine-geometry: describe each keypoint at its detected and its refined geometry and match "
+        f"pairs by the nearer: more inlier matches, twice the description (default {extract_default['hypotheses']})",
+    )
+    extract.add_argument(
         "--batch-size", type=int, help=f"patches per inference call (default {extract_default['batch_size']})"
     )
     match = argparse.ArgumentParser(add_help=False)

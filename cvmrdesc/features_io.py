@@ -7,7 +7,9 @@ Layout (hloc's, so its matchers, localisation and COLMAP import read them as the
   and hloc's convention; COLMAP's is 0.5 more), ``descriptors`` (D, N) float32 (hloc stores them
   transposed), ``scores`` (N,) float32 (the detector's response), ``image_size`` (2,) int (width,
   height), and ours beside them: ``sizes`` (N,) and ``angles`` (N,) float32, OpenCV's ``kp.size``
-  (pixels) and ``kp.angle`` (degrees, clockwise on screen), so the keypoints can be rebuilt whole.
+  (pixels) and ``kp.angle`` (degrees, clockwise on screen), so the keypoints can be rebuilt whole; with
+  two geometries a keypoint (``hypotheses``), ``hypotheses`` (N, K, D) float32 as well, the descriptors at
+  each geometry, ``descriptors`` being the last of them (the refined one) for hloc's matchers.
 - matches file: one group per pair, named by :func:`names_to_pair`, holding ``matches0`` (N0,) int32
   (the index in image 1 of each keypoint of image 0's match, -1 for none) and ``matching_scores0``
   (N0,) float32.
@@ -56,6 +58,9 @@ class Features:
         image_size: (width, height) in pixels.
         sizes: (N,) float32 keypoint diameters in pixels (``kp.size``).
         angles: (N,) float32 keypoint orientations in degrees (``kp.angle``; -1 = none).
+        hypotheses: (N, K, D) float32 descriptors at K geometries a keypoint
+            (:meth:`cvmrdesc.MRDescExtractor.compute_hypotheses`), matched by their nearest pair; None when
+            each keypoint has one.
     """
 
     keypoints: np.ndarray
@@ -64,10 +69,14 @@ class Features:
     image_size: tuple[int, int]
     sizes: np.ndarray
     angles: np.ndarray
+    hypotheses: np.ndarray | None = None
 
     @classmethod
-    def from_keypoints(cls, keypoints, descriptors: np.ndarray, image_shape: tuple[int, ...]) -> Features:
-        """From OpenCV keypoints, their (N, D) descriptors and the (H, W[, C]) image shape."""
+    def from_keypoints(
+        cls, keypoints, descriptors: np.ndarray, image_shape: tuple[int, ...], hypotheses: np.ndarray | None = None
+    ) -> Features:
+        """From OpenCV keypoints, their (N, D) descriptors, the (H, W[, C]) image shape and, where described at
+        several geometries, their (N, K, D) ``hypotheses``."""
         keypoints = tuple(keypoints)
         return cls(
             np.array([k.pt for k in keypoints], np.float32).reshape(-1, 2),
@@ -76,7 +85,13 @@ class Features:
             (int(image_shape[1]), int(image_shape[0])),
             np.array([k.size for k in keypoints], np.float32),
             np.array([k.angle for k in keypoints], np.float32),
+            None if hypotheses is None else np.ascontiguousarray(hypotheses, np.float32),
         )
+
+    @property
+    def matching_descriptors(self) -> np.ndarray:
+        """What a pair is matched on: the (N, K, D) ``hypotheses`` where there are, else the (N, D) descriptors."""
+        return self.descriptors if self.hypotheses is None else self.hypotheses
 
     def to_keypoints(self) -> list[cv2.KeyPoint]:
         """The keypoints as ``cv2.KeyPoint`` (position, size, angle, response)."""
@@ -87,7 +102,8 @@ class Features:
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The datasets of the image's group in a features file."""
-        return {
+        several = {} if self.hypotheses is None else {"hypotheses": self.hypotheses}
+        return several | {
             "keypoints": self.keypoints,
             "descriptors": np.ascontiguousarray(self.descriptors.T),
             "scores": self.scores,
@@ -105,6 +121,7 @@ class Features:
             tuple(int(v) for v in np.asarray(group["image_size"])),
             np.asarray(group["sizes"], np.float32),
             np.asarray(group["angles"], np.float32),
+            np.asarray(group["hypotheses"], np.float32) if "hypotheses" in group else None,
         )
 
 

@@ -136,8 +136,11 @@ def check_conf(conf: dict) -> None:
     if extract["precision"] not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {extract['precision']!r}")
     check_variant(extract["variant"])
-    if not isinstance(extract["refine_geometry"], bool):
-        raise ValueError(f"refine_geometry must be True or False, got {extract['refine_geometry']!r}")
+    for name in ("refine_geometry", "hypotheses"):
+        if not isinstance(extract[name], bool):
+            raise ValueError(f"{name} must be True or False, got {extract[name]!r}")
+    if extract["hypotheses"] and not extract["refine_geometry"]:
+        raise ValueError("hypotheses needs refine_geometry: its second geometry is the refined one")
     parse_pairs(match["pairs"])
     if match["ratio"] is not None:
         check_real("ratio", match["ratio"], "in (0, 1]", lambda v: 0 < v <= 1)
@@ -232,8 +235,10 @@ class ImageDescriber:
                     f"this worker has models {versions}, the run {wanted}: install the same cvmrdesc on every node"
                 )
         gray = read_image(path, GRAY_FILE)
-        keypoints, descriptors = self._extractor.detectAndCompute(gray)
-        return Features.from_keypoints(keypoints, descriptors, gray.shape)
+        if not self.conf["hypotheses"]:
+            return Features.from_keypoints(*self._extractor.detectAndCompute(gray), gray.shape)
+        keypoints, hypotheses = self._extractor.compute_hypotheses(gray, self._extractor.detect(gray))
+        return Features.from_keypoints(keypoints, hypotheses[:, -1], gray.shape, hypotheses)
 
 
 def _model_versions(extractor: MRDescExtractor) -> dict[str, str | None]:
@@ -253,8 +258,12 @@ def extraction_config(extract_conf: dict) -> dict:
     )
     return {
         # rows do not depend on the batch size; the model versions name the networks (the refiner's is there
-        # only when it refines), so files written before there were variants or a refiner resume
-        **{k: v for k, v in extract_conf.items() if k not in ("batch_size", "variant", "refine_geometry")},
+        # only when it refines) and hypotheses appear only when on, so files written before there were
+        # variants, a refiner or hypotheses resume
+        **{
+            k: v for k, v in extract_conf.items() if k not in ("batch_size", "variant", "refine_geometry", "hypotheses")
+        },
+        **({"hypotheses": True} if extract_conf["hypotheses"] else {}),
         "precision": extractor.session.precision,
         **_model_versions(extractor),
     }
@@ -338,7 +347,8 @@ class PairMatcher:
             for name in (a, b):
                 if name not in cache:
                     cache[name] = read_features(self.features_path, name)
-            out.append((a, b, mutual_nearest(cache[a].descriptors, cache[b].descriptors, ratio=self.ratio)))
+            pair = (cache[a].matching_descriptors, cache[b].matching_descriptors)
+            out.append((a, b, mutual_nearest(*pair, ratio=self.ratio)))
         return out
 
 

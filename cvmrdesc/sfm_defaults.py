@@ -18,6 +18,10 @@ DEFAULT_CONF = {
         "batch_size": 32,
         # opt-in: the refiner's second network costs time per keypoint (docs/MODEL.md, "Geometry refiner")
         "refine_geometry": False,
+        # opt-in, with refine_geometry: each keypoint described at SIFT's and at the refined geometry, pairs
+        # matched by the nearer (docs/MODEL.md, "0.5.1": the most inlier matches on the Strecha scenes, for
+        # twice the description and about 4x the matching)
+        "hypotheses": False,
     },
     "match": {"pairs": "exhaustive", "ratio": None},
     "reconstruct": {"camera_model": "SIMPLE_RADIAL", "camera_mode": "per_image", "mapper": "incremental", "seed": 0},

@@ -196,6 +196,8 @@ def test_pairs_file(tmp_path):
         ({"extract": {"colour": True}}, "unknown extract options"),
         ({"extract": {"variant": "tiny"}}, "variant must be one of"),
         ({"extract": {"refine_geometry": "yes"}}, "refine_geometry must be True or False"),
+        ({"extract": {"hypotheses": 1}}, "hypotheses must be True or False"),
+        ({"extract": {"hypotheses": True}}, "hypotheses needs refine_geometry"),
         ({"reconstruct": {"camera_model": "FISHY"}}, "camera_model"),
         ({"reconstruct": {"mapper": "magic"}}, "mapper"),
         ({"match": {"ratio": 1.5}}, "ratio"),
@@ -313,6 +315,31 @@ def test_refined_features_record_the_refiner_and_keep_other_files_apart(tmp_path
     assert np.mean([abs(a.size - b.size) > 1e-3 * a.size for a, b in zip(plain, refined)]) > 0.9
 
 
+def test_two_geometries_a_keypoint_are_stored_beside_hlocs_descriptors_and_matched_by_the_nearer(tmp_path, corner):
+    images, plain = extracted_two_of(corner, tmp_path)
+    conf = {"extract": {**FEW["extract"], "refine_geometry": True, "hypotheses": True}}
+    refined_conf = {"extract": {**conf["extract"], "hypotheses": False}}
+    sfm.extract(images, tmp_path / "refined.h5", refined_conf, progress=False)
+    with pytest.raises(OutputExistsError, match="other settings"):  # a refined file is not extended so
+        sfm.extract(images, tmp_path / "refined.h5", conf, progress=False)
+    sfm.extract(images, tmp_path / "hyp.h5", conf, progress=False)
+    assert json.loads(read_config(tmp_path / "hyp.h5"))["hypotheses"] is True
+    assert "hypotheses" not in json.loads(read_config(tmp_path / "refined.h5"))
+    a, b = sorted(p.name for p in images.iterdir())
+    features = {name: read_features(tmp_path / "hyp.h5", name) for name in (a, b)}
+    refined = read_features(tmp_path / "refined.h5", a)
+    first = features[a]
+    assert first.hypotheses.shape == (len(first.keypoints), 2, 128) and read_features(plain, a).hypotheses is None
+    np.testing.assert_array_equal(first.descriptors, first.hypotheses[:, -1])  # what hloc's matchers read
+    np.testing.assert_array_equal(first.keypoints, refined.keypoints)
+    np.testing.assert_array_equal(first.sizes, refined.sizes)  # the refined keypoints, as compute() gives
+    assert np.abs(first.hypotheses[:, 0] - first.hypotheses[:, 1]).max() > 0.1  # two geometries, two rows
+    sfm.match(tmp_path / "hyp.h5", tmp_path / "matches.h5", progress=False)
+    want = mutual_nearest(features[a].hypotheses, features[b].hypotheses)
+    np.testing.assert_array_equal(read_matches(tmp_path / "matches.h5", a, b), want)
+    assert not np.array_equal(want, mutual_nearest(features[a].descriptors, features[b].descriptors))
+
+
 def test_reconstruct_global_single_camera(tmp_path, corner):
     conf = {**FEW, "reconstruct": {"mapper": "global", "camera_mode": "single"}}
     model, summary = sfm.reconstruct(corner, tmp_path / "out", conf, progress=False)
@@ -328,6 +355,10 @@ def test_cli(tmp_path, corner, capsys):
     with pytest.raises(SystemExit):
         main(["extract", str(tmp_path / "missing"), "--out", str(tmp_path / "f.h5"), "--quiet"])
     assert "image folder not found" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:  # the option reaches the conf, checked before any work
+        main(["extract", str(corner), "--out", str(tmp_path / "h.h5"), "--hypotheses", "--quiet"])
+    assert exit_info.value.code == 2 and "hypotheses needs refine_geometry" in capsys.readouterr().err
+    assert not (tmp_path / "h.h5").exists()
     features = tmp_path / "out" / "features.h5"
     assert main(["match", str(features), "--out", str(tmp_path / "seq.h5"), "--pairs", "sequential:2", "--quiet"]) == 0
     assert "9 image pairs in the file" in capsys.readouterr().out
@@ -354,9 +385,11 @@ def test_ray_engine_gives_the_local_engines_files(tmp_path, corner):
             )
             refined, two = {"extract": {**FEW["extract"], "refine_geometry": True}}, sorted(os.listdir(corner))[:2]
             sfm.extract(corner, tmp_path / engine / "refined.h5", refined, names=two, engine=engine, progress=False)
+            hypotheses = {"extract": {**refined["extract"], "hypotheses": True}}
+            sfm.extract(corner, tmp_path / engine / "hyp.h5", hypotheses, names=two, engine=engine, progress=False)
     finally:
         ray.shutdown()
-    for name in ("features.h5", "matches.h5", "refined.h5"):  # the workers refine as the local engine does
+    for name in ("features.h5", "matches.h5", "refined.h5", "hyp.h5"):  # the workers refine as the local engine does
         local, remote = read_datasets(tmp_path / "local" / name), read_datasets(tmp_path / "ray" / name)
         assert local.keys() == remote.keys() and len(local) > 0
         assert all(np.array_equal(local[k], remote[k]) for k in local)
