@@ -45,6 +45,7 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from cvmrdesc.files import OutputExistsError, atomic_file, check_output
+from cvmrdesc.patches import SHAPE_ITERATIONS
 from train.checkpoint import file_sha256, load_weights
 from train.cli import add_dataclass_arguments, dataclass_from_arguments
 from train.data.ps import PSScene, SceneInfo, read_ps
@@ -153,8 +154,16 @@ def scene_info(folder: str | Path, option: str = "--scenes") -> SceneInfo:
 
 def scene_geometry(folders: list[str]) -> tuple[float, float]:
     """The ``(support, max_anisotropy)`` every scene was cut at (they must agree: training learns that
-    patch geometry; scenes from before affine shape normalisation have none, 1)."""
-    geometries = {scene_info(f).geometry for f in folders}
+    patch geometry; scenes from before affine shape normalisation have none, 1). Scenes recut at another
+    count of shape iterations than :data:`SHAPE_ITERATIONS` are refused: validation and export cut theirs."""
+    infos = {f: scene_info(f) for f in folders}
+    for folder, info in infos.items():
+        if info.stats.get("shape_iterations", SHAPE_ITERATIONS) != SHAPE_ITERATIONS:
+            raise ValueError(
+                f"{folder} was cut at {info.stats['shape_iterations']} shape iterations; training validates and "
+                f"exports at {SHAPE_ITERATIONS} (a model runs fewer through its export's --shape-iterations)"
+            )
+    geometries = {info.geometry for info in infos.values()}
     if len(geometries) != 1:
         raise ValueError(f"scenes were cut with different (support, max_anisotropy) {sorted(geometries)}: rebuild them")
     return geometries.pop()

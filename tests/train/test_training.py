@@ -113,6 +113,14 @@ def test_scenes_must_share_one_patch_geometry(tmp_path, scenes, geometry):
         train(config(tmp_path / "run", (scenes[0] + [str(other)], scenes[1]), max_steps=1))
 
 
+def test_scenes_recut_at_another_shape_iteration_count_are_refused(tmp_path, scenes):
+    other = tmp_path / "other"
+    warped_scene(np.ascontiguousarray(data.camera()), other, seed=3)
+    (other / "scene.json").write_text(json.dumps({"kind": "multi-view", "support": SUPPORT, "shape_iterations": 1}))
+    with pytest.raises(ValueError, match="cut at 1 shape iterations"):
+        train(config(tmp_path / "run", (scenes[0] + [str(other)], scenes[1]), max_steps=1))
+
+
 @pytest.mark.slow
 def test_data_parallel_on_cpu_with_two_processes(tmp_path, scenes):
     train_scenes, val = scenes
