@@ -77,7 +77,8 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         default=None,
         help="with --refine-geometry: describe each keypoint at its detected and its refined geometry and match "
-        f"pairs by the nearer: more inlier matches, twice the description (default {extract_default['hypotheses']})",
+        "pairs by the nearer: more inlier matches, for twice the description and several times the matching "
+        f"(default {extract_default['hypotheses']})",
     )
     extract.add_argument(
         "--batch-size", type=int, help=f"patches per inference call (default {extract_default['batch_size']})"

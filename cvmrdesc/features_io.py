@@ -102,8 +102,7 @@ class Features:
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The datasets of the image's group in a features file."""
-        several = {} if self.hypotheses is None else {"hypotheses": self.hypotheses}
-        return several | {
+        arrays = {
             "keypoints": self.keypoints,
             "descriptors": np.ascontiguousarray(self.descriptors.T),
             "scores": self.scores,
@@ -111,6 +110,9 @@ class Features:
             "sizes": self.sizes,
             "angles": self.angles,
         }
+        if self.hypotheses is not None:
+            arrays["hypotheses"] = self.hypotheses
+        return arrays
 
     @classmethod
     def from_arrays(cls, group: h5py.Group | dict) -> Features:

@@ -19,8 +19,8 @@ DEFAULT_CONF = {
         # opt-in: the refiner's second network costs time per keypoint (docs/MODEL.md, "Geometry refiner")
         "refine_geometry": False,
         # opt-in, with refine_geometry: each keypoint described at SIFT's and at the refined geometry, pairs
-        # matched by the nearer (docs/MODEL.md, "0.5.1": the most inlier matches on the Strecha scenes, for
-        # twice the description and about 4x the matching)
+        # matched by the nearer (docs/MODEL.md, "0.5.1": the most inlier matches on the Strecha scenes; on
+        # sceaux-castle 1.4x the extraction's time and 7.5x the matching's, docs/RESULTS.md)
         "hypotheses": False,
     },
     "match": {"pairs": "exhaustive", "ratio": None},

@@ -164,8 +164,12 @@ def parser() -> argparse.ArgumentParser:
     build = [cli.support(9.0), cli.max_anisotropy(1.0), cli.seed(), cli.overwrite()]
     _command(builders, "sfm", sfm, "multi-view scene by structure from motion (pycolmap)", build)
     _command(builders, "photos", single_image, "single-image scene of warped photographs", build)
-    geometry = [cli.support(None, "the scene's"), cli.max_anisotropy(1.0), cli.shape_iterations(SHAPE_ITERATIONS)]
-    geometry.append(cli.overwrite())
+    geometry = [
+        cli.support(None, "the scene's"),
+        cli.max_anisotropy(1.0),
+        cli.shape_iterations(SHAPE_ITERATIONS),
+        cli.overwrite(),
+    ]
     _command(commands, "recut", recut, "cut a multi-view scene's patches again (no SfM)", geometry)
     _command(commands, "train", training, "train MRDescNet on PS scenes", [cli.overwrite()])
     refining = [cli.seed(7), cli.overwrite()]

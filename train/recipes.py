@@ -214,8 +214,8 @@ def refiner(run: str, options: str) -> Stage:
     return Stage(command, ("{work}/runs/" + run + "/" + REFINER_FILE,))
 
 
-# the shipped refiner: wide augmentation first, then a narrower one at half the learning rate (chosen on
-# validation, docs/MODEL.md "Geometry refiner"); it reads 0.5.0's affine shapes (cap 3), not its weights
+# 1.0, the refiner beside 0.5.0: wide augmentation first, then a narrower one at half the learning rate
+# (chosen on validation, docs/MODEL.md "Geometry refiner"); it reads 0.5.0's affine shapes (cap 3), not its weights
 REFINER_10 = Recipe(
     "geometry-refiner-1.0",
     "1.0",
@@ -229,7 +229,8 @@ REFINER_10 = Recipe(
     ),
     "keypoint angle and size corrections, 15 + 20 minutes on SIFT pairs of warped training photos",
 )
-# 1.0's recipe on affine shapes of one Baumberg iteration, those 0.5.1 runs (docs/MODEL.md, "0.5.1")
+# the shipped refiner: 1.0's recipe on affine shapes of one Baumberg iteration, those 0.5.1 runs (docs/MODEL.md,
+# "0.5.1")
 REFINER_11 = Recipe(
     "geometry-refiner-1.1",
     "1.1",

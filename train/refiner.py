@@ -67,7 +67,7 @@ MAX_ANISOTROPY = 3.0  # 0.5.0's affine shape cap: the refiner reads the descript
 # against 0.5532 at full correction (0.5554-0.5558 at the neighbouring 0.4 to 0.6 and 0.6 to 0.9)
 TURN_GAIN, SIZE_GAIN = 0.5, 0.75
 CUTS = 4  # augmented cuts per keypoint
-PAIRS_PER_WARP = 100  # keypoint pairs kept per warp (the shipped 1.0's)
+PAIRS_PER_WARP = 100  # keypoint pairs kept per warp (1.0's and the shipped 1.1's)
 WIDTH = 1.0  # factor on RefinerNet's channels (the shipped 1.0's)
 ANCHOR_WEIGHT = 0.05
 BATCH_PAIRS = 512
@@ -270,12 +270,10 @@ def fit(model: RefinerNet, data: dict, out: Path, conf: dict, state: dict | None
     return step
 
 
-def export_refiner(
-    model: RefinerNet, path: Path, record: dict, overwrite: bool = False, shape_iterations: int = SHAPE_ITERATIONS
-) -> float:
+def export_refiner(model: RefinerNet, path: Path, record: dict, overwrite: bool = False) -> float:
     """Write ``model`` as ONNX with the metadata :class:`cvmrdesc.refiner.GeometryRefiner` reads and how it
-    was made (``record``: version, training conf, steps, pairs, recipe), reading affine shapes of
-    ``shape_iterations`` Baumberg iterations (those it was trained on); returns the largest output
+    was made (``record``: version, training conf, steps, pairs, recipe), reading affine shapes of the
+    Baumberg iterations it was trained on (the conf's, 3 where it has none); returns the largest output
     difference from torch on random patches, relative to the largest output.
 
     Raises:
@@ -286,7 +284,7 @@ def export_refiner(
         "patch_size": REFINER_PATCH,
         "support": REFINER_SUPPORT,
         "max_anisotropy": MAX_ANISOTROPY,
-        "shape_iterations": shape_iterations,
+        "shape_iterations": recorded_conf(record["training"])["shape_iterations"],
         "turn_gain": TURN_GAIN,
         "size_gain": SIZE_GAIN,
         **record,
@@ -416,5 +414,5 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
         "stages": recipe.commands() if recipe else None,
     }
     # the run's own product: a resumed run with a longer budget replaces it, as train train its best.pt
-    difference = export_refiner(model, out / REFINER_FILE, record, True, args.shape_iterations)
+    difference = export_refiner(model, out / REFINER_FILE, record, overwrite=True)
     print(f"wrote {out / REFINER_FILE} (parity with torch {difference:.1e})")

@@ -331,9 +331,11 @@ def test_two_geometries_a_keypoint_are_stored_beside_hlocs_descriptors_and_match
     first = features[a]
     assert first.hypotheses.shape == (len(first.keypoints), 2, 128) and read_features(plain, a).hypotheses is None
     np.testing.assert_array_equal(first.descriptors, first.hypotheses[:, -1])  # what hloc's matchers read
-    np.testing.assert_array_equal(first.keypoints, refined.keypoints)
-    np.testing.assert_array_equal(first.sizes, refined.sizes)  # the refined keypoints, as compute() gives
-    assert np.abs(first.hypotheses[:, 0] - first.hypotheses[:, 1]).max() > 0.1  # two geometries, two rows
+    for field in ("keypoints", "sizes", "angles"):  # the refined keypoints, as compute() gives them
+        np.testing.assert_array_equal(getattr(first, field), getattr(refined, field))
+    shown = refined.descriptors.any(axis=1)  # where the refined region shows nothing, the detected row stands
+    np.testing.assert_allclose(first.hypotheses[shown, 1], refined.descriptors[shown], atol=1e-5)
+    np.testing.assert_allclose(first.hypotheses[:, 0], read_features(plain, a).descriptors, atol=1e-5)
     sfm.match(tmp_path / "hyp.h5", tmp_path / "matches.h5", progress=False)
     want = mutual_nearest(features[a].hypotheses, features[b].hypotheses)
     np.testing.assert_array_equal(read_matches(tmp_path / "matches.h5", a, b), want)
@@ -359,6 +361,14 @@ def test_cli(tmp_path, corner, capsys):
         main(["extract", str(corner), "--out", str(tmp_path / "h.h5"), "--hypotheses", "--quiet"])
     assert exit_info.value.code == 2 and "hypotheses needs refine_geometry" in capsys.readouterr().err
     assert not (tmp_path / "h.h5").exists()
+    two = tmp_path / "two"
+    two.mkdir()
+    for source in sorted(corner.iterdir())[:2]:
+        shutil.copy(source, two / source.name)
+    argv = ["extract", str(two), "--out", str(tmp_path / "h.h5"), "--refine-geometry", "--hypotheses", "--quiet"]
+    assert main([*argv, "--num-keypoints", "300"]) == 0
+    stored = read_features(tmp_path / "h.h5", sorted(os.listdir(two))[0])
+    assert stored.hypotheses.shape == (len(stored.keypoints), 2, 128)
     features = tmp_path / "out" / "features.h5"
     assert main(["match", str(features), "--out", str(tmp_path / "seq.h5"), "--pairs", "sequential:2", "--quiet"]) == 0
     assert "9 image pairs in the file" in capsys.readouterr().out

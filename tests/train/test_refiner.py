@@ -19,6 +19,7 @@ from train.geometry import project
 from train.refiner import (
     MAX_ANISOTROPY,
     REFINER_SUPPORT,
+    _photo_pairs,
     frame_mismatch,
     keypoint_pairs,
     patch_frames,
@@ -73,6 +74,14 @@ def photos(tmp_path_factory):
     for name in ("astronaut", "coffee", "chelsea", "rocket", "immunohistochemistry"):
         cv2.imwrite(str(folder / f"{name}.png"), cv2.cvtColor(getattr(data, name)(), cv2.COLOR_RGB2BGR))
     return folder
+
+
+def test_training_pairs_are_cut_with_the_shape_iterations_asked_for(photos):
+    path = str(photos / "astronaut.png")
+    one, three = (_photo_pairs((0, path, 7, 45.0, 0.35, 20, iterations)) for iterations in (1, 3))
+    assert set(one) == set(three) and one["turn"].shape == three["turn"].shape  # the same keypoint pairs
+    np.testing.assert_array_equal(one["turns1"], three["turns1"])  # and augmentations
+    assert (one["patches1"] != three["patches1"]).mean() > 0.1  # cut with other affine shapes
 
 
 def test_refiner_command_trains_exports_resumes_and_refuses_an_existing_output(photos, tmp_path, capsys, photo):
