@@ -114,7 +114,8 @@ def _half_negative_blocks(a: np.ndarray, b: np.ndarray) -> Iterator[tuple[slice,
     whole and no pass over a block is spent on adding norms; with hypotheses a keypoint pair's value is the
     largest over its K x L hypothesis pairs (the least distance)."""
     (n, per_a, dim), (m, per_b, _) = a.shape, b.shape
-    a, b = a.reshape(n * per_a, dim), b.reshape(m * per_b, dim)
+    # b hypothesis-major, so each hypothesis pair's distances below are whole contiguous rows of M
+    a, b = a.reshape(n * per_a, dim), b.transpose(1, 0, 2).reshape(per_b * m, dim)
     a_aug = np.hstack([a, -0.5 * (a * a).sum(1, keepdims=True), np.ones((len(a), 1), np.float32)])
     b_aug = np.ascontiguousarray(
         np.hstack([b, np.ones((len(b), 1), np.float32), -0.5 * (b * b).sum(1, keepdims=True)]).T
@@ -125,11 +126,10 @@ def _half_negative_blocks(a: np.ndarray, b: np.ndarray) -> Iterator[tuple[slice,
         half_negative = a_aug[block.start * per_a : block.stop * per_a] @ b_aug
         if per_a > 1 or per_b > 1:
             # pair by pair: numpy's max over two strided axes measured 14x slower than these maxima
-            pairs = half_negative.reshape(-1, per_a, m, per_b)
-            best = pairs[:, 0, :, 0].copy()
-            for k in range(per_a):
-                for j in range(per_b):
-                    np.maximum(best, pairs[:, k, :, j], out=best)
+            pairs = half_negative.reshape(-1, per_a, per_b, m)
+            best = pairs[:, 0, 0].copy()
+            for k, j in list(np.ndindex(per_a, per_b))[1:]:
+                np.maximum(best, pairs[:, k, j], out=best)
             half_negative = best
         yield block, half_negative
 

@@ -110,6 +110,11 @@ def test_hypotheses_match_by_their_least_distance(monkeypatch):
     train, distance = nearest_neighbours(a, b)
     assert train.tolist() == nearest2.tolist()
     np.testing.assert_allclose(distance, d.min(1), rtol=1e-4, atol=1e-4)
+    three = np.concatenate([b, rng.standard_normal((70, 1, 8)).astype(np.float32)], axis=1)  # L = 3 against K = 2
+    d = _least_distances(a, three)
+    nearest2, nearest1 = d.argmin(1), d.argmin(0)
+    i = np.flatnonzero(nearest1[nearest2] == np.arange(len(a)))
+    assert mutual_nearest(a, three).tolist() == np.c_[i, nearest2[i]].tolist()
 
 
 def test_hypotheses_that_cannot_be_matched_are_refused():
