@@ -20,7 +20,7 @@ DEFAULT_CONF = {
         "refine_geometry": False,
         # opt-in, with refine_geometry: each keypoint described at SIFT's and at the refined geometry, pairs
         # matched by the nearer (docs/MODEL.md, "0.5.1": the most inlier matches on the Strecha scenes; on
-        # sceaux-castle 1.4x the extraction's time and 7.5x the matching's, docs/RESULTS.md)
+        # sceaux-castle 1.8x the extraction's time and 3.5x the matching's, docs/RESULTS.md)
         "hypotheses": False,
     },
     "match": {"pairs": "exhaustive", "ratio": None},
