@@ -214,37 +214,36 @@ def refiner(run: str, options: str) -> Stage:
     return Stage(command, ("{work}/runs/" + run + "/" + REFINER_FILE,))
 
 
-# 1.0, the refiner beside 0.5.0: wide augmentation first, then a narrower one at half the learning rate
-# (chosen on validation, docs/MODEL.md "Geometry refiner"); it reads 0.5.0's affine shapes (cap 3), not its weights
-REFINER_10 = Recipe(
-    "geometry-refiner-1.0",
-    "1.0",
-    (
-        refiner("refiner-wide", "--minutes 15 --augment-turn 45 --augment-log-size 0.35 --lr 1e-3"),
-        refiner(
-            "refiner",
-            "--minutes 20 --init {work}/runs/refiner-wide/last.pt --augment-turn 15 --augment-log-size 0.25"
-            " --lr 5e-4 --recipe geometry-refiner-1.0",
+def refiner_recipe(version: str, suffix: str, options: str, summary: str) -> Recipe:
+    """A geometry refiner's chain: wide augmentation first, then a narrower one at half the learning rate
+    from it (chosen on validation, docs/MODEL.md "Geometry refiner"), in runs ``refiner-wide`` and
+    ``refiner`` + ``suffix``, both with ``options``."""
+    name = "geometry-refiner-" + version
+    wide = "refiner-wide" + suffix
+    extra = f" {options}" if options else ""
+    return Recipe(
+        name,
+        version,
+        (
+            refiner(wide, f"--minutes 15 --augment-turn 45 --augment-log-size 0.35 --lr 1e-3{extra}"),
+            refiner(
+                "refiner" + suffix,
+                f"--minutes 20 --init {{work}}/runs/{wide}/last.pt --augment-turn 15 --augment-log-size 0.25"
+                f" --lr 5e-4{extra} --recipe {name}",
+            ),
         ),
-    ),
-    "keypoint angle and size corrections, 15 + 20 minutes on SIFT pairs of warped training photos",
+        summary,
+    )
+
+
+# 1.0, the refiner beside 0.5.0: it reads 0.5.0's affine shapes (cap 3, 3 iterations), not its weights
+REFINER_10 = refiner_recipe(
+    "1.0", "", "", "keypoint angle and size corrections, 15 + 20 minutes on SIFT pairs of warped training photos"
 )
 # the shipped refiner: 1.0's recipe on affine shapes of one Baumberg iteration, those 0.5.1 runs (docs/MODEL.md,
 # "0.5.1")
-REFINER_11 = Recipe(
-    "geometry-refiner-1.1",
-    "1.1",
-    (
-        refiner(
-            "refiner-wide-it1", "--minutes 15 --augment-turn 45 --augment-log-size 0.35 --lr 1e-3 --shape-iterations 1"
-        ),
-        refiner(
-            "refiner-it1",
-            "--minutes 20 --init {work}/runs/refiner-wide-it1/last.pt --augment-turn 15 --augment-log-size 0.25"
-            " --lr 5e-4 --shape-iterations 1 --recipe geometry-refiner-1.1",
-        ),
-    ),
-    "1.0's recipe on one-iteration affine shapes, 0.5.1's",
+REFINER_11 = refiner_recipe(
+    "1.1", "-it1", "--shape-iterations 1", "1.0's recipe on one-iteration affine shapes, 0.5.1's"
 )
 REFINER_RECIPES = (REFINER_10.name, REFINER_11.name)
 
