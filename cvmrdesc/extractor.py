@@ -230,7 +230,7 @@ class MRDescExtractor:
             TypeError: ``image`` is not a numpy array of a supported dtype, or an item is not a cv2.KeyPoint.
             ValueError: empty image, wrong shape or channel count, non-finite values, size <= 0.
         """
-        keypoints, out, _ = self._describe(image, keypoints, descriptors, self.refiner)
+        keypoints, out, _ = self._describe(image, keypoints, descriptors)
         return keypoints, out
 
     def compute_hypotheses(
@@ -258,7 +258,7 @@ class MRDescExtractor:
         """
         if self.refiner is None:
             raise ValueError("compute_hypotheses needs refine_geometry=True: its second geometry is the refined one")
-        refined_keypoints, refined, own = self._describe(image, keypoints, None, self.refiner, keep_given=True)
+        refined_keypoints, refined, own = self._describe(image, keypoints, None, keep_given=True)
         # a region that shrank to show nothing at the refined size; one that shows nothing at the given
         # geometry is not refined, so it is zero at both
         lost = ~refined.any(axis=1)
@@ -270,10 +270,9 @@ class MRDescExtractor:
         image: np.ndarray,
         keypoints: Sequence[cv2.KeyPoint],
         descriptors: np.ndarray | None,
-        refiner: GeometryRefiner | None,
         keep_given: bool = False,
     ) -> tuple[tuple[cv2.KeyPoint, ...], np.ndarray, np.ndarray | None]:
-        """:meth:`compute`, with ``refiner`` (this extractor's, or None) correcting the geometry first; with
+        """:meth:`compute`, the refiner (where this extractor has one) correcting the geometry first; with
         ``keep_given`` also the (N, 128) descriptors at the given geometry, from the same pass (the same
         grey image, pyramid and affine shapes), else None."""
         gray = to_gray_float(image)
@@ -290,6 +289,7 @@ class MRDescExtractor:
         ):
             out = np.empty((n, dim), np.float32)
         sampler = self.patch_sampler(gray)
+        refiner = self.refiner
         refiner_sampler = refiner.sampler(gray) if refiner is not None else None
         shown = sampler.describable(geometry)
         out[~shown] = 0.0  # regions that show none of the image: SIFT's zero rows, 1 from every unit-length one
