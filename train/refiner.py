@@ -273,7 +273,7 @@ def fit(model: RefinerNet, data: dict, out: Path, conf: dict, state: dict | None
 def export_refiner(model: RefinerNet, path: Path, record: dict, overwrite: bool = False) -> float:
     """Write ``model`` as ONNX with the metadata :class:`cvmrdesc.refiner.GeometryRefiner` reads and how it
     was made (``record``: version, training conf, steps, pairs, recipe), reading affine shapes of the
-    Baumberg iterations it was trained on (the conf's, 3 where it has none); returns the largest output
+    Baumberg iterations it was trained on (the conf's); returns the largest output
     difference from torch on random patches, relative to the largest output.
 
     Raises:
@@ -284,7 +284,7 @@ def export_refiner(model: RefinerNet, path: Path, record: dict, overwrite: bool 
         "patch_size": REFINER_PATCH,
         "support": REFINER_SUPPORT,
         "max_anisotropy": MAX_ANISOTROPY,
-        "shape_iterations": recorded_conf(record["training"])["shape_iterations"],
+        "shape_iterations": record["training"]["shape_iterations"],
         "turn_gain": TURN_GAIN,
         "size_gain": SIZE_GAIN,
         **record,
