@@ -80,9 +80,9 @@ def _built_as(command: tuple[str, ...], args, scene_json: Path) -> bool:
     want = {"max_anisotropy": args.max_anisotropy}
     if args.support is not None:  # recut without --support keeps the scene's
         want["support"] = args.support
+    recorded.setdefault("shape_iterations", SHAPE_ITERATIONS)  # scenes cut before the option had 3
+    want["shape_iterations"] = getattr(args, "shape_iterations", SHAPE_ITERATIONS)  # scene sfm has none
     if command[0] == "recut":
-        recorded.setdefault("shape_iterations", SHAPE_ITERATIONS)  # scenes recut before the option had 3
-        want["shape_iterations"] = args.shape_iterations
         return _same_path(recorded.get("recut_from"), args.scene) and all(recorded.get(k) == v for k, v in want.items())
     if command[1] == "sfm":
         images = Path(args.images) / "images" if (Path(args.images) / "images").is_dir() else Path(args.images)
@@ -163,7 +163,8 @@ def parser() -> argparse.ArgumentParser:
     builders = scene.add_subparsers(title="builders", required=True, metavar="BUILDER")
     build = [cli.support(9.0), cli.max_anisotropy(1.0), cli.seed(), cli.overwrite()]
     _command(builders, "sfm", sfm, "multi-view scene by structure from motion (pycolmap)", build)
-    _command(builders, "photos", single_image, "single-image scene of warped photographs", build)
+    photo_build = [*build, cli.shape_iterations(SHAPE_ITERATIONS)]  # multi-view scenes: recut them
+    _command(builders, "photos", single_image, "single-image scene of warped photographs", photo_build)
     geometry = [
         cli.support(None, "the scene's"),
         cli.max_anisotropy(1.0),

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from cvmrdesc.patches import PATCH_SIZE, PatchSampler, keypoint_geometry, to_gray_float
+from cvmrdesc.patches import PATCH_SIZE, SHAPE_ITERATIONS, PatchSampler, keypoint_geometry, to_gray_float
 from train.model import DESCRIPTOR_SIZE
 
 
@@ -25,6 +25,7 @@ class TorchDescriber:
         patch_size: P, the side of the network's input patch.
         device: torch device of ``model``.
         max_anisotropy: affine shape normalisation of the patches (see :class:`cvmrdesc.patches.PatchSampler`).
+        shape_iterations: Baumberg iterations of that shape estimate.
     """
 
     def __init__(
@@ -36,9 +37,11 @@ class TorchDescriber:
         patch_size: int = PATCH_SIZE,
         device: str = "cpu",
         max_anisotropy: float = 1.0,
+        shape_iterations: int = SHAPE_ITERATIONS,
     ):
         self.model, self.support, self.batch_size, self.oriented = model, support, batch_size, oriented
         self.patch_size, self.device, self.max_anisotropy = patch_size, device, max_anisotropy
+        self.shape_iterations = shape_iterations
 
     @torch.no_grad()
     def __call__(self, image: np.ndarray, keypoints: Sequence[cv2.KeyPoint]) -> np.ndarray:
@@ -46,7 +49,14 @@ class TorchDescriber:
 
     @torch.no_grad()
     def describe_geometry(self, image: np.ndarray, geometry: np.ndarray) -> np.ndarray:
-        sampler = PatchSampler(to_gray_float(image), self.support, self.oriented, self.patch_size, self.max_anisotropy)
+        sampler = PatchSampler(
+            to_gray_float(image),
+            self.support,
+            self.oriented,
+            self.patch_size,
+            self.max_anisotropy,
+            self.shape_iterations,
+        )
         return describe_patches(self.model, sampler(geometry), self.batch_size, self.device)
 
 

@@ -46,6 +46,7 @@ from tqdm import tqdm
 
 from cvmrdesc.files import OutputExistsError, atomic_file, check_output
 from cvmrdesc.patches import SHAPE_ITERATIONS
+from cvmrdesc.runtime import check_shape_iterations
 from train.checkpoint import file_sha256, load_weights
 from train.cli import add_dataclass_arguments, dataclass_from_arguments
 from train.data.ps import PSScene, SceneInfo, read_ps
@@ -125,6 +126,10 @@ class TrainConfig:
     init_partial: bool = field(
         default=False, **_option("with --init: take the tensors that fit a changed architecture, the rest afresh")
     )
+    shape_iterations: int = field(
+        default=SHAPE_ITERATIONS,
+        **_option("Baumberg iterations the scenes' affine shapes were estimated with (validation cuts the same)"),
+    )
     teacher: str | None = field(
         default=None, **_option("an fp32 cvmrdesc ONNX model whose descriptors the network also learns (distillation)")
     )
@@ -152,16 +157,17 @@ def scene_info(folder: str | Path, option: str = "--scenes") -> SceneInfo:
         raise type(error)(f"{option}: {error}") from None
 
 
-def scene_geometry(folders: list[str]) -> tuple[float, float]:
+def scene_geometry(folders: list[str], shape_iterations: int = SHAPE_ITERATIONS) -> tuple[float, float]:
     """The ``(support, max_anisotropy)`` every scene was cut at (they must agree: training learns that
-    patch geometry; scenes from before affine shape normalisation have none, 1). Scenes recut at another
-    count of shape iterations than :data:`SHAPE_ITERATIONS` are refused: validation and export cut theirs."""
+    patch geometry; scenes from before affine shape normalisation have none, 1). Scenes cut at another
+    count of shape iterations than ``shape_iterations`` are refused: validation and export cut theirs so."""
     infos = {f: scene_info(f) for f in folders}
     for folder, info in infos.items():
-        if info.stats.get("shape_iterations", SHAPE_ITERATIONS) != SHAPE_ITERATIONS:
+        cut_at = info.stats.get("shape_iterations", SHAPE_ITERATIONS)
+        if cut_at != shape_iterations:
             raise ValueError(
-                f"{folder} was cut at {info.stats['shape_iterations']} shape iterations; training validates and "
-                f"exports at {SHAPE_ITERATIONS} (a model runs fewer through its export's --shape-iterations)"
+                f"{folder} was cut at {cut_at} shape iterations; this run validates and exports at "
+                f"{shape_iterations} (--shape-iterations)"
             )
     geometries = {info.geometry for info in infos.values()}
     if len(geometries) != 1:
@@ -200,12 +206,20 @@ def validation_photos(config: TrainConfig) -> list[tuple[np.ndarray, np.ndarray,
 
 
 def matching_score(
-    model: MRDescNet, pairs: list, support: float, num_keypoints: int, device: str, max_anisotropy: float = 1.0
+    model: MRDescNet,
+    pairs: list,
+    support: float,
+    num_keypoints: int,
+    device: str,
+    max_anisotropy: float = 1.0,
+    shape_iterations: int = SHAPE_ITERATIONS,
 ) -> float | None:
     """Mean matching score over validation photo pairs with independently detected SIFT keypoints."""
     if not pairs:
         return None
-    describe = TorchDescriber(model, support, device=device, max_anisotropy=max_anisotropy)
+    describe = TorchDescriber(
+        model, support, device=device, max_anisotropy=max_anisotropy, shape_iterations=shape_iterations
+    )
     return float(np.mean([r.matching_score for r in match_warped_pairs(pairs, describe, num_keypoints)]))
 
 
@@ -293,6 +307,7 @@ def check_options(config: TrainConfig) -> None:
         raise ValueError(f"--loss {config.loss} needs {needed}")
     if config.loss == "triplet" and config.sampling != "hardest":
         raise ValueError("--loss triplet needs --sampling hardest (its negatives are the hardest in the batch)")
+    check_shape_iterations(config.shape_iterations, "--shape-iterations")
     if config.init_partial and not config.init:
         raise ValueError("--init-partial needs --init")
     if not (math.isfinite(config.sos_weight) and config.sos_weight >= 0):
@@ -438,7 +453,7 @@ def check_inputs(config: TrainConfig, overwrite: bool = False) -> None:
         scene_info(folder)
     if config.val_scene:
         scene_info(config.val_scene, "--val-scene")
-    geometry = scene_geometry(_all_scenes(config))
+    geometry = scene_geometry(_all_scenes(config), config.shape_iterations)
     if config.teacher:  # before the scenes are read in full
         Teacher(config.teacher, geometry, config.architecture)
     for folder in config.scenes:
@@ -525,7 +540,7 @@ def set_up(config: TrainConfig) -> Run:
         if not (out / "last.pt").exists():  # a fresh run (into an --overwrite folder): no earlier run's files
             for name in ("best.pt", "log.jsonl"):
                 (out / name).unlink(missing_ok=True)
-    support, max_anisotropy = scene_geometry(_all_scenes(config))
+    support, max_anisotropy = scene_geometry(_all_scenes(config), config.shape_iterations)
     store = PatchStore(config.scenes, config.multiview_share)
     val_scene = validation_scene(config) if rank == 0 else None
     val_photos = validation_photos(config) if rank == 0 else []
@@ -623,7 +638,8 @@ def validate(run: Run) -> None:
     if run.rank == 0:
         fpr = scene_fpr95(run.model, run.val_scene, run.device)
         score = matching_score(
-            run.model, run.val_photos, run.support, config.val_keypoints, run.device, run.max_anisotropy
+            *(run.model, run.val_photos, run.support, config.val_keypoints, run.device, run.max_anisotropy),
+            config.shape_iterations,
         )
         entry = {"step": state["step"], "epoch": state["epoch"], "minutes": state["elapsed"] / 60}
         entry.update({"val_fpr95": fpr, "val_matching_score": score})

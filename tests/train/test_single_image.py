@@ -10,6 +10,7 @@ from train.data.single_image import (
     local_similarity,
     make_scene,
     random_homography,
+    scene_patches,
 )
 from train.geometry import project
 
@@ -75,6 +76,27 @@ def test_make_scene_finds_detected_correspondences(photo):
         assert err.max() < 3.0
 
 
+def test_scene_patches_are_cut_with_the_shape_iterations_asked_for(photo):
+    from cvmrdesc.patches import PatchSampler, to_gray_float
+    from train.data.ps import to_uint8
+
+    scene = make_scene("astronaut", photo, np.random.default_rng(0), num_views=1, num_keypoints=300)
+    one, three = (
+        scene_patches(scene, 9.0, 30, np.random.default_rng(1), max_anisotropy=3, shape_iterations=count)
+        for count in (1, 3)
+    )
+    np.testing.assert_array_equal(one[1], three[1])  # the same points and keypoints
+    assert np.abs(one[0].astype(int) - three[0]).mean() > 1  # other shapes, other pixels
+    first = np.flatnonzero(np.diff(np.r_[-1, one[1][:, 0]]) != 0)  # each point's first row: the source photo
+    sampler = PatchSampler(to_gray_float(scene.image), 9.0, max_anisotropy=3, shape_iterations=1)
+    np.testing.assert_array_equal(one[0][first], to_uint8(sampler(one[1][first, 1:])))
+
+
+def test_build_scene_refuses_a_shape_iteration_count_out_of_range(tmp_path):
+    with pytest.raises(ValueError, match="shape_iterations"):
+        build_scene(tmp_path, tmp_path / "scene", support=9.0, shape_iterations=0)
+
+
 def test_holdout_split_keeps_every_nth_photo_out():
     photos = [f"p{i:02d}" for i in range(45)]
     train, held = holdout_split(photos, 20)
@@ -132,7 +154,8 @@ def test_rebuild_refuses_an_existing_scene_and_starts_afresh_with_overwrite(tmp_
     assert stats["num_photos"] == 3 and stats["num_scenes"] == 2
     assert "broken.jpg" in caplog.text and "truncated" in caplog.text
     assert not (scene / "test_pairs.txt").exists() and read_ps(scene).test_pairs is None
-    assert json.loads((scene / "scene.json").read_text())["num_patches"] == len(read_ps(scene).patches)
+    recorded = json.loads((scene / "scene.json").read_text())
+    assert recorded["num_patches"] == len(read_ps(scene).patches) and recorded["shape_iterations"] == 3
 
 
 def test_cli_names_a_missing_photo_folder(tmp_path, capsys):

@@ -15,9 +15,9 @@ from tests.helpers import REPO
 from train.checkpoint import file_sha256
 from train.data.ps import PSScene, read_ps, to_uint8, track_pairs, write_ps
 from train.data.sfm import labelled_test_pairs
-from train.export import export
+from train.export import export, model_metadata
 from train.losses import distillation_loss
-from train.model import Architecture, MRDescNet
+from train.model import Architecture, MRDescNet, from_architecture
 from train.sampling import HardestInBatchSampler, PatchStore
 from train.teacher import Teacher
 from train.training import TrainConfig, batch_loss, train
@@ -113,12 +113,31 @@ def test_scenes_must_share_one_patch_geometry(tmp_path, scenes, geometry):
         train(config(tmp_path / "run", (scenes[0] + [str(other)], scenes[1]), max_steps=1))
 
 
-def test_scenes_recut_at_another_shape_iteration_count_are_refused(tmp_path, scenes):
-    other = tmp_path / "other"
-    warped_scene(np.ascontiguousarray(data.camera()), other, seed=3)
-    (other / "scene.json").write_text(json.dumps({"kind": "multi-view", "support": SUPPORT, "shape_iterations": 1}))
-    with pytest.raises(ValueError, match="cut at 1 shape iterations"):
-        train(config(tmp_path / "run", (scenes[0] + [str(other)], scenes[1]), max_steps=1))
+def one_iteration_scene(folder: Path, seed: int) -> str:
+    warped_scene(np.ascontiguousarray(data.camera()), folder, seed=seed)
+    (folder / "scene.json").write_text(json.dumps({"kind": "multi-view", "support": SUPPORT, "shape_iterations": 1}))
+    return str(folder)
+
+
+def test_scenes_cut_at_another_shape_iteration_count_than_the_run_are_refused(tmp_path, scenes):
+    other = one_iteration_scene(tmp_path / "other", seed=3)
+    with pytest.raises(ValueError, match="cut at 1 shape iterations; this run validates and exports at 3"):
+        train(config(tmp_path / "run", (scenes[0] + [other], scenes[1]), max_steps=1))
+    with pytest.raises(ValueError, match="cut at 3 shape iterations; this run validates and exports at 1"):
+        train(config(tmp_path / "run", (scenes[0] + [other], scenes[1]), max_steps=1, shape_iterations=1))
+    with pytest.raises(ValueError, match="--shape-iterations"):
+        train(config(tmp_path / "run", scenes, max_steps=1, shape_iterations=0))
+
+
+def test_a_run_on_one_iteration_scenes_exports_a_model_that_runs_one(tmp_path):
+    train_scene, val = one_iteration_scene(tmp_path / "one", seed=3), one_iteration_scene(tmp_path / "val", seed=4)
+    run = tmp_path / "run"
+    train(config(run, ([train_scene], val), max_steps=2, epoch_batches=2, shape_iterations=1))
+    ckpt = torch.load(run / "best.pt", weights_only=True)
+    model = from_architecture(ckpt["config"]["architecture"])
+    model.load_state_dict(ckpt["model"])
+    export(model, tmp_path / "m.onnx", model_metadata(ckpt, model))
+    assert DescriptorSession(tmp_path / "m.onnx").info.shape_iterations == 1
 
 
 @pytest.mark.slow

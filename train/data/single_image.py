@@ -27,7 +27,8 @@ from tqdm import tqdm
 
 from cvmrdesc import files
 from cvmrdesc.files import ImageReadError, check_output, read_image
-from cvmrdesc.patches import PatchSampler, to_gray_float
+from cvmrdesc.patches import SHAPE_ITERATIONS, PatchSampler, to_gray_float
+from cvmrdesc.runtime import check_shape_iterations
 from train.data.ps import PSScene, SceneInfo, save_scene, split_tracks, to_uint8, track_pairs
 from train.geometry import local_similarity, project, random_homography
 
@@ -177,12 +178,17 @@ def holdout_split(photos: list[Path], every: int) -> tuple[list[Path], list[Path
 
 
 def scene_patches(
-    scene: Scene, support: float, max_pairs: int, rng: np.random.Generator, max_anisotropy: float = 1.0
+    scene: Scene,
+    support: float,
+    max_pairs: int,
+    rng: np.random.Generator,
+    max_anisotropy: float = 1.0,
+    shape_iterations: int = SHAPE_ITERATIONS,
 ) -> tuple:
     """Patches of one scene: (K, 96, 96) uint8, (K, 5) float64 ``local_point x y size angle``, (M, 2) matches.
 
     A source keypoint matched in several warps is one point with a patch in each; at most ``max_pairs``
-    correspondences are kept per warp (a random subset). ``max_anisotropy``: see
+    correspondences are kept per warp (a random subset). ``max_anisotropy``, ``shape_iterations``: see
     :class:`cvmrdesc.patches.PatchSampler`.
     """
     picks = [
@@ -192,7 +198,10 @@ def scene_patches(
     unique, point_of = np.unique(sources, axis=0, return_inverse=True)
 
     def cut(image: np.ndarray, geometry: np.ndarray) -> np.ndarray:
-        return to_uint8(PatchSampler(to_gray_float(image), support, max_anisotropy=max_anisotropy)(geometry))
+        sampler = PatchSampler(
+            to_gray_float(image), support, max_anisotropy=max_anisotropy, shape_iterations=shape_iterations
+        )
+        return to_uint8(sampler(geometry))
 
     patches = [cut(scene.image, unique)]
     rows = [np.c_[np.arange(len(unique)), unique]]
@@ -221,7 +230,8 @@ def _scene_job(job: tuple) -> tuple | None:
     )
     if scene is None:
         return None
-    return index, *scene_patches(scene, args["support"], args["max_pairs"], rng, args["max_anisotropy"])
+    shape = args["max_anisotropy"], args["shape_iterations"]
+    return index, *scene_patches(scene, args["support"], args["max_pairs"], rng, *shape)
 
 
 def collect_scenes(jobs: list[tuple], processes: int) -> tuple[PSScene, int]:
@@ -264,6 +274,7 @@ def build_scene(
     max_tilt: float = 1.0,
     max_anisotropy: float = 1.0,
     overwrite: bool = False,
+    shape_iterations: int = SHAPE_ITERATIONS,
 ) -> SceneInfo:
     """Write the single-image scenes of the training photos under ``photos`` as one PS scene in ``out``.
 
@@ -279,18 +290,23 @@ def build_scene(
         processes: worker processes. max_anisotropy: affine shape normalisation of the patches (see
             :class:`cvmrdesc.patches.PatchSampler`; 1 = none).
         overwrite: replace an existing ``out`` (a non-empty folder); refused otherwise.
+        shape_iterations: Baumberg iterations of that shape estimate, recorded in ``scene.json`` (training
+            refuses scenes cut at a count other than its own).
 
     Raises:
         OutputExistsError: ``out`` exists and ``overwrite`` is False, or is, or holds, ``photos`` (checked
             before any work).
         FileNotFoundError, NotADirectoryError: ``photos`` is missing, not a folder, or has no training photo.
+        TypeError, ValueError: ``shape_iterations`` is no count from 1 to 10.
     """
+    shape_iterations = check_shape_iterations(shape_iterations)
     check_output(out, [photos], overwrite)
     train_photos, _ = holdout_split(list_images(photos), holdout_every)
     if not train_photos:
         raise FileNotFoundError(f"no training photos under {photos}")
     args = {"max_side": max_side, "seed": seed, "views": views, "perspective": perspective, "support": support}
     args |= {"max_pairs": max_pairs, "max_tilt": max_tilt, "max_anisotropy": max_anisotropy}
+    args["shape_iterations"] = shape_iterations
     try:
         scene, num_scenes = collect_scenes([(str(p), i, args) for i, p in enumerate(train_photos)], processes)
     except RuntimeError as error:
@@ -298,7 +314,7 @@ def build_scene(
     stats = {"num_photos": len(train_photos), "num_scenes": num_scenes}
     stats |= {"num_points": int(len(np.unique(scene.info[:, 0]))), "num_patches": len(scene.info)}
     stats |= {"num_matches": len(scene.matches), "views": views, "max_pairs": max_pairs}
-    stats |= {"perspective": perspective, "max_tilt": max_tilt, "seed": seed}
+    stats |= {"perspective": perspective, "max_tilt": max_tilt, "seed": seed, "shape_iterations": shape_iterations}
     info = SceneInfo(
         "single-image",
         support,
@@ -329,6 +345,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     """Build the scene of ``args``; a bad input or output is an argparse error before any work."""
     try:
+        check_shape_iterations(args.shape_iterations, "--shape-iterations")
         check_output(args.out, [args.photos], args.overwrite)
         if not holdout_split(list_images(args.photos), args.holdout_every)[0]:
             raise FileNotFoundError(f"no training photos under {args.photos}")
@@ -344,5 +361,6 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
         args.max_tilt,
         args.max_anisotropy,
         args.overwrite,
+        args.shape_iterations,
     )
     print(json.dumps(info.to_dict(), indent=1))
