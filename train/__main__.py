@@ -25,7 +25,7 @@ from pathlib import Path
 
 from cvmrdesc.patches import SHAPE_ITERATIONS
 from train import cli, export, onnx_import, recipes, refiner, training
-from train.checkpoint import file_sha256
+from train.checkpoint import file_sha256, load_weights
 from train.data import recut, sfm, single_image
 from train.evaluate import homography, pairs, photos, reconstruct
 
@@ -105,12 +105,13 @@ def _trained_as(args, result_json: Path) -> bool:
 
 
 def _exported_as(args, models: list[Path]) -> bool:
-    """Every model records the recipe ``args`` name, the SHA-256 of the checkpoint as it is now, and the shape
-    iterations and the support (where given) ``args`` ask for."""
+    """Every model records the recipe ``args`` name, the SHA-256 of the checkpoint as it is now, the shape
+    iterations ``args`` ask for (else the training run's) and the support (where given)."""
     if not Path(args.checkpoint).is_file():
         return False
     digest = file_sha256(args.checkpoint)
-    iterations = args.shape_iterations or SHAPE_ITERATIONS
+    trained_at = load_weights(args.checkpoint, keys=("config",))["config"].get("shape_iterations", SHAPE_ITERATIONS)
+    iterations = args.shape_iterations or trained_at
     for path in models:
         metadata = export.read_metadata(path)
         if metadata.get("recipe") != args.recipe or metadata.get("checkpoint_sha256") != digest:

@@ -227,13 +227,21 @@ def _write_stage_input(stage: Stage, option: str, data: Path, work: Path, conten
     return path
 
 
+def _checkpoint_bytes(config: dict, tmp_path: Path) -> bytes:
+    """A torch file holding ``{"config": config}``, as the stage's checkpoint."""
+    import torch
+
+    torch.save({"config": config}, tmp_path / "ckpt.pt")
+    return (tmp_path / "ckpt.pt").read_bytes()
+
+
 def test_recipe_export_stage_is_done_only_for_the_current_checkpoint(tmp_path):
     from train.checkpoint import file_sha256
     from train.export import _write_metadata
 
     stage = RECIPES["mrdesc-0.2.0"].stages[-1]
     data, work = tmp_path / "data", tmp_path / "work"
-    checkpoint = _write_stage_input(stage, "--checkpoint", data, work, b"weights of the run")
+    checkpoint = _write_stage_input(stage, "--checkpoint", data, work, _checkpoint_bytes({"loss": "a"}, tmp_path))
     models = [Path(out.format(data=data, work=work)) for out in stage.outputs]
     models[0].parent.mkdir(parents=True)
 
@@ -247,7 +255,7 @@ def test_recipe_export_stage_is_done_only_for_the_current_checkpoint(tmp_path):
     write("mrdesc-0.3.0", file_sha256(checkpoint))  # another recipe's models
     assert not stage_complete(stage, data, work)
     write("mrdesc-0.2.0", file_sha256(checkpoint))
-    checkpoint.write_bytes(b"weights of a rerun")  # exported from an earlier best.pt
+    checkpoint.write_bytes(_checkpoint_bytes({"loss": "b"}, tmp_path))  # exported from an earlier best.pt
     assert not stage_complete(stage, data, work)
     write("mrdesc-0.2.0", file_sha256(checkpoint))
     with_support = Stage((*stage.command, "--support", "7"), stage.outputs)
@@ -272,6 +280,25 @@ def test_recipe_needs_data_and_work_to_run(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
         train_command(["recipe", "mrdesc-0.4.0", "--work", str(tmp_path)])
     assert exit_info.value.code == 2 and "--data" in capsys.readouterr().err
+
+
+def test_an_export_stage_without_shape_iterations_wants_the_training_runs(tmp_path):
+    from train.checkpoint import file_sha256
+    from train.export import _write_metadata
+
+    stage = RECIPES["mrdesc-0.5.0"].stages[-1]  # no --shape-iterations; here its run trained at 1
+    data, work = tmp_path / "data", tmp_path / "work"
+    checkpoint = _write_stage_input(
+        stage, "--checkpoint", data, work, _checkpoint_bytes({"shape_iterations": 1}, tmp_path)
+    )
+    models = [Path(out.format(data=data, work=work)) for out in stage.outputs]
+    models[0].parent.mkdir(parents=True)
+    for iterations, complete in ((3, False), (1, True)):
+        for path in models:
+            _save_identity_model(path)
+            metadata = {"recipe": "mrdesc-0.5.0", "checkpoint_sha256": file_sha256(checkpoint)}
+            _write_metadata(path, {**metadata, "shape_iterations": iterations})
+        assert stage_complete(stage, data, work) is complete
 
 
 def test_last_stage_outputs_are_the_files_its_command_writes():
