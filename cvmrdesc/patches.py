@@ -132,6 +132,11 @@ _SHAPE_CHUNK = 2048  # keypoints per estimation pass: bounds its memory (about 7
 # Baumberg iterations of the training scenes (every shipped model's); a model's metadata may ask for others
 # at inference (``cvmrdesc.shape_iterations``, chosen on validation; docs/MODEL.md, "Shape iterations")
 SHAPE_ITERATIONS = 3
+# grids of at most this side are cut by one cv2.remap per pyramid level instead of one warpAffine each: 128
+# grids of 27 (the shape estimate's) took 0.20 ms against 0.50, and 0.45 against 1.16 ms in two threads at
+# once, since the loop's per-call overhead holds the GIL; at 48 and above the maps cost more than the loop
+_REMAP_SIDE = 32
+_REMAP_ROWS = 32_000  # OpenCV's remap takes images of fewer than 32,767 rows
 
 
 def rotation_matrices(theta: np.ndarray | float) -> np.ndarray:
@@ -184,6 +189,20 @@ def _gaussian_kernels(sigma: float, radius: int) -> tuple[np.ndarray, np.ndarray
     g /= g.sum()
     dg = t * g / (t * t * g).sum()
     return g.astype(np.float32), dg.astype(np.float32)
+
+
+def _remap_grids(image: np.ndarray, maps: np.ndarray, side: int) -> np.ndarray:
+    """(N, side, side) float32 grids of ``image``: grid pixel (u, v) -> ``maps[k] @ (u, v, 1)``, bilinear, as
+    warpAffine with ``WARP_INVERSE_MAP`` samples them (to float32 rounding of the coordinates)."""
+    u = np.arange(side, dtype=np.float32)
+    m = maps.astype(np.float32)[:, :, :, None, None]  # (N, 2, 3, 1, 1)
+    xy = m[:, :, 0] * u[None, None, :] + (m[:, :, 1] * u[:, None] + m[:, :, 2])  # (N, 2, side, side)
+    xy = xy.reshape(len(maps), 2, side * side)  # a grid per row: remap takes fewer than 32,767 rows
+    rows = [
+        cv2.remap(image, part[:, 0].copy(), part[:, 1].copy(), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
+        for part in np.split(xy, range(_REMAP_ROWS, len(xy), _REMAP_ROWS))
+    ]
+    return np.concatenate(rows).reshape(len(maps), side, side)
 
 
 class PatchSampler:
@@ -275,11 +294,16 @@ class PatchSampler:
         factor = 2.0**level  # pyrDown's pixel i sits on pixel 2i of the level below
         c = (side - 1) / 2.0
         # inverse maps (grid pixel -> level pixel): one warpAffine per grid builds no per-pixel map
-        # arrays, measured 1.3x faster than one remap over stacked maps
+        # arrays, measured 1.3x faster than one remap over stacked maps for 96-pixel patches
         maps = np.empty((n, 2, 3))
         maps[:, :, :2] = linear / factor[:, None, None]
         maps[:, :, 2] = np.stack([x, y], -1) / factor[:, None] - c * maps[:, :, :2].sum(-1)
         levels = [self._level(lev) for lev in range(level.max() + 1)]
+        if side <= _REMAP_SIDE:
+            for lev in np.unique(level):
+                rows = np.flatnonzero(level == lev)
+                out[rows] = _remap_grids(levels[lev], maps[rows], side)
+            return out
         flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
         for k in range(n):
             cv2.warpAffine(levels[level[k]], maps[k], (side, side), out[k], flags, cv2.BORDER_REFLECT_101)

@@ -130,6 +130,24 @@ def test_chunking_and_order_do_not_change_patches(photo, max_anisotropy, monkeyp
     np.testing.assert_array_equal(sampler.affine_shapes(geo), shapes)
 
 
+@pytest.mark.parametrize("side", [27, 32])
+def test_small_grids_cut_by_remap_match_warp_affine(photo, side, monkeypatch):
+    """The shape estimate's grids and the refiner's patches (one remap per pyramid level, split into
+    row blocks) hold what one warpAffine per grid cuts, to float32 rounding of the coordinates."""
+    import cvmrdesc.patches
+
+    sampler = PatchSampler(to_gray_float(photo), 12)
+    rng = np.random.default_rng(2)
+    n = 300
+    x, y = rng.uniform(-20, 530, (2, n))
+    linear = rng.normal(0, 1, (n, 2, 2)) * rng.uniform(0.2, 12, (n, 1, 1))  # pyramid levels 0 to 3
+    monkeypatch.setattr(cvmrdesc.patches, "_REMAP_ROWS", 70)
+    remapped = sampler._warp(x, y, linear, side)
+    monkeypatch.setattr(cvmrdesc.patches, "_REMAP_SIDE", 0)
+    np.testing.assert_allclose(remapped, sampler._warp(x, y, linear, side), rtol=0, atol=1e-4)
+    assert len(sampler._levels) >= 3
+
+
 def test_symmetric_eigen_matches_numpy():
     rng = np.random.default_rng(3)
     root = rng.normal(size=(500, 2, 2))
