@@ -24,8 +24,8 @@ from cvmrdesc.runtime import (
     open_session,
 )
 
-# keypoints per unit of work of compute() (a multiple of the batch size): each chunk's affine shapes are
-# estimated in one vectorised pass, then its batches sampled and described (128 to 1,024 measured alike)
+# most keypoints per unit of work of compute(): each chunk's affine shapes are estimated in one vectorised
+# pass, then its batches sampled and described (128 to 1,024 measured alike)
 CHUNK_KEYPOINTS = 256
 # patches cut per sampler call (whole batches): sampling batch by batch between inference calls measured 3-7%
 # slower; 128 and 256 measured alike, and 128 hold 4.7 MB per worker
@@ -294,10 +294,10 @@ class MRDescExtractor:
         shown = sampler.describable(geometry)
         out[~shown] = 0.0  # regions that show none of the image: SIFT's zero rows, 1 from every unit-length one
         rows = np.flatnonzero(shown)
-        # whole batches, up to CHUNK_KEYPOINTS, and at least one chunk per worker where there are enough
-        batches_per_worker = -(-len(rows) // (self.workers * self.batch_size))
-        step = self.batch_size * max(1, min(CHUNK_KEYPOINTS // self.batch_size, batches_per_worker))
-        chunks = [rows[start : start + step] for start in range(0, len(rows), step)]
+        # chunks of near-equal sizes, up to CHUNK_KEYPOINTS, at least one per worker where there are enough
+        # keypoints: whole batches left a tracker's frames of 257 to 384 keypoints one chunk of 160 against 118
+        count = max(-(-len(rows) // CHUNK_KEYPOINTS), min(self.workers, -(-len(rows) // self.batch_size)))
+        chunks = np.array_split(rows, count) if len(rows) else []
         sampled = self.batch_size * max(1, SAMPLED_KEYPOINTS // self.batch_size)
         given = np.zeros((n, dim), np.float32) if keep_given else None
 

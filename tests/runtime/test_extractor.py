@@ -164,8 +164,8 @@ def test_threads_are_workers_each_with_one_onnxruntime_thread(num_threads, worke
 
 @pytest.mark.parametrize("count", [100, 1500])
 def test_chunks_described_in_parallel_give_the_sequential_rows(photo, count, monkeypatch):
-    # keypoints of mixed sizes, reading different pyramid levels at once: 100 make two chunks of
-    # whole batches, the 1,105 found of 1,500 five of 256
+    # keypoints of mixed sizes, reading different pyramid levels at once: 100 make two chunks of 50,
+    # the 1,105 found of 1,500 five of 221
     monkeypatch.setattr("cvmrdesc.runtime.available_cores", lambda: 2)
     keypoints = sift_keypoints(photo, count)
     parallel = MRDescExtractor.create(num_threads=2, batch_size=16)
@@ -178,6 +178,21 @@ def test_chunks_described_in_parallel_give_the_sequential_rows(photo, count, mon
         rows, sequential.session.run_batched(sequential.patch_sampler(to_gray_float(photo))(geometry), 16)
     )
     assert np.array_equal(rows[::-1], parallel.compute(photo, keypoints[::-1])[1])
+
+
+@pytest.mark.parametrize(("count", "sizes"), [(278, [139, 139]), (40, [20, 20]), (20, [20]), (600, [200] * 3)])
+def test_keypoints_are_shared_out_in_chunks_of_near_equal_sizes(photo, count, sizes, monkeypatch):
+    monkeypatch.setattr("cvmrdesc.runtime.available_cores", lambda: 2)
+    extractor = MRDescExtractor.create(num_threads=2)  # batches of 32, chunks of at most 256
+    seen = []
+    run_chunks = extractor._run_chunks
+    monkeypatch.setattr(
+        extractor, "_run_chunks", lambda describe, chunks: (seen.append(chunks), run_chunks(describe, chunks))
+    )
+    rng = np.random.default_rng(0)
+    keypoints = [cv2.KeyPoint(*rng.uniform(100, 400, 2), 4.0, rng.uniform(0, 360)) for _ in range(count)]
+    extractor.compute(photo, keypoints)
+    assert [len(chunk) for chunk in (seen[0] if seen else [np.arange(count)])] == sizes
 
 
 def test_an_error_in_a_parallel_chunk_reaches_the_caller_once_no_chunk_runs(photo, monkeypatch):
