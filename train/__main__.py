@@ -174,14 +174,24 @@ def parser() -> argparse.ArgumentParser:
     ]
     _command(commands, "recut", recut, "cut a multi-view scene's patches again (no SfM)", geometry)
     _command(commands, "train", training, "train MRDescNet on PS scenes", [cli.overwrite()])
-    refining = [cli.seed(7), cli.overwrite()]
+    refining = [
+        cli.seed(7),
+        cli.shape_iterations(
+            SHAPE_ITERATIONS, what="Baumberg iterations of the affine shapes it trains on and reads, its descriptor's"
+        ),
+        cli.overwrite(),
+    ]
     _command(commands, "refiner", refiner, "train the keypoint geometry refiner on warped photos", refining)
     _command(
         commands,
         "export",
         export,
         "ONNX models of a checkpoint",
-        [cli.support(None, "the training one"), cli.overwrite()],
+        [
+            cli.support(None, "the training one"),
+            cli.shape_iterations(None, "the training run's", "Baumberg iterations of the shape estimate at inference"),
+            cli.overwrite(),
+        ],
     )
     _command(commands, "import-onnx", onnx_import, "a trainable checkpoint of an exported model", [cli.overwrite()])
     evaluate = commands.add_parser("evaluate", help="evaluate descriptors (homography, photos, pairs, reconstruct)")

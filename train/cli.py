@@ -30,16 +30,15 @@ def max_anisotropy(default: float | None = None, unset: str = "the model's") -> 
     return p
 
 
-def shape_iterations(default: int | None = None, unset: str = "the model's") -> argparse.ArgumentParser:
-    """``--shape-iterations``: Baumberg iterations of the affine shape estimate (``default`` None: ``unset``)."""
+def shape_iterations(
+    default: int | None = None,
+    unset: str = "the model's",
+    what: str = "Baumberg iterations of the affine shape estimate",
+) -> argparse.ArgumentParser:
+    """``--shape-iterations``: ``what`` the count is (``default`` None: ``unset``)."""
     p = argparse.ArgumentParser(add_help=False)
     shown = f"default: {unset}" if default is None else "default: %(default)s"
-    p.add_argument(
-        "--shape-iterations",
-        type=int,
-        default=default,
-        help=f"Baumberg iterations of the affine shape estimate ({shown})",
-    )
+    p.add_argument("--shape-iterations", type=int, default=default, help=f"{what} ({shown})")
     return p
 
 

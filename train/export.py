@@ -314,17 +314,13 @@ def write_models(
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """``python -m train export``'s own options (--support and --overwrite come from :mod:`train.cli`)."""
+    """``python -m train export``'s own options (--support, --shape-iterations and --overwrite come from
+    :mod:`train.cli`)."""
     p.add_argument("--checkpoint", required=True, help="best.pt (or last.pt) of a training run")
     p.add_argument("--out", required=True, help="the fp32 model; the fp16 and int8 ones are written beside it")
     p.add_argument("--tolerance", type=float, default=1e-4, help="largest relative parity error of fp32")
     p.add_argument("--calibration", help="PS scene whose patches calibrate int8 (default: a scikit-image photo)")
     p.add_argument("--recipe", choices=sorted(RECIPES), help="the recipe the checkpoint was made by (metadata)")
-    p.add_argument(
-        "--shape-iterations",
-        type=int,
-        help=f"Baumberg iterations of the shape estimate at inference (default: {SHAPE_ITERATIONS}, as in training)",
-    )
 
 
 def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:

@@ -329,12 +329,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--pairs-per-warp", type=int, default=PAIRS_PER_WARP, help="pairs kept per warped photo (default: %(default)s)"
     )
-    p.add_argument(
-        "--shape-iterations",
-        type=int,
-        default=SHAPE_ITERATIONS,
-        help="Baumberg iterations of the affine shapes it trains on and reads, its descriptor's (default: %(default)s)",
-    )
     p.add_argument("--threads", type=int, default=2, help="torch threads (default: %(default)s)")
     p.add_argument("--processes", type=int, default=2, help="data-building processes (default: %(default)s)")
     p.add_argument("--recipe", choices=REFINER_RECIPES, help="the recipe this run is the last stage of (metadata)")

@@ -638,7 +638,12 @@ def validate(run: Run) -> None:
     if run.rank == 0:
         fpr = scene_fpr95(run.model, run.val_scene, run.device)
         score = matching_score(
-            *(run.model, run.val_photos, run.support, config.val_keypoints, run.device, run.max_anisotropy),
+            run.model,
+            run.val_photos,
+            run.support,
+            config.val_keypoints,
+            run.device,
+            run.max_anisotropy,
             config.shape_iterations,
         )
         entry = {"step": state["step"], "epoch": state["epoch"], "minutes": state["elapsed"] / 60}

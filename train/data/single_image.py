@@ -230,8 +230,9 @@ def _scene_job(job: tuple) -> tuple | None:
     )
     if scene is None:
         return None
-    shape = args["max_anisotropy"], args["shape_iterations"]
-    return index, *scene_patches(scene, args["support"], args["max_pairs"], rng, *shape)
+    return index, *scene_patches(
+        scene, args["support"], args["max_pairs"], rng, args["max_anisotropy"], args["shape_iterations"]
+    )
 
 
 def collect_scenes(jobs: list[tuple], processes: int) -> tuple[PSScene, int]:
