@@ -13,8 +13,9 @@ spends detecting (SIFT for all), describing, and matching with the homography, a
 Why one process: SIFT's detection, the same work in every run, took 26-27 ms a frame in some fresh
 processes and 11 ms in others on this machine, with the same frames, depending on what the process had
 allocated before (glibc trims and regrows its heap around each detection; docs/RESULTS.md, Speed). Two
-runs of track.py then compare allocator states as much as descriptors. Here every tracker detects in the
-same process, and the printed detection times show whether they detected alike.
+runs of track.py then compare allocator states as much as descriptors. track.py now keeps glibc's heap
+grown (samples/heap.py), and so does this benchmark; every tracker still detects in the same process, and
+the printed detection times show whether they detected alike.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from benchmarks.report import add_json_arguments, check_json, write_json
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "samples"))
 from describers import DESCRIPTORS  # noqa: E402
+from heap import keep_heap_grown  # noqa: E402
 from synthetic import bundled_photo, planar_target_video  # noqa: E402
 from track import PlanarTracker  # noqa: E402
 
@@ -125,6 +127,7 @@ def main() -> None:
             parser.error(f"--{name} must be >= 1, got {getattr(args, name)}")
     check_json(args, parser)
 
+    keep_heap_grown()  # as track.py does
     reference = bundled_photo("coffee")
     frames, _ = planar_target_video(reference, frames=args.frames, hidden=(24, 30))  # track.py's default
     runs = measure(reference, frames, ["sift", *dict.fromkeys(args.descriptors)], args.keypoints, args.rounds)

@@ -1,6 +1,6 @@
 """Planar object tracking by matching MRDesc descriptors against a reference, frame by frame.
 
-    python samples/track.py [VIDEO] [--reference IMAGE | --roi X Y W H] [--descriptor mrdesc|mrdesc-fast|sift]
+    python samples/track.py [VIDEO] [--reference IMAGE | --roi X Y W H] [--descriptor mrdesc-fast|mrdesc|sift]
                             [--out tracked.avi] [--snapshot tracked.jpg] [--overwrite]
 
 Each frame is matched against the reference from scratch (no motion prior), so a target that was
@@ -18,8 +18,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 from describers import DESCRIPTORS, describer
+from heap import keep_heap_grown
 
 from cvmrdesc.files import ImageReadError, atomic_file, check_output, read_image, write_image
+
+# a tracker lives on its frame rate: on the synthetic default the fast network ran at 0.82x SIFT's with 0.52 px
+# of mean corner error, the standard one at 0.61x with 0.44 px (SIFT: 0.60 px; benchmarks/bench_track.py)
+DEFAULT_DESCRIPTOR = "mrdesc-fast"
 
 
 class PlanarTracker:
@@ -27,7 +32,7 @@ class PlanarTracker:
 
     Args:
         reference: BGR or grey image of the target.
-        descriptor: "mrdesc", "mrdesc-fast" (the fast network) or "sift".
+        descriptor: "mrdesc-fast" (the fast network, the default), "mrdesc" (the standard one) or "sift".
         num_keypoints: SIFT keypoints per frame (the reference gets twice as many).
         min_inliers: fewer homography inliers than this count as "lost".
 
@@ -38,7 +43,7 @@ class PlanarTracker:
     def __init__(
         self,
         reference: np.ndarray,
-        descriptor: str = "mrdesc",
+        descriptor: str = DEFAULT_DESCRIPTOR,
         num_keypoints: int = 1000,
         min_inliers: int = 15,
         ratio: float = 0.85,
@@ -98,7 +103,7 @@ def read_frames(path: str, max_frames: int) -> tuple[list[np.ndarray], float]:
     return frames, fps
 
 
-def track(frames, reference: np.ndarray, descriptor: str = "mrdesc", num_keypoints: int = 1000):
+def track(frames, reference: np.ndarray, descriptor: str = DEFAULT_DESCRIPTOR, num_keypoints: int = 1000):
     """Per frame: the reference's corners in the frame ((4, 2), or None when lost) and the inlier count.
 
     ``reference`` is an image or a :class:`PlanarTracker` already built on one.
@@ -135,7 +140,9 @@ def main() -> None:
         metavar=("X", "Y", "W", "H"),
         help="target region in the first frame (default: the whole first frame)",
     )
-    parser.add_argument("--descriptor", choices=DESCRIPTORS, default="mrdesc")
+    parser.add_argument(
+        "--descriptor", choices=DESCRIPTORS, default=DEFAULT_DESCRIPTOR, help="default: %(default)s (the fast network)"
+    )
     parser.add_argument("--keypoints", type=count, default=1000, help="SIFT keypoints per frame")
     parser.add_argument("--max-frames", type=count, default=300)
     parser.add_argument("--out", default="tracked.avi", help="annotated video (MJPG)")
@@ -164,6 +171,7 @@ def main() -> None:
         except OSError as error:
             parser.error(f"{option}: {error}")
 
+    keep_heap_grown()  # a steady frame rate: the heap is not trimmed and regrown around every frame
     truth = None
     if args.video:
         frames, fps = read_frames(args.video, args.max_frames)
