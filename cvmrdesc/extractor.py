@@ -11,7 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
+from cvmrdesc.patches import PatchSampler, keypoint_geometry, tilt_stretches, to_gray_float
 from cvmrdesc.refiner import GeometryRefiner
 from cvmrdesc.runtime import (
     DescriptorSession,
@@ -30,6 +30,11 @@ CHUNK_KEYPOINTS = 256
 # patches cut per sampler call (whole batches): sampling batch by batch between inference calls measured 3-7%
 # slower; 128 and 256 measured alike, and 128 hold 4.7 MB per worker
 SAMPLED_KEYPOINTS = 128
+# compute_hypotheses' tilted regions, chosen on the validation photos (docs/MODEL.md, "Tilt hypotheses"):
+# 6 directions at axis ratio 2 gave 0.5793 on the 48 pairs and 0.5715 on 153 new warps, 4 gave 0.5773 and
+# 0.5681, the two geometries alone 0.5624 and 0.5487; ratios 1.5 and 2.5 (4 directions) 0.5742 and 0.5769
+TILT_DIRECTIONS = 6
+TILT = 2.0
 
 
 class MRDescExtractor:
@@ -230,40 +235,56 @@ class MRDescExtractor:
             TypeError: ``image`` is not a numpy array of a supported dtype, or an item is not a cv2.KeyPoint.
             ValueError: empty image, wrong shape or channel count, non-finite values, size <= 0.
         """
-        keypoints, out, _ = self._describe(image, keypoints, descriptors)
+        keypoints, out, _, _ = self._describe(image, keypoints, descriptors)
         return keypoints, out
 
     def compute_hypotheses(
-        self, image: np.ndarray, keypoints: Sequence[cv2.KeyPoint]
+        self, image: np.ndarray, keypoints: Sequence[cv2.KeyPoint], tilts: int = TILT_DIRECTIONS, tilt: float = TILT
     ) -> tuple[tuple[cv2.KeyPoint, ...], np.ndarray]:
-        """Describe each keypoint at two geometries: its own angle and size, and the refined ones.
+        """Describe each keypoint at several geometries: its own angle and size, the refined ones, and the
+        refined ones with the region tilted ``tilts`` ways.
 
         For two-view matching where the most correct matches matter more than time: match the pairs with
-        :func:`cvmrdesc.matching.mutual_nearest`, which takes the least of the four distances between two
-        keypoints' descriptors. On the validation photos that gave 0.5624 against :meth:`compute`'s 0.5587
-        with the refiner and 0.5474 without (0.5.1 and refiner 1.1; docs/MODEL.md, "0.5.1"), for twice the
-        description. ``cv2.BFMatcher`` cannot match them so.
+        :func:`cvmrdesc.matching.mutual_nearest`, which takes the least of the distances between two
+        keypoints' hypotheses. On the validation photos (0.5.1, refiner 1.1; docs/MODEL.md, "Tilt
+        hypotheses") the defaults gave a matching score of 0.5793, against 0.5624 without tilts, 0.5587 for
+        :meth:`compute` with the refiner and 0.5474 without, for 2 + ``tilts`` descriptions a keypoint and
+        (2 + ``tilts``) squared distances a pair. ``cv2.BFMatcher`` cannot match them so.
 
         Args:
             image, keypoints: as :meth:`compute`.
+            tilts: how many tilted hypotheses: the refined region stretched by ``tilt`` along that many
+                directions spread over 180 degrees in its affine-normalised frame
+                (:func:`cvmrdesc.patches.tilt_stretches`), as ASIFT simulates views of a tilted plane; 0 for
+                the two geometries alone.
+            tilt: the stretches' axis ratio (> 1; 2 is a plane seen 60 degrees off its normal).
 
         Returns:
             ``(keypoints, descriptors)``: the keypoints :meth:`compute` returns (the refined ones), and
-            (N, 2, 128) float32 descriptors: ``[:, 0]`` at the given keypoints' geometry, ``[:, 1]`` at the
-            refined one. A geometry whose region shows none of the image repeats the other's descriptor (all
-            zero where neither shows it).
+            (N, 2 + tilts, 128) float32 descriptors: ``[:, 0]`` at the given keypoints' geometry, ``[:, 1]``
+            at the refined one, ``[:, 2:]`` tilted. A geometry whose region shows none of the image repeats the
+            refined descriptor, or the given one (all zero where neither shows it).
 
         Raises:
-            ValueError: the extractor was made without ``refine_geometry``; or as :meth:`compute`.
+            ValueError: the extractor was made without ``refine_geometry``, or ``tilts`` with
+                ``max_anisotropy`` 1 (square regions have no affine frame to tilt), or ``tilts`` or ``tilt``
+                out of range; or as :meth:`compute`.
         """
         if self.refiner is None:
             raise ValueError("compute_hypotheses needs refine_geometry=True: its second geometry is the refined one")
-        refined_keypoints, refined, own = self._describe(image, keypoints, None, keep_given=True)
+        tilts = check_integer("tilts", tilts, minimum=0)
+        tilt = check_real("tilt", tilt, "> 1", lambda v: v > 1)
+        if tilts and self.max_anisotropy == 1:
+            raise ValueError("tilts need affine regions: this extractor's max_anisotropy is 1 (square regions)")
+        stretches = tilt_stretches(tilt, tilts)
+        refined_keypoints, refined, own, tilted = self._describe(image, keypoints, None, True, stretches, tilt)
         # a region that shrank to show nothing at the refined size; one that shows nothing at the given
         # geometry is not refined, so it is zero at both
         lost = ~refined.any(axis=1)
         refined[lost] = own[lost]
-        return refined_keypoints, np.stack([own, refined], axis=1)
+        tilted_lost = ~tilted.any(axis=2)
+        tilted[tilted_lost] = np.broadcast_to(refined[:, None], tilted.shape)[tilted_lost]
+        return refined_keypoints, np.concatenate([own[:, None], refined[:, None], tilted], axis=1)
 
     def _describe(
         self,
@@ -271,10 +292,13 @@ class MRDescExtractor:
         keypoints: Sequence[cv2.KeyPoint],
         descriptors: np.ndarray | None,
         keep_given: bool = False,
-    ) -> tuple[tuple[cv2.KeyPoint, ...], np.ndarray, np.ndarray | None]:
+        stretches: np.ndarray | None = None,
+        tilt: float = 1.0,
+    ) -> tuple[tuple[cv2.KeyPoint, ...], np.ndarray, np.ndarray | None, np.ndarray | None]:
         """:meth:`compute`, the refiner (where this extractor has one) correcting the geometry first; with
-        ``keep_given`` also the (N, 128) descriptors at the given geometry, from the same pass (the same
-        grey image, pyramid and affine shapes), else None."""
+        ``keep_given`` also the (N, 128) descriptors at the given geometry, and with ``stretches`` ((T, 2, 2),
+        of axis ratio ``tilt``) the (N, T, 128) ones at the final geometry with each region stretched by each,
+        from the same pass (the same grey image, pyramid and affine shapes), else None."""
         gray = to_gray_float(image)
         if keypoints is None:
             raise TypeError("keypoints must be a sequence of cv2.KeyPoint, got None")
@@ -300,6 +324,7 @@ class MRDescExtractor:
         chunks = np.array_split(rows, count) if len(rows) else []
         sampled = self.batch_size * max(1, SAMPLED_KEYPOINTS // self.batch_size)
         given = np.zeros((n, dim), np.float32) if keep_given else None
+        tilted = np.zeros((n, len(stretches), dim), np.float32) if stretches is not None else None
 
         def describe_rows(into: np.ndarray, chunk: np.ndarray, shapes: np.ndarray) -> None:
             for start in range(0, len(chunk), sampled):
@@ -320,6 +345,10 @@ class MRDescExtractor:
                 out[chunk[~kept]] = 0.0
                 chunk, shapes = chunk[kept], shapes[kept]
             describe_rows(out, chunk, shapes)
+            if tilted is not None and len(stretches):
+                chunk, shapes = (part[sampler.describable(geometry[chunk], tilt)] for part in (chunk, shapes))
+                for index, stretch in enumerate(stretches):
+                    describe_rows(tilted[:, index], chunk, shapes @ stretch)
 
         if self.workers == 1 or len(chunks) < 2:
             for chunk in chunks:
@@ -331,7 +360,7 @@ class MRDescExtractor:
                 cv2.KeyPoint(k.pt[0], k.pt[1], g[2], g[3], k.response, k.octave, k.class_id) if ok else k
                 for k, g, ok in zip(keypoints, geometry, shown)
             )
-        return keypoints, out, given
+        return keypoints, out, given, tilted
 
     def _run_chunks(self, describe: Callable[[np.ndarray], None], chunks: list[np.ndarray]) -> None:
         """``describe`` every chunk on the thread pool. After a chunk's error (or an interrupt of the wait) the

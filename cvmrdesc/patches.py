@@ -145,6 +145,17 @@ def rotation_matrices(theta: np.ndarray | float) -> np.ndarray:
     return np.stack([np.stack([cos, -sin], -1), np.stack([sin, cos], -1)], -2)
 
 
+def tilt_stretches(tilt: float, directions: int) -> np.ndarray:
+    """(directions, 2, 2) symmetric maps of determinant 1 that stretch a region by the axis ratio ``tilt``
+    along directions spread evenly over 180 degrees (the first along x): the views of a plane tilted by
+    ``arccos(1 / tilt)`` about each of them, as ASIFT simulates. Applied on the right of an affine shape,
+    ``shape @ stretch``, they stretch the region within its normalised frame, its area kept."""
+    if not tilt >= 1:
+        raise ValueError(f"tilt must be >= 1, got {tilt}")
+    turns = rotation_matrices(np.pi * np.arange(directions) / max(directions, 1))
+    return turns @ np.diag([np.sqrt(tilt), 1 / np.sqrt(tilt)]) @ turns.transpose(0, 2, 1)
+
+
 def normalised_angles(theta: np.ndarray, shapes: np.ndarray) -> np.ndarray:
     """(N,) keypoint directions (radians, image) -> (N,) radians of the same directions in each region's
     affine-normalised frame (``shapes``: (N, 2, 2) rows of :meth:`PatchSampler.affine_shapes`)."""
@@ -249,16 +260,17 @@ class PatchSampler:
         self._levels_lock = threading.Lock()
         self._max_level = max(0, int(np.log2(max(1, min(gray.shape) // 8))))
 
-    def describable(self, geometry: np.ndarray) -> np.ndarray:
+    def describable(self, geometry: np.ndarray, tilt: float = 1.0) -> np.ndarray:
         """Which keypoints have a support region that shows the image.
 
         A region shows nothing of the image when its circumscribed circle (the square's, stretched by
-        up to ``sqrt(max_anisotropy)`` along an axis) misses the image rectangle, or when one patch
+        up to ``sqrt(max_anisotropy * tilt)`` along an axis) misses the image rectangle, or when one patch
         pixel would span more than the whole image; sampling it would give mirrored or constant
         content that can look like a real patch.
 
         Args:
             geometry: (N, 4) float: x, y, size, angle per keypoint.
+            tilt: the axis ratio of a further stretch of the regions (:func:`tilt_stretches`); 1 for none.
 
         Returns:
             (N,) bool.
@@ -266,7 +278,7 @@ class PatchSampler:
         geometry = np.asarray(geometry, np.float64).reshape(-1, 4)
         height, width = self._levels[0].shape
         x, y, size = geometry[:, 0], geometry[:, 1], geometry[:, 2]
-        radius = self.support * size / 2 * np.sqrt(2 * self.max_anisotropy)
+        radius = self.support * size / 2 * np.sqrt(2 * self.max_anisotropy * tilt)
         dx = np.maximum(np.maximum(-0.5 - x, x - (width - 0.5)), 0.0)
         dy = np.maximum(np.maximum(-0.5 - y, y - (height - 0.5)), 0.0)
         meets = np.hypot(dx, dy) <= radius

@@ -74,7 +74,7 @@ def test_refiner_option_is_the_refiner_mrdesc_refined_runs(photos, tmp_path):
         (["--model", "/nonexistent/m.onnx"], "--model /nonexistent/m.onnx: no such file"),
         (
             ["--refiner", str(GeometryRefiner().path), "--descriptors", "mrdesc"],
-            "run by mrdesc-refined and mrdesc-hypotheses only",
+            "run by mrdesc-refined, mrdesc-hypotheses, mrdesc-tilted only",
         ),
     ],
 )

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from cvmrdesc import MRDescExtractor
-from cvmrdesc.patches import keypoint_geometry, normalised_angles, to_gray_float
+from cvmrdesc.matching import mutual_nearest
+from cvmrdesc.patches import keypoint_geometry, normalised_angles, tilt_stretches, to_gray_float
 from cvmrdesc.refiner import GeometryRefiner
 from cvmrdesc.runtime import default_model_path, model_metadata
 from train.recipes import RECIPES
@@ -196,7 +197,7 @@ def test_hypotheses_are_the_descriptors_at_the_given_and_at_the_refined_geometry
     height = photo.shape[0]
     edge = [cv2.KeyPoint(x, height / 2, float(s), 0.0) for x in (-10.0, -20.0) for s in np.linspace(1, 8, 60)]
     given = (*keypoints, outside, *edge)
-    refined, hypotheses = refining.compute_hypotheses(photo, given)
+    refined, hypotheses = refining.compute_hypotheses(photo, given, tilts=0)
     assert hypotheses.shape == (len(given), 2, 128) and hypotheses.dtype == np.float32
     np.testing.assert_array_equal(hypotheses[:, 0], plain.compute(photo, given)[1])
     kept, desc = refining.compute(photo, given)
@@ -209,3 +210,66 @@ def test_hypotheses_are_the_descriptors_at_the_given_and_at_the_refined_geometry
     assert lost.any(), "no region that only the refined geometry loses: the test shows nothing"
     with pytest.raises(ValueError, match="needs refine_geometry=True"):
         plain.compute_hypotheses(photo, given)
+
+
+def test_tilted_hypotheses_are_the_refined_regions_stretched_in_their_normalised_frames(photo, keypoints):
+    refining = MRDescExtractor(precision="fp32", num_threads=2, refine_geometry=True)
+    outside = cv2.KeyPoint(-500.0, -500.0, 2.0, 10.0)
+    given = (*keypoints, outside)
+    refined, hypotheses = refining.compute_hypotheses(photo, given, tilts=3, tilt=2.5)
+    assert hypotheses.shape == (len(given), 5, 128) and hypotheses.dtype == np.float32
+    np.testing.assert_array_equal(hypotheses[:, :2], refining.compute_hypotheses(photo, given, tilts=0)[1])
+    assert not hypotheses[-1].any()  # shows nothing at any geometry
+    sampler = refining.patch_sampler(to_gray_float(photo))
+    geometry = keypoint_geometry(refined[:-1])
+    shapes = sampler.affine_shapes(keypoint_geometry(keypoints))  # estimated at the given sizes, as compute()
+    for index, stretch in enumerate(tilt_stretches(2.5, 3)):
+        direct = refining.session.run_batched(sampler(geometry, shapes @ stretch), 32)
+        np.testing.assert_allclose(hypotheses[:-1, 2 + index], direct, atol=1e-4)  # keypoints hold float32
+    apart = np.linalg.norm(hypotheses[:-1, 2:] - hypotheses[:-1, 1:2], axis=2)
+    assert np.median(apart) > 0.3  # other patches, not copies of the refined one
+
+
+def test_tilted_hypotheses_match_more_of_a_view_squeezed_to_a_quarter_of_its_width(photo):
+    # beyond the affine shape's cap (axis ratio 3), where only a tilted hypothesis meets the other view's
+    # region (36 correct matches without tilts, 50 with, when written)
+    refining = MRDescExtractor(precision="fp32", num_threads=2, refine_geometry=True)
+    squeezed = cv2.resize(photo, (photo.shape[1] // 4, photo.shape[0]), interpolation=cv2.INTER_AREA)
+    sift = cv2.SIFT_create(600)
+    k1, k2 = sift.detect(photo, None), sift.detect(squeezed, None)
+    p1 = np.float32([k.pt for k in k1]) * [0.25, 1.0]  # image 1's points in image 2 (to a pixel)
+    p2 = np.float32([k.pt for k in k2])
+
+    def correct(tilts: int) -> int:
+        d1, d2 = (refining.compute_hypotheses(image, k, tilts=tilts)[1] for image, k in ((photo, k1), (squeezed, k2)))
+        pairs = mutual_nearest(d1, d2)
+        return int((np.linalg.norm(p1[pairs[:, 0]] - p2[pairs[:, 1]], axis=1) < 2.0).sum())
+
+    plain, tilted = correct(0), correct(4)
+    assert tilted > 1.2 * plain, (plain, tilted)
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        ({"tilts": -1}, "tilts must be"),
+        ({"tilt": 1.0}, "tilt must be finite and > 1"),
+        ({"tilts": 2.5}, "tilts must be"),
+    ],
+)
+def test_bad_tilts_are_refused_by_name(photo, keypoints, options, message):
+    refining = MRDescExtractor(precision="fp32", num_threads=1, refine_geometry=True)
+    with pytest.raises((TypeError, ValueError), match=message):
+        refining.compute_hypotheses(photo, keypoints[:5], **options)
+
+
+def test_square_regions_take_no_tilts(tmp_path, photo, keypoints):
+    from train.export import _write_metadata, read_metadata
+
+    path = tmp_path / "square-refiner.onnx"  # the shipped refiner's network, said to read square regions
+    shutil.copy(GeometryRefiner().path, path)
+    _write_metadata(path, {**read_metadata(path), "max_anisotropy": 1.0}, "a refiner of square regions")
+    square = MRDescExtractor(precision="fp32", num_threads=1, refine_geometry=True, refiner_path=path, max_anisotropy=1)
+    with pytest.raises(ValueError, match="max_anisotropy is 1"):
+        square.compute_hypotheses(photo, keypoints[:5])
+    assert square.compute_hypotheses(photo, keypoints[:5], tilts=0)[1].shape == (5, 2, 128)

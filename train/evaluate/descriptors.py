@@ -1,7 +1,7 @@
 """Descriptor registries for evaluation, by name: keypoint describers ``describe(image, keypoints) -> (N, D)``,
-or (N, K, D) with K geometry hypotheses a keypoint (``mrdesc-hypotheses``, matched by the least distance)
-(:func:`make`, homography and reconstruction evaluation) and patch describers ``describe(patches) -> (N, D)``
-(:func:`make_patches`, patch-pair evaluation).
+or (N, K, D) with K geometry hypotheses a keypoint (``mrdesc-hypotheses``, ``mrdesc-tilted``; matched by the
+least distance) (:func:`make`, homography and reconstruction evaluation) and patch describers
+``describe(patches) -> (N, D)`` (:func:`make_patches`, patch-pair evaluation).
 
 Adding a descriptor is one factory decorated with :func:`register` (and :func:`register_patches`); each
 factory takes the options it needs from ``model_path``, ``refiner_path``, ``support``, ``max_anisotropy``,
@@ -131,12 +131,12 @@ def describer_options(args: argparse.Namespace) -> dict:
         if path is not None and not Path(path).is_file():
             raise ValueError(f"{option} {path}: {'not a file' if Path(path).exists() else 'no such file'}")
     if args.refiner is not None and not set(REFINING) & set(args.descriptors):
-        raise ValueError(f"--refiner is run by {' and '.join(REFINING)} only: add one to --descriptors")
+        raise ValueError(f"--refiner is run by {', '.join(REFINING)} only: add one to --descriptors")
     patches = {key: getattr(args, key) for key in PATCH_OPTIONS}
     return {"model_path": args.model, "refiner_path": args.refiner, **patches}
 
 
-REFINING = ("mrdesc-refined", "mrdesc-hypotheses")  # the describers that run the geometry refiner
+REFINING = ("mrdesc-refined", "mrdesc-hypotheses", "mrdesc-tilted")  # the describers that run the geometry refiner
 
 
 def _extractor(
@@ -176,17 +176,28 @@ def mrdesc_refined(model_path: str | None = None, refiner_path: str | None = Non
     )
 
 
-@register("mrdesc-hypotheses")
-def mrdesc_hypotheses(model_path: str | None = None, refiner_path: str | None = None, **options) -> Describe:
-    """``mrdesc`` at two geometries a keypoint, its own and the refined one (``--refiner``, the shipped one by
-    default): (N, 2, 128) descriptors, matched by the least of their four distances
-    (:meth:`cvmrdesc.MRDescExtractor.compute_hypotheses`)."""
+def _hypotheses(model_path: str | None, refiner_path: str | None, options: dict, **tilts: int) -> Describe:
+    """(N, 2 + tilts, 128) descriptors of :meth:`cvmrdesc.MRDescExtractor.compute_hypotheses` (the refiner:
+    ``--refiner``, the shipped one by default; ``tilts``: its own default when not given), matched by the
+    least of their distances."""
     extractor = _extractor("fp32", model_path, "standard", options, refine_geometry=True, refiner_path=refiner_path)
 
     def describe(image: np.ndarray, keypoints) -> np.ndarray:
-        return extractor.compute_hypotheses(image, keypoints)[1]
+        return extractor.compute_hypotheses(image, keypoints, **tilts)[1]
 
     return describe
+
+
+@register("mrdesc-hypotheses")
+def mrdesc_hypotheses(model_path: str | None = None, refiner_path: str | None = None, **options) -> Describe:
+    """``mrdesc`` at two geometries a keypoint, its own and the refined one: (N, 2, 128)."""
+    return _hypotheses(model_path, refiner_path, options, tilts=0)
+
+
+@register("mrdesc-tilted")
+def mrdesc_tilted(model_path: str | None = None, refiner_path: str | None = None, **options) -> Describe:
+    """``mrdesc-hypotheses`` and the refined region tilted as compute_hypotheses does by default: (N, 8, 128)."""
+    return _hypotheses(model_path, refiner_path, options)
 
 
 @register("mrdesc-fast")
