@@ -31,7 +31,7 @@ CHUNK_KEYPOINTS = 256
 # slower; 128 and 256 measured alike, and 128 hold 4.7 MB per worker
 SAMPLED_KEYPOINTS = 128
 # compute_hypotheses' tilted regions, chosen on the validation photos (docs/MODEL.md, "Tilt hypotheses"):
-# 6 directions at axis ratio 2 gave 0.5793 on the 48 pairs and 0.5715 on 153 new warps, 4 gave 0.5773 and
+# 6 directions at axis ratio 2 gave 0.5793 on the 48 pairs and 0.5714 on 153 new warps, 4 gave 0.5773 and
 # 0.5681, the two geometries alone 0.5624 and 0.5487; ratios 1.5 and 2.5 (4 directions) 0.5742 and 0.5769
 TILT_DIRECTIONS = 6
 TILT = 2.0
@@ -85,8 +85,8 @@ class MRDescExtractor:
         variant: which shipped network (leave it out with ``model_path``): ``"standard"`` (the most correct
             matches) or ``"fast"`` (a quarter of the multiply-adds, distilled from it; docs/MODEL.md).
         shape_iterations: Baumberg iterations of the affine shape estimate (1 to 10; no effect with
-            ``max_anisotropy`` 1); the model's (its metadata) when None: 1 for the fast network, 3 for the
-            standard one, the iterations of their training patches (docs/MODEL.md, "Shape iterations").
+            ``max_anisotropy`` 1); the model's (its metadata) when None: 1 for both shipped networks, chosen on
+            validation (their training patches had 3; docs/MODEL.md, "0.5.1" and "Shape iterations").
         refine_geometry: correct each keypoint's angle and size with the learned geometry refiner
             (:class:`cvmrdesc.refiner.GeometryRefiner`) before describing it; compute() then returns the
             refined keypoints. More correct matches across wide baselines (docs/MODEL.md, "Geometry
@@ -262,10 +262,12 @@ class MRDescExtractor:
         Returns:
             ``(keypoints, descriptors)``: the keypoints :meth:`compute` returns (the refined ones), and
             (N, 2 + tilts, 128) float32 descriptors: ``[:, 0]`` at the given keypoints' geometry, ``[:, 1]``
-            at the refined one, ``[:, 2:]`` tilted. A geometry whose region shows none of the image repeats the
-            refined descriptor, or the given one (all zero where neither shows it).
+            at the refined one, ``[:, 2:]`` tilted. Where the refined region shows none of the image (a region
+            that shrank), it and its tilts repeat the given geometry's descriptor (all zero where that shows
+            none either).
 
         Raises:
+            TypeError: ``tilts`` is not a whole number, or ``tilt`` not a real one; or as :meth:`compute`.
             ValueError: the extractor was made without ``refine_geometry``, or ``tilts`` with
                 ``max_anisotropy`` 1 (square regions have no affine frame to tilt), or ``tilts`` or ``tilt``
                 out of range; or as :meth:`compute`.
@@ -277,13 +279,12 @@ class MRDescExtractor:
         if tilts and self.max_anisotropy == 1:
             raise ValueError("tilts need affine regions: this extractor's max_anisotropy is 1 (square regions)")
         stretches = tilt_stretches(tilt, tilts)
-        refined_keypoints, refined, own, tilted = self._describe(image, keypoints, None, True, stretches, tilt)
-        # a region that shrank to show nothing at the refined size; one that shows nothing at the given
-        # geometry is not refined, so it is zero at both
+        refined_keypoints, refined, own, tilted = self._describe(image, keypoints, None, True, stretches)
+        # a region that shrank to show nothing at the refined size (its tilts were not cut); one that shows
+        # nothing at the given geometry is not refined, so it is zero at all of them
         lost = ~refined.any(axis=1)
         refined[lost] = own[lost]
-        tilted_lost = ~tilted.any(axis=2)
-        tilted[tilted_lost] = np.broadcast_to(refined[:, None], tilted.shape)[tilted_lost]
+        tilted[lost] = own[lost][:, None]
         return refined_keypoints, np.concatenate([own[:, None], refined[:, None], tilted], axis=1)
 
     def _describe(
@@ -293,12 +294,11 @@ class MRDescExtractor:
         descriptors: np.ndarray | None,
         keep_given: bool = False,
         stretches: np.ndarray | None = None,
-        tilt: float = 1.0,
     ) -> tuple[tuple[cv2.KeyPoint, ...], np.ndarray, np.ndarray | None, np.ndarray | None]:
         """:meth:`compute`, the refiner (where this extractor has one) correcting the geometry first; with
-        ``keep_given`` also the (N, 128) descriptors at the given geometry, and with ``stretches`` ((T, 2, 2),
-        of axis ratio ``tilt``) the (N, T, 128) ones at the final geometry with each region stretched by each,
-        from the same pass (the same grey image, pyramid and affine shapes), else None."""
+        ``keep_given`` also the (N, 128) descriptors at the given geometry, and with ``stretches`` ((T, 2, 2))
+        the (N, T, 128) ones at the final geometry with each region stretched by each, from the same pass (the
+        same grey image, pyramid and affine shapes), else None."""
         gray = to_gray_float(image)
         if keypoints is None:
             raise TypeError("keypoints must be a sequence of cv2.KeyPoint, got None")
@@ -345,8 +345,7 @@ class MRDescExtractor:
                 out[chunk[~kept]] = 0.0
                 chunk, shapes = chunk[kept], shapes[kept]
             describe_rows(out, chunk, shapes)
-            if tilted is not None and len(stretches):
-                chunk, shapes = (part[sampler.describable(geometry[chunk], tilt)] for part in (chunk, shapes))
+            if tilted is not None:  # a stretched region has the same centre, so it shows the image where this one does
                 for index, stretch in enumerate(stretches):
                     describe_rows(tilted[:, index], chunk, shapes @ stretch)
 

@@ -8,8 +8,8 @@ Layout (hloc's, so its matchers, localisation and COLMAP import read them as the
   transposed), ``scores`` (N,) float32 (the detector's response), ``image_size`` (2,) int (width,
   height), and ours beside them: ``sizes`` (N,) and ``angles`` (N,) float32, OpenCV's ``kp.size``
   (pixels) and ``kp.angle`` (degrees, clockwise on screen), so the keypoints can be rebuilt whole; with
-  two geometries a keypoint (``hypotheses``), ``hypotheses`` (N, K, D) float32 as well, the descriptors at
-  each geometry, ``descriptors`` being the last of them (the refined one) for hloc's matchers.
+  several geometries a keypoint (``hypotheses``), ``hypotheses`` (N, K, D) float32 as well, the descriptors at
+  each geometry, ``descriptors`` being the second of them (``[:, 1]``, the refined one) for hloc's matchers.
 - matches file: one group per pair, named by :func:`names_to_pair`, holding ``matches0`` (N0,) int32
   (the index in image 1 of each keypoint of image 0's match, -1 for none) and ``matching_scores0``
   (N0,) float32.

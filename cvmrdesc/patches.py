@@ -260,17 +260,16 @@ class PatchSampler:
         self._levels_lock = threading.Lock()
         self._max_level = max(0, int(np.log2(max(1, min(gray.shape) // 8))))
 
-    def describable(self, geometry: np.ndarray, tilt: float = 1.0) -> np.ndarray:
+    def describable(self, geometry: np.ndarray) -> np.ndarray:
         """Which keypoints have a support region that shows the image.
 
         A region shows nothing of the image when its circumscribed circle (the square's, stretched by
-        up to ``sqrt(max_anisotropy * tilt)`` along an axis) misses the image rectangle, or when one patch
+        up to ``sqrt(max_anisotropy)`` along an axis) misses the image rectangle, or when one patch
         pixel would span more than the whole image; sampling it would give mirrored or constant
         content that can look like a real patch.
 
         Args:
             geometry: (N, 4) float: x, y, size, angle per keypoint.
-            tilt: the axis ratio of a further stretch of the regions (:func:`tilt_stretches`); 1 for none.
 
         Returns:
             (N,) bool.
@@ -278,7 +277,7 @@ class PatchSampler:
         geometry = np.asarray(geometry, np.float64).reshape(-1, 4)
         height, width = self._levels[0].shape
         x, y, size = geometry[:, 0], geometry[:, 1], geometry[:, 2]
-        radius = self.support * size / 2 * np.sqrt(2 * self.max_anisotropy * tilt)
+        radius = self.support * size / 2 * np.sqrt(2 * self.max_anisotropy)
         dx = np.maximum(np.maximum(-0.5 - x, x - (width - 0.5)), 0.0)
         dy = np.maximum(np.maximum(-0.5 - y, y - (height - 0.5)), 0.0)
         meets = np.hypot(dx, dy) <= radius

@@ -237,7 +237,7 @@ class ImageDescriber:
         gray = read_image(path, GRAY_FILE)
         if not self.conf["hypotheses"]:
             return Features.from_keypoints(*self._extractor.detectAndCompute(gray), gray.shape)
-        # the two geometries only: the six tilted ones would multiply a pair's distances by 16 (8 x 8 against 2 x 2),
+        # the two geometries only: compute_hypotheses' default tilts multiply a pair's distances by (2 + tilts)^2 / 4,
         # and two already took 3.5x the matching's time on sceaux-castle (docs/RESULTS.md)
         keypoints, hypotheses = self._extractor.compute_hypotheses(gray, self._extractor.detect(gray), tilts=0)
         return Features.from_keypoints(keypoints, hypotheses[:, 1], gray.shape, hypotheses)

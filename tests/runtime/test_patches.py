@@ -10,6 +10,7 @@ from cvmrdesc.patches import (
     normalised_angles,
     rotation_matrices,
     symmetric_eigen,
+    tilt_stretches,
     to_gray_float,
 )
 
@@ -240,3 +241,17 @@ def test_normalised_and_image_angles_are_inverse_and_plain_for_round_regions():
     omega = normalised_angles(theta, shapes)
     np.testing.assert_allclose(np.cos(image_angles(omega, shapes) - theta), 1.0, atol=1e-12)
     np.testing.assert_allclose(normalised_angles(theta, np.tile(np.eye(2), (50, 1, 1))), theta, atol=1e-12)
+
+
+def test_tilt_stretches_are_area_keeping_stretches_along_evenly_spread_directions():
+    stretches = tilt_stretches(2.5, 4)
+    assert stretches.shape == (4, 2, 2) and tilt_stretches(2.0, 0).shape == (0, 2, 2)
+    np.testing.assert_allclose(stretches, stretches.transpose(0, 2, 1))
+    np.testing.assert_allclose(np.linalg.det(stretches), 1.0)
+    for index, stretch in enumerate(stretches):
+        values, vectors = np.linalg.eigh(stretch)
+        np.testing.assert_allclose(values, [1 / np.sqrt(2.5), np.sqrt(2.5)])
+        major = vectors[:, 1]  # the stretched axis: 0, 45, 90 and 135 degrees
+        assert abs(abs(major @ [np.cos(index * np.pi / 4), np.sin(index * np.pi / 4)]) - 1) < 1e-9
+    with pytest.raises(ValueError, match="tilt must be >= 1"):
+        tilt_stretches(0.5, 2)

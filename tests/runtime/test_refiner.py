@@ -215,18 +215,25 @@ def test_hypotheses_are_the_descriptors_at_the_given_and_at_the_refined_geometry
 def test_tilted_hypotheses_are_the_refined_regions_stretched_in_their_normalised_frames(photo, keypoints):
     refining = MRDescExtractor(precision="fp32", num_threads=2, refine_geometry=True)
     outside = cv2.KeyPoint(-500.0, -500.0, 2.0, 10.0)
-    given = (*keypoints, outside)
+    # regions just touching the image, some of which show nothing once the refiner shrinks them
+    height = photo.shape[0]
+    edge = [cv2.KeyPoint(x, height / 2, float(s), 0.0) for x in (-10.0, -20.0) for s in np.linspace(1, 8, 60)]
+    given = (*keypoints, outside, *edge)
     refined, hypotheses = refining.compute_hypotheses(photo, given, tilts=3, tilt=2.5)
     assert hypotheses.shape == (len(given), 5, 128) and hypotheses.dtype == np.float32
     np.testing.assert_array_equal(hypotheses[:, :2], refining.compute_hypotheses(photo, given, tilts=0)[1])
-    assert not hypotheses[-1].any()  # shows nothing at any geometry
+    n = len(keypoints)
+    assert not hypotheses[n].any()  # shows nothing at any geometry
+    lost = np.flatnonzero(~refining.compute(photo, given)[1].any(axis=1) & hypotheses[:, 0].any(axis=1))
+    assert len(lost), "no region that only the refined geometry loses: the test shows nothing"
+    np.testing.assert_array_equal(hypotheses[lost, 2:], np.repeat(hypotheses[lost, :1], 3, axis=1))
     sampler = refining.patch_sampler(to_gray_float(photo))
-    geometry = keypoint_geometry(refined[:-1])
+    geometry = keypoint_geometry(refined[:n])
     shapes = sampler.affine_shapes(keypoint_geometry(keypoints))  # estimated at the given sizes, as compute()
     for index, stretch in enumerate(tilt_stretches(2.5, 3)):
         direct = refining.session.run_batched(sampler(geometry, shapes @ stretch), 32)
-        np.testing.assert_allclose(hypotheses[:-1, 2 + index], direct, atol=1e-4)  # keypoints hold float32
-    apart = np.linalg.norm(hypotheses[:-1, 2:] - hypotheses[:-1, 1:2], axis=2)
+        np.testing.assert_allclose(hypotheses[:n, 2 + index], direct, atol=1e-4)  # keypoints hold float32
+    apart = np.linalg.norm(hypotheses[:n, 2:] - hypotheses[:n, 1:2], axis=2)
     assert np.median(apart) > 0.3  # other patches, not copies of the refined one
 
 

@@ -330,7 +330,7 @@ def test_two_geometries_a_keypoint_are_stored_beside_hlocs_descriptors_and_match
     refined = read_features(tmp_path / "refined.h5", a)
     first = features[a]
     assert first.hypotheses.shape == (len(first.keypoints), 2, 128) and read_features(plain, a).hypotheses is None
-    np.testing.assert_array_equal(first.descriptors, first.hypotheses[:, -1])  # what hloc's matchers read
+    np.testing.assert_array_equal(first.descriptors, first.hypotheses[:, 1])  # what hloc's matchers read
     for field in ("keypoints", "sizes", "angles"):  # the refined keypoints, as compute() gives them
         np.testing.assert_array_equal(getattr(first, field), getattr(refined, field))
     shown = refined.descriptors.any(axis=1)  # where the refined region shows nothing, the detected row stands

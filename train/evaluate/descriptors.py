@@ -196,7 +196,8 @@ def mrdesc_hypotheses(model_path: str | None = None, refiner_path: str | None = 
 
 @register("mrdesc-tilted")
 def mrdesc_tilted(model_path: str | None = None, refiner_path: str | None = None, **options) -> Describe:
-    """``mrdesc-hypotheses`` and the refined region tilted as compute_hypotheses does by default: (N, 8, 128)."""
+    """``mrdesc-hypotheses`` and the refined region tilted as compute_hypotheses does by default:
+    (N, 2 + tilts, 128)."""
     return _hypotheses(model_path, refiner_path, options)
 
 
