@@ -4,7 +4,9 @@
 
 Without IMAGE it uses scikit-image's bundled astronaut photo. The second view is a synthetic
 viewpoint change (known homography), so the demo can report how well the homography is recovered.
-MRDesc's fast network and SIFT's own descriptors run alongside for comparison.
+MRDesc's fast network and SIFT's own descriptors run alongside for comparison, and ``mrdesc-tilted``:
+``compute_hypotheses``' eight descriptors a keypoint (SIFT's geometry, the refined one and six tilts of it),
+matched by their least distance, the mode for the most correct matches (8x the description's time).
 """
 
 from __future__ import annotations
@@ -17,7 +19,11 @@ import numpy as np
 from describers import DESCRIPTORS, describer
 from synthetic import bundled_photo, corner_error
 
+from cvmrdesc import MRDescExtractor
 from cvmrdesc.files import ImageReadError, check_output, read_image, write_image
+from cvmrdesc.matching import mutual_nearest
+
+TILTED = "mrdesc-tilted"
 
 
 def load_image(path: str | None) -> np.ndarray:
@@ -50,6 +56,28 @@ def synthetic_view(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return cv2.warpPerspective(image, H, (w, h)), H
 
 
+def describe_and_match(name: str, sift: cv2.Feature2D, images: tuple, keypoints: tuple) -> tuple:
+    """Both views' keypoints as described (refined ones for ``mrdesc-tilted``), (K, 2) mutual nearest
+    neighbours between them, and the seconds describing and matching took (the model loaded before)."""
+    if name == TILTED:
+        refining = MRDescExtractor.create(refine_geometry=True)
+        describe = refining.compute_hypotheses
+    else:
+        feature2d = describer(name, sift)
+        if feature2d is not sift:
+            print(feature2d)
+        describe = feature2d.compute
+    start = time.perf_counter()
+    (kp1, desc1), (kp2, desc2) = (describe(i, k) for i, k in zip(images, keypoints))
+    described = time.perf_counter()
+    if name == TILTED:  # cv2.BFMatcher cannot take the least distance of several descriptors a keypoint
+        pairs = mutual_nearest(desc1, desc2)
+    else:
+        matches = cv2.BFMatcher(cv2.NORM_L2, crossCheck=True).match(desc1, desc2)
+        pairs = np.array([(m.queryIdx, m.trainIdx) for m in matches], int).reshape(-1, 2)
+    return kp1, kp2, pairs, described - start, time.perf_counter() - described
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("image", nargs="?", help="a photograph (default: scikit-image's astronaut)")
@@ -78,28 +106,21 @@ def main() -> None:
             "too featureless to match (a homography needs 4 matches at least)"
         )
     picture = None
-    for name in DESCRIPTORS:
-        describe = describer(name, sift)
-        if describe is not sift:
-            print(describe)
-        start = time.perf_counter()
-        kp1, desc1 = describe.compute(image1, keypoints1)
-        kp2, desc2 = describe.compute(image2, keypoints2)
-        seconds = time.perf_counter() - start
-        matches = cv2.BFMatcher(cv2.NORM_L2, crossCheck=True).match(desc1, desc2)
+    for name in (*DESCRIPTORS, TILTED):
+        kp1, kp2, pairs, seconds, matching = describe_and_match(name, sift, (image1, image2), (keypoints1, keypoints2))
         H, inliers = None, None
-        if len(matches) >= 4:  # findHomography raises on fewer points than its minimal sample
-            src = np.float32([kp1[m.queryIdx].pt for m in matches])
-            dst = np.float32([kp2[m.trainIdx].pt for m in matches])
+        if len(pairs) >= 4:  # findHomography raises on fewer points than its minimal sample
+            src = np.float32([kp1[i].pt for i in pairs[:, 0]])
+            dst = np.float32([kp2[j].pt for j in pairs[:, 1]])
             H, inliers = cv2.findHomography(src, dst, cv2.RANSAC, 3.0)
         error = corner_error(H, H_true, image1.shape) if H is not None else float("inf")
         print(
-            f"{name:11s} {len(kp1) + len(kp2)} keypoints described in {seconds * 1000:.0f} ms "
-            f"({(len(kp1) + len(kp2)) / seconds:.0f}/s); {len(matches)} mutual matches, "
-            f"{int(inliers.sum()) if H is not None else 0} RANSAC inliers, corner error {error:.2f} px"
+            f"{name:13s} {len(kp1) + len(kp2)} keypoints described in {seconds * 1000:.0f} ms "
+            f"({(len(kp1) + len(kp2)) / seconds:.0f}/s), matched in {matching * 1000:.0f} ms; {len(pairs)} mutual "
+            f"matches, {int(inliers.sum()) if H is not None else 0} RANSAC inliers, corner error {error:.2f} px"
         )
         if args.out and name == "mrdesc" and H is not None:
-            keep = [m for m, ok in zip(matches, inliers.ravel()) if ok]
+            keep = [cv2.DMatch(int(i), int(j), 0.0) for (i, j), ok in zip(pairs, inliers.ravel()) if ok]
             picture = cv2.drawMatches(image1, kp1, image2, kp2, keep, None, matchColor=(0, 255, 0), flags=2)
     if args.out:
         if picture is None:

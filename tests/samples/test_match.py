@@ -93,6 +93,6 @@ def test_every_descriptor_of_the_samples_recovers_the_homography(tmp_path, photo
     result = run(photo, cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     lines = {line.split()[0]: line for line in result.stdout.splitlines() if "keypoints described" in line}
-    assert list(lines) == list(DESCRIPTORS)  # mrdesc, mrdesc-fast and sift, in that order
+    assert list(lines) == [*DESCRIPTORS, "mrdesc-tilted"]  # mrdesc, mrdesc-fast, sift, then the hypotheses
     for line in lines.values():
         assert float(line.rsplit("corner error ", 1)[1].split()[0]) < 2.0, line
