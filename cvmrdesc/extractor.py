@@ -249,7 +249,8 @@ class MRDescExtractor:
         keypoints' hypotheses. On the validation photos (0.5.1, refiner 1.1; docs/MODEL.md, "Tilt
         hypotheses") the defaults gave a matching score of 0.5793, against 0.5624 without tilts, 0.5587 for
         :meth:`compute` with the refiner and 0.5474 without, for 2 + ``tilts`` descriptions a keypoint and
-        (2 + ``tilts``) squared distances a pair. ``cv2.BFMatcher`` cannot match them so.
+        (2 + ``tilts``) squared distances a pair, and 4 KiB of descriptors a keypoint at the defaults.
+        ``cv2.BFMatcher`` cannot match them so.
 
         Args:
             image, keypoints: as :meth:`compute`.
