@@ -56,25 +56,26 @@ def synthetic_view(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return cv2.warpPerspective(image, H, (w, h)), H
 
 
+def cross_checked(desc1: np.ndarray, desc2: np.ndarray) -> np.ndarray:
+    """(K, 2) mutual nearest neighbours as OpenCV users find them: ``cv2.BFMatcher`` with ``crossCheck``."""
+    matches = cv2.BFMatcher(cv2.NORM_L2, crossCheck=True).match(desc1, desc2)
+    return np.array([(m.queryIdx, m.trainIdx) for m in matches], int).reshape(-1, 2)
+
+
 def describe_and_match(name: str, sift: cv2.Feature2D, images: tuple, keypoints: tuple) -> tuple:
     """Both views' keypoints as described (refined ones for ``mrdesc-tilted``), (K, 2) mutual nearest
     neighbours between them, and the seconds describing and matching took (the model loaded before)."""
-    if name == TILTED:
-        refining = MRDescExtractor.create(refine_geometry=True)
-        describe = refining.compute_hypotheses
+    if name == TILTED:  # cv2.BFMatcher cannot take the least distance of several descriptors a keypoint
+        describe, match = MRDescExtractor.create(refine_geometry=True).compute_hypotheses, mutual_nearest
     else:
         feature2d = describer(name, sift)
         if feature2d is not sift:
             print(feature2d)
-        describe = feature2d.compute
+        describe, match = feature2d.compute, cross_checked
     start = time.perf_counter()
     (kp1, desc1), (kp2, desc2) = (describe(i, k) for i, k in zip(images, keypoints))
     described = time.perf_counter()
-    if name == TILTED:  # cv2.BFMatcher cannot take the least distance of several descriptors a keypoint
-        pairs = mutual_nearest(desc1, desc2)
-    else:
-        matches = cv2.BFMatcher(cv2.NORM_L2, crossCheck=True).match(desc1, desc2)
-        pairs = np.array([(m.queryIdx, m.trainIdx) for m in matches], int).reshape(-1, 2)
+    pairs = match(desc1, desc2)
     return kp1, kp2, pairs, described - start, time.perf_counter() - described
 
 

@@ -189,14 +189,19 @@ def test_a_file_that_is_not_onnx_is_refused_with_its_name(tmp_path):
         GeometryRefiner(path)
 
 
+def _with_off_image(photo: np.ndarray, keypoints) -> tuple:
+    """``keypoints``, then one far outside the image (it shows nothing at any geometry: zero rows), then
+    regions just touching the image, some of which show nothing once the refiner shrinks them."""
+    outside = cv2.KeyPoint(-500.0, -500.0, 2.0, 10.0)
+    height = photo.shape[0]
+    edge = [cv2.KeyPoint(x, height / 2, float(s), 0.0) for x in (-10.0, -20.0) for s in np.linspace(1, 8, 60)]
+    return (*keypoints, outside, *edge)
+
+
 def test_hypotheses_are_the_descriptors_at_the_given_and_at_the_refined_geometry(photo, keypoints):
     plain = MRDescExtractor(precision="fp32", num_threads=2)
     refining = MRDescExtractor(precision="fp32", num_threads=2, refine_geometry=True)
-    outside = cv2.KeyPoint(-500.0, -500.0, 2.0, 10.0)  # shows nothing at either geometry: zero rows
-    # regions just touching the image, some of which show nothing once the refiner shrinks them
-    height = photo.shape[0]
-    edge = [cv2.KeyPoint(x, height / 2, float(s), 0.0) for x in (-10.0, -20.0) for s in np.linspace(1, 8, 60)]
-    given = (*keypoints, outside, *edge)
+    given = _with_off_image(photo, keypoints)
     refined, hypotheses = refining.compute_hypotheses(photo, given, tilts=0)
     assert hypotheses.shape == (len(given), 2, 128) and hypotheses.dtype == np.float32
     np.testing.assert_array_equal(hypotheses[:, 0], plain.compute(photo, given)[1])
@@ -214,11 +219,7 @@ def test_hypotheses_are_the_descriptors_at_the_given_and_at_the_refined_geometry
 
 def test_tilted_hypotheses_are_the_refined_regions_stretched_in_their_normalised_frames(photo, keypoints):
     refining = MRDescExtractor(precision="fp32", num_threads=2, refine_geometry=True)
-    outside = cv2.KeyPoint(-500.0, -500.0, 2.0, 10.0)
-    # regions just touching the image, some of which show nothing once the refiner shrinks them
-    height = photo.shape[0]
-    edge = [cv2.KeyPoint(x, height / 2, float(s), 0.0) for x in (-10.0, -20.0) for s in np.linspace(1, 8, 60)]
-    given = (*keypoints, outside, *edge)
+    given = _with_off_image(photo, keypoints)
     refined, hypotheses = refining.compute_hypotheses(photo, given, tilts=3, tilt=2.5)
     assert hypotheses.shape == (len(given), 5, 128) and hypotheses.dtype == np.float32
     np.testing.assert_array_equal(hypotheses[:, :2], refining.compute_hypotheses(photo, given, tilts=0)[1])
