@@ -112,15 +112,21 @@ def stage_split(extractor: MRDescExtractor, image: np.ndarray, keypoints, repeat
 
 
 def sweep(image: np.ndarray, keypoints, precision: str, repeat: int) -> list[dict]:
-    """compute() descriptors/s over batch sizes and thread counts."""
+    """compute() descriptors/s over batch sizes and thread counts, timed in interleaved rounds (a sequential
+    sweep on a shared host once ranked batch 256 with 4 and above 16 and 32, 1.3x apart)."""
+    settings = [(threads, batch) for threads in (1, 2) for batch in (4, 8, 16, 32, 64, 128, 256)]
+    extractors = {
+        setting: MRDescExtractor.create(precision=precision, num_threads=setting[0], batch_size=setting[1])
+        for setting in settings
+    }
+    seconds = interleaved_best_times(
+        {setting: lambda e=extractor: e.compute(image, keypoints) for setting, extractor in extractors.items()}, repeat
+    )
     rows = []
-    for threads in (1, 2):
-        for batch in (16, 32, 64, 128, 256):
-            extractor = MRDescExtractor.create(precision=precision, num_threads=threads, batch_size=batch)
-            seconds = best_time(lambda e=extractor: e.compute(image, keypoints), repeat)
-            rate = len(keypoints) / seconds
-            rows.append({"threads": threads, "batch_size": batch, "descriptors_per_s": rate})
-            print(f"  sweep {precision}: threads {threads}, batch {batch:4d}: {rate:,.0f} descriptors/s")
+    for (threads, batch), time_s in seconds.items():
+        rate = len(keypoints) / time_s
+        rows.append({"threads": threads, "batch_size": batch, "descriptors_per_s": rate})
+        print(f"  sweep {precision}: threads {threads}, batch {batch:4d}: {rate:,.0f} descriptors/s")
     return rows
 
 

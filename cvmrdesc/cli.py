@@ -81,7 +81,7 @@ def _parser() -> argparse.ArgumentParser:
         f"(default {extract_default['hypotheses']})",
     )
     extract.add_argument(
-        "--batch-size", type=int, help=f"patches per inference call (default {extract_default['batch_size']})"
+        "--batch-size", type=int, help="patches per inference call (default: the extractor's, 8 on the CPU)"
     )
     match = argparse.ArgumentParser(add_help=False)
     match.add_argument(

@@ -30,6 +30,12 @@ CHUNK_KEYPOINTS = 256
 # patches cut per sampler call (whole batches): sampling batch by batch between inference calls measured 3-7%
 # slower; 128 and 256 measured alike, and 128 hold 4.7 MB per worker
 SAMPLED_KEYPOINTS = 128
+# patches per inference call (``batch_size=None``) on the CPU, onnxruntime's or OpenVINO's: the activations of a
+# batch of 8 stay in a core's cache. On the AVX-512 EPYC compute() ran 1.16x (fast) and 1.06x (standard) batch
+# 32's rate at 2,000 keypoints, 1.07x / 1.05x on track.py's frames (docs/RESULTS.md, Speed); earlier sweeps
+# had started at 16. Other providers (CUDA) keep the batch of before, unmeasured here
+CPU_BATCH_SIZE = 8
+DEVICE_BATCH_SIZE = 32
 # compute_hypotheses' tilted regions, chosen on the validation photos (docs/MODEL.md, "Tilt hypotheses"):
 # 6 directions at axis ratio 2 gave 0.5793 on the 48 pairs and 0.5714 on 153 new warps, 4 gave 0.5773 and
 # 0.5681, the two geometries alone 0.5624 and 0.5487; ratios 1.5 and 2.5 (4 directions) 0.5742 and 0.5769
@@ -59,8 +65,9 @@ class MRDescExtractor:
         fixed_size: when set, every support region is ``fixed_size`` pixels wide whatever
             ``kp.size`` is (with ``oriented=False``: the paper's "unnormalized patches"); the affine
             shape is then measured at that size too.
-        batch_size: patches per inference call; bounds memory for any number of keypoints. 32 measured
-            fastest on 2 CPU cores (benchmarks/bench_compute.py --sweep).
+        batch_size: patches per inference call; bounds memory for any number of keypoints. None:
+            :data:`CPU_BATCH_SIZE` (8) on the CPU, measured fastest there, :data:`DEVICE_BATCH_SIZE` (32) with
+            another onnxruntime provider (benchmarks/bench_compute.py --sweep).
         num_threads: cores :meth:`compute` runs on; 0 = all (more than there are is clamped to them,
             with a warning). compute() samples and describes that many chunks of keypoints at once,
             each on one onnxruntime thread (OpenVINO: one stream each): onnxruntime's own threads
@@ -104,7 +111,7 @@ class MRDescExtractor:
         support: float | None = None,
         oriented: bool = True,
         fixed_size: float | None = None,
-        batch_size: int = 32,
+        batch_size: int | None = None,
         num_threads: int = 0,
         providers: list[str] | None = None,
         detector: cv2.Feature2D | None = None,
@@ -116,7 +123,8 @@ class MRDescExtractor:
         refine_geometry: bool = False,
         refiner_path: str | Path | None = None,
     ):
-        self.batch_size = check_integer("batch_size", batch_size, minimum=1)
+        if batch_size is not None:
+            batch_size = check_integer("batch_size", batch_size, minimum=1)
         check_flag("oriented", oriented)
         if fixed_size is not None:
             fixed_size = check_real("fixed_size", fixed_size, "> 0 pixels", lambda v: v > 0)
@@ -135,12 +143,14 @@ class MRDescExtractor:
             providers,
             self.workers,
             precision,
-            self.batch_size,
+            batch_size or CPU_BATCH_SIZE,  # OpenVINO's static batch; onnxruntime's is dynamic
             workers=self.workers,
             variant=variant,
         )
+        self.batch_size = batch_size or CPU_BATCH_SIZE
         if backend == "onnxruntime" and self._session.providers[0] != "CPUExecutionProvider":
             self.workers = 1  # one GPU session fed from several threads is untested: keep one caller
+            self.batch_size = batch_size or DEVICE_BATCH_SIZE
         info = self._session.info
         self.support = support if support is not None else info.support
         self.max_anisotropy = max_anisotropy if max_anisotropy is not None else info.max_anisotropy

@@ -128,7 +128,8 @@ def check_conf(conf: dict) -> None:
     """Every option in range, before any work (TypeError / ValueError naming the option)."""
     extract, match, rec = conf["extract"], conf["match"], conf["reconstruct"]
     check_integer("num_keypoints", extract["num_keypoints"], minimum=1)
-    check_integer("batch_size", extract["batch_size"], minimum=1)
+    if extract["batch_size"] is not None:
+        check_integer("batch_size", extract["batch_size"], minimum=1)
     check_integer("seed", rec["seed"], minimum=0)
     check_real("contrast_threshold", extract["contrast_threshold"], "in (0, 1)", lambda v: 0 < v < 1)
     if extract["detector"] not in DETECTORS:

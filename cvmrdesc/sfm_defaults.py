@@ -15,7 +15,7 @@ DEFAULT_CONF = {
         "contrast_threshold": 0.01,
         "precision": "auto",
         "variant": "standard",
-        "batch_size": 32,
+        "batch_size": None,  # the extractor's: 8 on the CPU (MRDescExtractor's batch_size)
         # opt-in: the refiner's second network costs time per keypoint (docs/MODEL.md, "Geometry refiner")
         "refine_geometry": False,
         # opt-in, with refine_geometry: each keypoint described at SIFT's and at the refined geometry, pairs

@@ -73,6 +73,24 @@ def test_batch_size_and_descriptor_buffer(photo):
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
 
 
+def test_default_batch_is_the_cpus_measured_one_and_the_old_one_on_another_provider(monkeypatch):
+    from cvmrdesc.extractor import CPU_BATCH_SIZE, DEVICE_BATCH_SIZE
+    from cvmrdesc.runtime import DescriptorSession
+
+    assert MRDescExtractor.create(num_threads=1).batch_size == CPU_BATCH_SIZE == 8
+    assert MRDescExtractor.create(num_threads=1, batch_size=48).batch_size == 48
+
+    class OnDevice(DescriptorSession):  # what a session reports where CUDA loaded
+        @property
+        def providers(self) -> list[str]:
+            return ["CUDAExecutionProvider", "CPUExecutionProvider"]
+
+    monkeypatch.setattr("cvmrdesc.extractor.open_session", lambda *args, **kwargs: OnDevice(precision="fp32"))
+    on_device = MRDescExtractor.create()
+    assert on_device.batch_size == DEVICE_BATCH_SIZE == 32 and on_device.workers == 1
+    assert MRDescExtractor.create(batch_size=256).batch_size == 256
+
+
 def test_image_types_give_the_same_descriptors(extractor, photo):
     keypoints = sift_keypoints(photo, 100)
     _, ref = extractor.compute(photo, keypoints)
@@ -183,7 +201,7 @@ def test_chunks_described_in_parallel_give_the_sequential_rows(photo, count, mon
 @pytest.mark.parametrize(("count", "sizes"), [(278, [139, 139]), (40, [20, 20]), (20, [20]), (600, [200] * 3)])
 def test_keypoints_are_shared_out_in_chunks_of_near_equal_sizes(photo, count, sizes, monkeypatch):
     monkeypatch.setattr("cvmrdesc.runtime.available_cores", lambda: 2)
-    extractor = MRDescExtractor.create(num_threads=2)  # batches of 32, chunks of at most 256
+    extractor = MRDescExtractor.create(num_threads=2, batch_size=32)  # chunks of at most 256
     seen = []
     run_chunks = extractor._run_chunks
     monkeypatch.setattr(
