@@ -26,6 +26,9 @@ from cvmrdesc.runtime import META_PREFIX, check_threads, load_onnx, model_metada
 REFINER_FILE = "geometry-refiner.onnx"
 REFINER_KIND = "geometry-refiner"
 _MODELS = Path(__file__).parent / "models"
+# patches per inference call: a chunk's 256 in one call took 64.3 us a patch, batches of 32 53.3 (16: 54.0,
+# 8: 57.1; one thread, least of 30 interleaved rounds, AVX-512 EPYC)
+BATCH_SIZE = 32
 
 
 class GeometryRefiner:
@@ -122,7 +125,13 @@ class GeometryRefiner:
         if len(geometry) == 0:
             return geometry
         geometry[:, 3] = np.where(geometry[:, 3] == -1, 0.0, geometry[:, 3])
-        out = self.session.run(None, {self._input: sampler(geometry, shapes)[:, None]})[0].astype(np.float64)
+        patches = sampler(geometry, shapes)[:, None]
+        out = np.concatenate(
+            [
+                self.session.run(None, {self._input: patches[k : k + BATCH_SIZE]})[0]
+                for k in range(0, len(patches), BATCH_SIZE)
+            ]
+        ).astype(np.float64)
         turn = self.turn_gain * np.arctan2(out[:, 1], out[:, 0])
         omega = normalised_angles(np.deg2rad(geometry[:, 3]), shapes) + turn
         geometry[:, 3] = np.degrees(image_angles(omega, shapes)) % 360.0

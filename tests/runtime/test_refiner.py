@@ -80,6 +80,16 @@ def test_refine_keeps_points_and_returns_angles_in_range(refiner, photo, keypoin
     assert _refined(refiner, photo, geometry[:0]).shape == (0, 4)
 
 
+def test_refine_gives_each_keypoint_the_same_row_in_batches_as_alone(refiner, photo, keypoints):
+    from cvmrdesc.refiner import BATCH_SIZE
+
+    geometry = keypoint_geometry(keypoints)[: 2 * BATCH_SIZE + 5]  # two whole batches and a short one
+    together = _refined(refiner, photo, geometry)
+    alone = np.concatenate([_refined(refiner, photo, geometry[k : k + 1]) for k in (0, BATCH_SIZE, len(geometry) - 1)])
+    np.testing.assert_allclose(together[[0, BATCH_SIZE, len(geometry) - 1]], alone, rtol=1e-5, atol=1e-4)
+    assert not np.allclose(together[1:, 2:], geometry[1:, 2:])  # the refiner did change them
+
+
 def test_compute_with_refine_geometry_returns_refined_keypoints_in_order(photo, keypoints):
     plain = MRDescExtractor(precision="fp32", num_threads=2)
     refining = MRDescExtractor(precision="fp32", num_threads=2, refine_geometry=True)
