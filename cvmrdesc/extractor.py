@@ -14,6 +14,8 @@ import numpy as np
 from cvmrdesc.patches import PatchSampler, keypoint_geometry, tilt_stretches, to_gray_float
 from cvmrdesc.refiner import GeometryRefiner
 from cvmrdesc.runtime import (
+    CPU_BATCH_SIZE,
+    DEVICE_BATCH_SIZE,
     DescriptorSession,
     available_cores,
     check_flag,
@@ -30,12 +32,6 @@ CHUNK_KEYPOINTS = 256
 # patches cut per sampler call (whole batches): sampling batch by batch between inference calls measured 3-7%
 # slower; 128 and 256 measured alike, and 128 hold 4.7 MB per worker
 SAMPLED_KEYPOINTS = 128
-# patches per inference call (``batch_size=None``) on the CPU, onnxruntime's or OpenVINO's: the activations of a
-# batch of 8 stay in a core's cache. On the AVX-512 EPYC compute() ran 1.16x (fast) and 1.06x (standard) batch
-# 32's rate at 2,000 keypoints, 1.07x / 1.05x on track.py's frames (docs/RESULTS.md, Speed); earlier sweeps
-# had started at 16. Other providers (CUDA) keep the batch of before, unmeasured here
-CPU_BATCH_SIZE = 8
-DEVICE_BATCH_SIZE = 32
 # compute_hypotheses' tilted regions, chosen on the validation photos (docs/MODEL.md, "Tilt hypotheses"):
 # 6 directions at axis ratio 2 gave 0.5793 on the 48 pairs and 0.5714 on 153 new warps, 4 gave 0.5773 and
 # 0.5681, the two geometries alone 0.5624 and 0.5487; ratios 1.5 and 2.5 (4 directions) 0.5742 and 0.5769
@@ -66,8 +62,9 @@ class MRDescExtractor:
             ``kp.size`` is (with ``oriented=False``: the paper's "unnormalized patches"); the affine
             shape is then measured at that size too.
         batch_size: patches per inference call; bounds memory for any number of keypoints. None:
-            :data:`CPU_BATCH_SIZE` (8) on the CPU, measured fastest there, :data:`DEVICE_BATCH_SIZE` (32) with
-            another onnxruntime provider (benchmarks/bench_compute.py --sweep).
+            :data:`cvmrdesc.runtime.CPU_BATCH_SIZE` (8) on the CPU, measured fastest there
+            (benchmarks/bench_compute.py --sweep), :data:`cvmrdesc.runtime.DEVICE_BATCH_SIZE` (32, not
+            measured) under another onnxruntime provider.
         num_threads: cores :meth:`compute` runs on; 0 = all (more than there are is clamped to them,
             with a warning). compute() samples and describes that many chunks of keypoints at once,
             each on one onnxruntime thread (OpenVINO: one stream each): onnxruntime's own threads

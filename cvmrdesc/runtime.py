@@ -43,6 +43,12 @@ MODEL_SUFFIXES = {"fp32": "", "fp16": "-fp16", "int8": "-int8"}  # each network'
 PRECISIONS = ("auto", *MODEL_SUFFIXES)
 META_PREFIX = "cvmrdesc."
 MAX_SHAPE_ITERATIONS = 10  # a bound, so a model file cannot stall compute() with a huge count
+# patches per inference call on the CPU, onnxruntime's or OpenVINO's (MRDescExtractor's batch_size=None): the
+# activations of a batch of 8 stay in a core's cache. On the AVX-512 EPYC compute() ran 1.12x (fast) and 1.05x
+# (standard) batch 32's rate at 2,000 keypoints, 1.07x and 1.05x on track.py's frames (docs/RESULTS.md, Speed);
+# earlier sweeps had started at 16. Under other providers (CUDA) the batch of before, not measured here
+CPU_BATCH_SIZE = 8
+DEVICE_BATCH_SIZE = 32
 UNFUSED_INT8 = "session.disable_quant_qdq"  # onnxruntime's session option that keeps QDQ nodes unfused
 _PACKAGE = str(Path(__file__).parent) + os.sep  # the separator: not a sibling folder named cvmrdesc-...
 
@@ -423,7 +429,7 @@ class OpenVINOSession(DescriptorSession):
         providers: list[str] | None = None,
         num_threads: int = 0,
         precision: str = "auto",
-        batch_size: int = 32,
+        batch_size: int = CPU_BATCH_SIZE,
         streams: int = 1,
         variant: str = "standard",
     ):

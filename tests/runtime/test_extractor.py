@@ -74,11 +74,11 @@ def test_batch_size_and_descriptor_buffer(photo):
 
 
 def test_default_batch_is_the_cpus_measured_one_and_the_old_one_on_another_provider(monkeypatch):
-    from cvmrdesc.extractor import CPU_BATCH_SIZE, DEVICE_BATCH_SIZE
-    from cvmrdesc.runtime import DescriptorSession
+    from cvmrdesc.runtime import CPU_BATCH_SIZE, DEVICE_BATCH_SIZE, DescriptorSession
 
-    assert MRDescExtractor.create(num_threads=1).batch_size == CPU_BATCH_SIZE == 8
-    assert MRDescExtractor.create(num_threads=1, batch_size=48).batch_size == 48
+    on_cpu = ["CPUExecutionProvider"]
+    assert MRDescExtractor.create(num_threads=1, providers=on_cpu).batch_size == CPU_BATCH_SIZE == 8
+    assert MRDescExtractor.create(num_threads=1, providers=on_cpu, batch_size=48).batch_size == 48
 
     class OnDevice(DescriptorSession):  # what a session reports where CUDA loaded
         @property
@@ -198,10 +198,14 @@ def test_chunks_described_in_parallel_give_the_sequential_rows(photo, count, mon
     assert np.array_equal(rows[::-1], parallel.compute(photo, keypoints[::-1])[1])
 
 
-@pytest.mark.parametrize(("count", "sizes"), [(278, [139, 139]), (40, [20, 20]), (20, [20]), (600, [200] * 3)])
-def test_keypoints_are_shared_out_in_chunks_of_near_equal_sizes(photo, count, sizes, monkeypatch):
+@pytest.mark.parametrize(
+    ("count", "batch", "sizes"),
+    [(278, 32, [139, 139]), (40, 32, [20, 20]), (20, 32, [20]), (600, 32, [200] * 3), (20, 8, [10, 10]), (8, 8, [8])],
+)
+def test_keypoints_are_shared_out_in_chunks_of_near_equal_sizes(photo, count, batch, sizes, monkeypatch):
     monkeypatch.setattr("cvmrdesc.runtime.available_cores", lambda: 2)
-    extractor = MRDescExtractor.create(num_threads=2, batch_size=32)  # chunks of at most 256
+    # chunks of at most 256, one a worker where there is more than a batch
+    extractor = MRDescExtractor.create(num_threads=2, batch_size=batch, providers=["CPUExecutionProvider"])
     seen = []
     run_chunks = extractor._run_chunks
     monkeypatch.setattr(

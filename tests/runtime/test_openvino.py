@@ -29,6 +29,13 @@ def test_fp32_matches_onnxruntime(photo, keypoints, reference):
     np.testing.assert_allclose(desc, reference, rtol=0, atol=1e-4)
 
 
+def test_the_static_batch_is_the_one_compute_feeds():
+    extractor = MRDescExtractor.create(backend="openvino", precision="fp32", num_threads=1)
+    assert extractor.session.batch_size == extractor.batch_size == runtime.CPU_BATCH_SIZE
+    given = MRDescExtractor.create(backend="openvino", precision="fp32", num_threads=1, batch_size=5)
+    assert given.session.batch_size == given.batch_size == 5
+
+
 def test_auto_runs_at_the_precision_it_reports(photo, keypoints, reference):
     extractor = MRDescExtractor.create(backend="openvino", num_threads=1)
     assert extractor.session.precision in ("fp32", "bf16")
