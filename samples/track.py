@@ -22,8 +22,9 @@ from heap import keep_heap_grown
 
 from cvmrdesc.files import ImageReadError, atomic_file, check_output, read_image, write_image
 
-# a tracker lives on its frame rate: on the synthetic default the fast network ran at 0.83x SIFT's with 0.52 px
-# of mean corner error, the standard one at 0.64x with 0.44 px (SIFT: 0.60 px; benchmarks/bench_track.py)
+# a tracker lives on its frame rate: on the synthetic default the fast network ran at 0.78x to 0.86x SIFT's with
+# 0.52 px of mean corner error, the standard one at 0.57x to 0.66x with 0.44 px (SIFT: 0.60 px; runs of
+# benchmarks/bench_track.py, docs/RESULTS.md, Speed)
 DEFAULT_DESCRIPTOR = "mrdesc-fast"
 
 
