@@ -134,17 +134,17 @@ class MRDescExtractor:
         if detector is not None and not callable(getattr(detector, "detect", None)):
             raise TypeError(f"detector must be a cv2.Feature2D such as cv2.SIFT_create(), got {detector!r}")
         self.workers = check_threads(num_threads) or available_cores()
+        self.batch_size = batch_size or CPU_BATCH_SIZE
         self._session = open_session(
             backend,
             model_path,
             providers,
             self.workers,
             precision,
-            batch_size or CPU_BATCH_SIZE,  # OpenVINO's static batch; onnxruntime's is dynamic
+            self.batch_size,  # OpenVINO's static batch; onnxruntime's is dynamic
             workers=self.workers,
             variant=variant,
         )
-        self.batch_size = batch_size or CPU_BATCH_SIZE
         if backend == "onnxruntime" and self._session.providers[0] != "CPUExecutionProvider":
             self.workers = 1  # one GPU session fed from several threads is untested: keep one caller
             self.batch_size = batch_size or DEVICE_BATCH_SIZE

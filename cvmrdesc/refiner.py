@@ -21,7 +21,7 @@ import numpy as np
 import onnxruntime as ort
 
 from cvmrdesc.patches import SHAPE_ITERATIONS, PatchSampler, image_angles, normalised_angles
-from cvmrdesc.runtime import META_PREFIX, check_threads, load_onnx, model_metadata
+from cvmrdesc.runtime import META_PREFIX, check_threads, load_onnx, model_metadata, run_in_batches
 
 REFINER_FILE = "geometry-refiner.onnx"
 REFINER_KIND = "geometry-refiner"
@@ -29,6 +29,7 @@ _MODELS = Path(__file__).parent / "models"
 # patches per inference call: a chunk's 256 in one call took 64.3 us a patch, batches of 32 53.3 (16: 54.0,
 # 8: 57.1; one thread, least of 30 interleaved rounds, AVX-512 EPYC)
 BATCH_SIZE = 32
+OUTPUTS = 3  # per patch: the (cos, sin) of the normalised frame's turn, and the log-size factor
 
 
 class GeometryRefiner:
@@ -72,8 +73,10 @@ class GeometryRefiner:
             shape = np.shape(self.session.run(None, {self._input: blank})[0])
         except Exception as error:  # onnxruntime's own errors: the graph does not take such patches
             raise ValueError(f"{self.path}: does not run on one {self.patch_size}-pixel patch ({error})") from None
-        if shape != (1, 3):
-            raise ValueError(f"{self.path}: output shape {shape} for one {self.patch_size}-pixel patch, not (1, 3)")
+        if shape != (1, OUTPUTS):
+            raise ValueError(
+                f"{self.path}: output shape {shape} for one {self.patch_size}-pixel patch, not (1, {OUTPUTS})"
+            )
 
     def _read_region(self, meta: dict) -> None:
         """The region and gains of the metadata, each checked (ValueError naming the file and the entry)."""
@@ -125,13 +128,11 @@ class GeometryRefiner:
         if len(geometry) == 0:
             return geometry
         geometry[:, 3] = np.where(geometry[:, 3] == -1, 0.0, geometry[:, 3])
-        patches = sampler(geometry, shapes)[:, None]
-        out = np.concatenate(
-            [
-                self.session.run(None, {self._input: patches[k : k + BATCH_SIZE]})[0]
-                for k in range(0, len(patches), BATCH_SIZE)
-            ]
-        ).astype(np.float64)
+
+        def run(patches: np.ndarray) -> np.ndarray:
+            return self.session.run(None, {self._input: patches[:, None]})[0]
+
+        out = run_in_batches(run, sampler(geometry, shapes), BATCH_SIZE, OUTPUTS).astype(np.float64)
         turn = self.turn_gain * np.arctan2(out[:, 1], out[:, 0])
         omega = normalised_angles(np.deg2rad(geometry[:, 3]), shapes) + turn
         geometry[:, 3] = np.degrees(image_angles(omega, shapes)) % 360.0

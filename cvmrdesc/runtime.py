@@ -53,6 +53,16 @@ UNFUSED_INT8 = "session.disable_quant_qdq"  # onnxruntime's session option that 
 _PACKAGE = str(Path(__file__).parent) + os.sep  # the separator: not a sibling folder named cvmrdesc-...
 
 
+def run_in_batches(
+    run: Callable[[np.ndarray], np.ndarray], inputs: np.ndarray, batch_size: int, width: int
+) -> np.ndarray:
+    """``run`` on ``batch_size`` rows of ``inputs`` at a time: (N, ...) -> (N, ``width``) float32, row i for input i."""
+    out = np.empty((len(inputs), width), np.float32)
+    for start in range(0, len(inputs), batch_size):
+        out[start : start + batch_size] = run(inputs[start : start + batch_size])
+    return out
+
+
 def check_integer(name: str, value: object, minimum: int) -> int:
     """``value`` as an int, or a TypeError / ValueError that names the option ``name``."""
     if isinstance(value, bool) or not isinstance(value, numbers.Integral):
@@ -395,10 +405,7 @@ class DescriptorSession:
 
     def run_batched(self, patches: np.ndarray, batch_size: int) -> np.ndarray:
         """(N, P, P) float32 patches -> (N, D) float32 descriptors, ``batch_size`` patches per call."""
-        out = np.empty((len(patches), self.info.descriptor_size), np.float32)
-        for start in range(0, len(patches), batch_size):
-            out[start : start + batch_size] = self.run(patches[start : start + batch_size])
-        return out
+        return run_in_batches(self.run, patches, batch_size, self.info.descriptor_size)
 
 
 BACKENDS = ("onnxruntime", "openvino")
