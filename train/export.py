@@ -233,6 +233,7 @@ def model_metadata(
         "recipe": recipe.name if recipe else None,
         "stages": recipe.commands() if recipe else None,
         "training_scenes": [Path(s).name for s in config.get("scenes", [])],
+        "training_other_cuts": [Path(s).name for s in config.get("other_cuts", [])] or None,
         "training_steps": ckpt.get("step"),
         "training_epochs": ckpt.get("epoch"),
         "training_minutes": ckpt.get("minutes"),

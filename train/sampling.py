@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 
 from cvmrdesc.matching import squared_distances
-from train.data.ps import SceneInfo, read_ps
+from train.data.ps import PSScene, SceneInfo, read_ps
 from train.losses import MARGIN
 
 # the batch compositions of ``python -m train train --sampling``, described as the ONNX metadata records them
@@ -61,12 +61,28 @@ class PatchStore:
         matches: (M, 2) int64 matching pairs. match_weights: (M,) sampling weights summing to 1, so that
             multi-view scenes give ``multiview_share`` of the matching pairs when both kinds are present
             (scenes of one kind alone share all the weight).
+        cuts: per scene, its patch arrays: its own first, then those of its ``other_cuts``.
+
+    Args:
+        folders: the PS scenes.
+        multiview_share: see ``match_weights``.
+        other_cuts: scenes holding the same keypoints as one of ``folders`` (the same ``info.txt``) cut another
+            way (``python -m train recut``, or a photo scene built again at another geometry); with a generator,
+            :meth:`patches` reads each patch from a cut drawn at random, so the two patches of a pair may be
+            cut differently.
+
+    Raises:
+        ValueError: no scenes, no matching pairs, or an other cut whose keypoints are no scene's.
     """
 
-    def __init__(self, folders: list[str | Path], multiview_share: float = 0.5):
+    def __init__(self, folders: list[str | Path], multiview_share: float = 0.5, other_cuts: list[str | Path] = ()):
         self.scenes = [read_ps(f) for f in folders]
         if not self.scenes:
             raise ValueError("no training scenes given")
+        self.cuts = [[scene.patches] for scene in self.scenes]
+        for folder in other_cuts:
+            cut = read_ps(folder)
+            self.cuts[cut_of(self.scenes, cut, folder)].append(cut.patches)
         kinds = [SceneInfo.read(f).kind for f in folders]
         sizes = [len(s.patches) for s in self.scenes]
         self.offsets = np.r_[0, np.cumsum(sizes)]
@@ -99,16 +115,20 @@ class PatchStore:
     def __len__(self) -> int:
         return int(self.offsets[-1])
 
-    def patches(self, index: np.ndarray) -> np.ndarray:
-        """(K, S, S) uint8 patches at global ``index`` (any order, repeats allowed)."""
+    def patches(self, index: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
+        """(K, S, S) uint8 patches at global ``index`` (any order, repeats allowed); each from a cut of its
+        scene drawn by ``rng`` where the scene has other cuts, else (no ``rng``) from the scene's own."""
         index = np.asarray(index, np.int64)
         scene = np.searchsorted(self.offsets, index, side="right") - 1
         out = np.empty((len(index), *self.scenes[0].patches.shape[1:]), np.uint8)
         for s in np.unique(scene):
             rows = np.flatnonzero(scene == s)
-            local = index[rows] - self.offsets[s]
-            order = np.argsort(local)  # sorted reads from the memory map
-            out[rows[order]] = self.scenes[s].patches[local[order]]
+            cut = rng.integers(len(self.cuts[s]), size=len(rows)) if rng is not None else np.zeros(len(rows), int)
+            for c in np.unique(cut):
+                part = rows[cut == c]
+                local = index[part] - self.offsets[s]
+                order = np.argsort(local)  # sorted reads from the memory map
+                out[part[order]] = self.cuts[s][c][local[order]]
         return out
 
     def may_pair(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -117,6 +137,18 @@ class PatchStore:
             np.linalg.norm(self.xy[a] - self.xy[b], axis=-1) < SAME_PLACE_PX
         )
         return (self.point_ids[a] != self.point_ids[b]) & ~same_place
+
+
+def cut_of(scenes: list[PSScene], cut: PSScene, folder: str | Path) -> int:
+    """The index of the scene whose keypoints (``info.txt`` rows) ``cut`` (read from ``folder``) holds.
+
+    Raises:
+        ValueError: none of ``scenes`` has them.
+    """
+    same = [i for i, scene in enumerate(scenes) if np.array_equal(scene.info, cut.info)]
+    if not same:
+        raise ValueError(f"{folder}: its keypoints (info.txt) are those of none of the training scenes")
+    return same[0]
 
 
 def perturb(patches: np.ndarray, rng: np.random.Generator, max_angle: float = np.pi / 8) -> np.ndarray:

@@ -64,7 +64,16 @@ from train.losses import (
 )
 from train.metrics import fpr_at_recall, match_warped_pairs, pair_distances
 from train.model import Architecture, MRDescNet
-from train.sampling import SAMPLINGS, Batch, HardestInBatchSampler, MinedSampler, PatchStore, perturb, perturb_free
+from train.sampling import (
+    SAMPLINGS,
+    Batch,
+    HardestInBatchSampler,
+    MinedSampler,
+    PatchStore,
+    cut_of,
+    perturb,
+    perturb_free,
+)
 from train.teacher import Teacher
 
 LOG = logging.getLogger("train")
@@ -109,6 +118,13 @@ class TrainConfig:
     pool: int = field(default=30_000, **_option("patches re-described per mined epoch"))
     in_batch_pairs: int = field(default=64, **_option("matching pairs per hardest batch"))
     multiview_share: float = field(default=0.5, **_option("share of matching pairs from multi-view scenes"))
+    other_cuts: list[str] = field(
+        default_factory=list,
+        **_option(
+            "the same keypoints as --scenes cut another way (train recut): each training patch is read from a cut "
+            "drawn at random"
+        ),
+    )
     holdout_every: int = field(default=20, **_option("photo hold-out rule when no single-image scene says it"))
     max_side: int = field(default=640, **_option("validation photo size when no single-image scene says it"))
     val_pairs: int = field(default=24, **_option("held-out photos to validate on"))
@@ -173,6 +189,23 @@ def scene_geometry(folders: list[str], shape_iterations: int = SHAPE_ITERATIONS)
     if len(geometries) != 1:
         raise ValueError(f"scenes were cut with different (support, max_anisotropy) {sorted(geometries)}: rebuild them")
     return geometries.pop()
+
+
+def check_other_cuts(folders: list[str], scenes: list[PSScene], support: float) -> None:
+    """Each of ``folders`` is a PS scene of the training scenes' ``support`` holding one of ``scenes``'
+    keypoints (:func:`train.sampling.cut_of`); its affine shapes may be cut any way.
+
+    Raises:
+        ValueError: naming ``--other-cuts`` and the folder.
+    """
+    for folder in folders:
+        info = scene_info(folder, "--other-cuts")
+        if info.support != support:
+            raise ValueError(f"--other-cuts: {folder} was cut at support {info.support}, the scenes at {support}")
+        try:
+            cut_of(scenes, read_ps(folder), folder)
+        except ValueError as error:
+            raise ValueError(f"--other-cuts: {error}") from None
 
 
 def held_out_warps(
@@ -253,7 +286,7 @@ def batch_loss(
     a_side = np.concatenate([batch.matching[:, 0], batch.non_matching[:, 0]])
     b_side = np.concatenate([batch.matching[:, 1], batch.non_matching[:, 1]])
     anchors, where = np.unique(a_side, return_inverse=True)
-    patches = np.concatenate([perturb_free(store.patches(anchors)), perturb(store.patches(b_side), rng)])
+    patches = np.concatenate([perturb_free(store.patches(anchors, rng)), perturb(store.patches(b_side, rng), rng)])
     descriptors = model(torch.from_numpy(patches)[:, None].to(device))
     da, db = descriptors[: len(anchors)][torch.from_numpy(where).to(device)], descriptors[len(anchors) :]
     d = (da - db).pow(2).sum(1).add(1e-12).sqrt()
@@ -322,7 +355,7 @@ def check_options(config: TrainConfig) -> None:
 
 # what a resumed run may change: where it runs and how long, never what or how it trains
 RUN_CONTROL = ("out", "minutes", "max_steps", "checkpoint_minutes", "threads", "device", "log_every")
-_PATHS = ("scenes", "val_scene", "val_photos", "init", "teacher")
+_PATHS = ("scenes", "val_scene", "val_photos", "init", "teacher", "other_cuts")
 
 
 def _comparable(config: dict, ignore: tuple[str, ...] = RUN_CONTROL) -> dict:
@@ -456,8 +489,8 @@ def check_inputs(config: TrainConfig, overwrite: bool = False) -> None:
     geometry = scene_geometry(_all_scenes(config), config.shape_iterations)
     if config.teacher:  # before the scenes are read in full
         Teacher(config.teacher, geometry, config.architecture)
-    for folder in config.scenes:
-        read_ps(folder)  # consistency: info rows, match and test-pair indices
+    scenes = [read_ps(folder) for folder in config.scenes]  # consistency: info rows, match and test-pair indices
+    check_other_cuts(config.other_cuts, scenes, geometry[0])
     if config.val_scene and read_ps(config.val_scene).test_pairs is None:
         raise ValueError(f"--val-scene: {config.val_scene} has no test_pairs.txt")
     if config.val_photos:
@@ -541,7 +574,7 @@ def set_up(config: TrainConfig) -> Run:
             for name in ("best.pt", "log.jsonl"):
                 (out / name).unlink(missing_ok=True)
     support, max_anisotropy = scene_geometry(_all_scenes(config), config.shape_iterations)
-    store = PatchStore(config.scenes, config.multiview_share)
+    store = PatchStore(config.scenes, config.multiview_share, config.other_cuts)
     val_scene = validation_scene(config) if rank == 0 else None
     val_photos = validation_photos(config) if rank == 0 else []
     if rank == 0:

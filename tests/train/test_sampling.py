@@ -160,3 +160,27 @@ def test_store_refuses_scenes_without_matching_pairs(tmp_path):
     write_scene(tmp_path / "a", "single-image", points=20, per_point=1, images=2, seed=0)
     with pytest.raises(ValueError, match="no matching pairs"):
         PatchStore([tmp_path / "a"])
+
+
+def test_other_cuts_give_each_patch_a_random_cut_of_its_own_keypoint(tmp_path):
+    scene = write_scene(tmp_path / "mv", "multi-view", points=50, per_point=3, images=5, seed=0)
+    write_scene(tmp_path / "si", "single-image", points=40, per_point=2, images=4, seed=1)
+    # the same keypoints cut another way: here each patch's grey level plus 100
+    write_ps(tmp_path / "mv-cut", PSScene(scene.patches + 100, scene.info, scene.matches))
+    (tmp_path / "mv-cut" / "scene.json").write_text(json.dumps({"kind": "multi-view", "support": 9.0}))
+    store = PatchStore([tmp_path / "si", tmp_path / "mv"], other_cuts=[tmp_path / "mv-cut"])
+    index = np.r_[np.arange(80, 230), np.arange(10)]  # the multi-view scene's patches, then ten photo patches
+    own = store.patches(index)
+    np.testing.assert_array_equal(own, store.patches(index))  # no generator: always the scene's own cut
+    mixed = store.patches(index, np.random.default_rng(0))
+    shifted = mixed[:150, 0, 0] != own[:150, 0, 0]
+    np.testing.assert_array_equal(mixed[:150][shifted], own[:150][shifted] + 100)  # the other cut, same keypoint
+    assert 40 < shifted.sum() < 110  # either cut, about half each
+    np.testing.assert_array_equal(mixed[150:], own[150:])  # a scene without other cuts reads its own
+
+
+def test_an_other_cut_of_unknown_keypoints_is_refused(tmp_path):
+    write_scene(tmp_path / "a", "multi-view", points=50, per_point=3, images=5, seed=0)
+    write_scene(tmp_path / "b", "multi-view", points=50, per_point=3, images=5, seed=1)  # other positions
+    with pytest.raises(ValueError, match="b: its keypoints .* none of the training scenes"):
+        PatchStore([tmp_path / "a"], other_cuts=[tmp_path / "b"])

@@ -497,3 +497,37 @@ def test_a_teacher_is_judged_by_the_support_it_was_trained_at(tmp_path, recorded
     # export writes the scenes' support as training_support, and may ship another support chosen later
     teacher = exported_teacher(tmp_path / "teacher.onnx", 0, support=support, training_support=recorded)
     assert len(Teacher(teacher, (SUPPORT, 1.0), Architecture(unit_length=True)).sha256) == 64
+
+
+def other_cut(scene: str, folder: Path, support: float = SUPPORT) -> str:
+    """``scene``'s keypoints with other patches (here mirrored), as ``train recut`` would write them."""
+    ps = read_ps(scene)
+    write_ps(folder, PSScene(np.ascontiguousarray(ps.patches[:, :, ::-1]), ps.info, ps.matches))
+    (folder / "scene.json").write_text(json.dumps({"kind": "multi-view", "support": support, "max_anisotropy": 3.0}))
+    return str(folder)
+
+
+def test_a_run_with_other_cuts_trains_on_them_and_records_them(tmp_path, scenes):
+    cut = other_cut(scenes[0][0], tmp_path / "astronaut-cut")
+    run = config(tmp_path / "run", scenes, sampling="hardest", in_batch_pairs=16, max_steps=2, epoch_batches=2)
+    run.other_cuts = [cut]
+    train(run)
+    ckpt = torch.load(tmp_path / "run" / "best.pt", weights_only=True)
+    metadata = model_metadata(ckpt, from_architecture(ckpt["config"]["architecture"]))
+    assert metadata["training_other_cuts"] == ["astronaut-cut"]
+
+
+@pytest.mark.parametrize(
+    "problem, message",
+    [("support", "--other-cuts: .*cut at support 12.0, the scenes at 9.0"), ("keypoints", "--other-cuts: .*none of")],
+)
+def test_other_cuts_that_do_not_fit_are_refused_before_training(tmp_path, scenes, problem, message):
+    if problem == "support":
+        cut = other_cut(scenes[0][0], tmp_path / "cut", support=12.0)
+    else:
+        cut = other_cut(scenes[1], tmp_path / "cut")  # the validation scene's keypoints: not a training scene's
+    run = config(tmp_path / "run", scenes, max_steps=1)
+    run.other_cuts = [cut]
+    with pytest.raises(ValueError, match=message):
+        train(run)
+    assert not (tmp_path / "run" / "last.pt").exists()
