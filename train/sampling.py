@@ -123,7 +123,8 @@ class PatchStore:
         out = np.empty((len(index), *self.scenes[0].patches.shape[1:]), np.uint8)
         for s in np.unique(scene):
             rows = np.flatnonzero(scene == s)
-            cut = rng.integers(len(self.cuts[s]), size=len(rows)) if rng is not None else np.zeros(len(rows), int)
+            cuts = len(self.cuts[s])  # drawn only where there is a choice: runs without other cuts keep their batches
+            cut = rng.integers(cuts, size=len(rows)) if rng is not None and cuts > 1 else np.zeros(len(rows), int)
             for c in np.unique(cut):
                 part = rows[cut == c]
                 local = index[part] - self.offsets[s]

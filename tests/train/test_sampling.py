@@ -184,3 +184,10 @@ def test_an_other_cut_of_unknown_keypoints_is_refused(tmp_path):
     write_scene(tmp_path / "b", "multi-view", points=50, per_point=3, images=5, seed=1)  # other positions
     with pytest.raises(ValueError, match="b: its keypoints .* none of the training scenes"):
         PatchStore([tmp_path / "a"], other_cuts=[tmp_path / "b"])
+
+
+def test_scenes_without_other_cuts_draw_nothing_so_their_runs_keep_their_batches(store):
+    rng = np.random.default_rng(1)
+    before = rng.bit_generator.state
+    np.testing.assert_array_equal(store.patches(np.arange(0, 1200, 7), rng), store.patches(np.arange(0, 1200, 7)))
+    assert rng.bit_generator.state == before
