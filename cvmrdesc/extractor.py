@@ -32,7 +32,7 @@ CHUNK_KEYPOINTS = 256
 # patches cut per sampler call (whole batches): sampling batch by batch between inference calls measured 3-7%
 # slower; 128 and 256 measured alike, and 128 hold 4.7 MB per worker
 SAMPLED_KEYPOINTS = 128
-# compute_hypotheses' tilted regions, chosen on the validation photos (docs/MODEL.md, "Tilt hypotheses"):
+# compute_hypotheses' tilted regions, chosen on the validation photos with 0.5.1 (docs/MODEL.md, "Tilt hypotheses"):
 # 6 directions at axis ratio 2 gave 0.5793 on the 48 pairs and 0.5714 on 153 new warps, 4 gave 0.5773 and
 # 0.5681, the two geometries alone 0.5624 and 0.5487; ratios 1.5 and 2.5 (4 directions) 0.5742 and 0.5769
 TILT_DIRECTIONS = 6
@@ -253,9 +253,9 @@ class MRDescExtractor:
 
         For two-view matching where the most correct matches matter more than time: match the pairs with
         :func:`cvmrdesc.matching.mutual_nearest`, which takes the least of the distances between two
-        keypoints' hypotheses. On the validation photos (0.5.1, refiner 1.1; docs/MODEL.md, "Tilt
-        hypotheses") the defaults gave a matching score of 0.5793, against 0.5624 without tilts, 0.5587 for
-        :meth:`compute` with the refiner and 0.5474 without, for 2 + ``tilts`` descriptions a keypoint and
+        keypoints' hypotheses. On the validation photos (0.5.2, refiner 1.1; docs/MODEL.md, "0.5.2" and "Tilt
+        hypotheses") the defaults gave a matching score of 0.5792, against 0.5640 without tilts, 0.5604 for
+        :meth:`compute` with the refiner and 0.5498 without, for 2 + ``tilts`` descriptions a keypoint and
         (2 + ``tilts``) squared distances a pair, and 4 KiB of descriptors a keypoint at the defaults.
         ``cv2.BFMatcher`` cannot match them so.
 

@@ -52,7 +52,8 @@ def _bench(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
 
 def stage_complete(stage: recipes.Stage, data: str | Path, work: str | Path) -> bool:
     """Every output exists and records that it was made by this stage as written now (a scene's build
-    options, a run's training config, the models' recipe and checkpoint); outputs that cannot be read
+    options, a run's training config, the models' recipe and checkpoint, an imported checkpoint its model
+    and calibration); outputs that cannot be read
     count as not made."""
     outputs = [Path(out.format(data=data, work=work)) for out in stage.outputs]
     if not all(path.is_file() for path in outputs):
@@ -65,6 +66,8 @@ def stage_complete(stage: recipes.Stage, data: str | Path, work: str | Path) -> 
             return _exported_as(args, outputs)
         if stage.command[0] == "refiner":
             return _refiner_made_as(args, outputs[0])
+        if stage.command[0] == "import-onnx":
+            return _imported_as(args, outputs[0])
         return _built_as(stage.command[:2], args, outputs[0])
     except (OSError, ValueError, KeyError, TypeError):  # unreadable or foreign records
         return False
@@ -121,6 +124,16 @@ def _exported_as(args, models: list[Path]) -> bool:
         if args.support is not None and metadata.get("support") != args.support:
             return False
     return True
+
+
+def _imported_as(args, checkpoint: Path) -> bool:
+    """The checkpoint records the SHA-256 of the model ``args`` import as it is now, and their calibration scene."""
+    recorded = load_weights(checkpoint, keys=("source_sha256", "calibration"))
+    if not Path(args.model).is_file() or recorded["source_sha256"] != file_sha256(args.model):
+        return False
+    if recorded["calibration"] is None or args.calibration is None:  # None: the scikit-image photo
+        return recorded["calibration"] is None and args.calibration is None
+    return _same_path(recorded["calibration"], args.calibration)
 
 
 def _refiner_made_as(args, model: Path) -> bool:

@@ -20,6 +20,7 @@ from onnx import numpy_helper
 
 from cvmrdesc.files import atomic_file, check_output
 from cvmrdesc.runtime import DescriptorSession
+from train.checkpoint import file_sha256
 from train.export import calibration_patches
 from train.losses import DEFAULT_LOSS
 from train.model import MRDescNet, from_architecture
@@ -119,5 +120,8 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
         source = f"{args.model.name} {info.version}"
         # the patch geometry where a trained checkpoint has it, so a re-export and a resumed run read it there
         geometry = {"support": info.support, "max_anisotropy": info.max_anisotropy}
-        torch.save({"model": net.state_dict(), "config": config, **geometry, "source": source}, partial)
+        # what the recipe runner checks a finished import-onnx stage by (train.__main__.stage_complete)
+        calibration = str(args.calibration.resolve()) if args.calibration else None
+        made_from = {"source_sha256": file_sha256(args.model), "calibration": calibration}
+        torch.save({"model": net.state_dict(), "config": config, **geometry, "source": source, **made_from}, partial)
     print(f"wrote {args.out}: MRDesc {info.version} with rebuilt batch norms, {len(patches)} calibration patches")

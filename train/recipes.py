@@ -8,8 +8,8 @@ stage resumes from its ``last.pt``); ``--dry-run`` prints it. ``DATA`` is the sh
 and its stages as written here, with the placeholders ``{data}`` and ``{work}`` (no machine's paths).
 
 The chains are those docs/MODEL.md describes (0.2.0 from scratch, 0.3.0 and 0.4.0 fine-tunes of their
-predecessors, 0.5.0 from scratch again, 0.5.1 its export run at one affine shape iteration, the fast
-network distilled from 0.5.0, and the geometry refiner).
+predecessors, 0.5.0 from scratch again, 0.5.1 its export run at one affine shape iteration, 0.5.2 0.5.1
+fine-tuned on both cuts of its keypoints, the fast network distilled from 0.5.0, and the geometry refiner).
 A rerun matches them in recipe and data, not bit for bit: 0.2.0's validation predates the tilt in
 ``train.training.VALIDATION_WARP`` and its run was stopped and resumed a few times; 0.5.0's run trained
 its first 30.5 minutes under a 600-minute cosine budget, then resumed under this 120-minute one. 0.4.0
@@ -18,7 +18,8 @@ chains need separate ``WORK`` folders (a build refuses an existing scene).
 A stage is complete when its outputs exist and record that they were made by the stage as written now:
 a scene's ``scene.json`` its build options, a run's ``result.json`` its whole training config, the
 three models the recipe's name and the SHA-256 of the checkpoint they were exported from, a refiner its
-training options, ``--init`` checkpoint's SHA-256 and recipe.
+training options, ``--init`` checkpoint's SHA-256 and recipe, an imported checkpoint the SHA-256 of its
+model and its calibration scene.
 It describes the chains; ``train.__main__`` checks and runs them.
 """
 
@@ -105,10 +106,18 @@ def photo_scene(name: str, options: str = "") -> Stage:
     return Stage(command, (_scene(name) + "/scene.json",))
 
 
-def recut(name: str, suffix: str, options: str) -> Stage:
-    """Scene ``name`` cut again (no SfM) as ``name + suffix``."""
-    command = ("recut", _scene(name), "--out", _scene(name + suffix), *shlex.split(options))
-    return Stage(command, (_scene(name + suffix) + "/scene.json",))
+def recut(name: str, out: str, options: str) -> Stage:
+    """Scene ``name`` cut again (no SfM) as scene ``out``."""
+    command = ("recut", _scene(name), "--out", _scene(out), *shlex.split(options))
+    return Stage(command, (_scene(out) + "/scene.json",))
+
+
+def import_onnx(name: str, out: str, calibration: str) -> Stage:
+    """Recipe ``name``'s exported fp32 model as a trainable checkpoint ``WORK/runs/OUT.pt`` (its batch norms
+    rebuilt from scene ``calibration``'s patches: :mod:`train.onnx_import`)."""
+    checkpoint = "{work}/runs/" + out + ".pt"
+    model = "{work}/models/" + name + "/mrdesc.onnx"
+    return Stage(("import-onnx", model, "--out", checkpoint, "--calibration", _scene(calibration)), (checkpoint,))
 
 
 def training(run: str, scenes: list[str], validation: str, options: str) -> Stage:
@@ -152,7 +161,7 @@ TRAIN_030 = (
 )
 PHOTOS_TILT_AA3 = photo_scene("photos-tilt-aa3", "--max-tilt 2.5 --max-anisotropy 3 --processes 2")
 SCENES_040 = (
-    *(recut(name, "-aa3", "--max-anisotropy 3") for name in (*MULTIVIEW, VALIDATION)),
+    *(recut(name, name + "-aa3", "--max-anisotropy 3") for name in (*MULTIVIEW, VALIDATION)),
     PHOTOS_TILT_AA3,
 )
 TRAIN_040 = (
@@ -187,6 +196,44 @@ TRAIN_050 = training(
 )
 
 EXPORT_050 = export("mrdesc-0.5.0", "triplet-scratch", "photos-tilt-aa3")
+# 0.5.1: the same run exported to take one Baumberg iteration, chosen on validation (docs/MODEL.md, "0.5.1")
+EXPORT_051 = export("mrdesc-0.5.1", "triplet-scratch", "photos-tilt-aa3", options="--shape-iterations 1")
+
+# 0.5.2: 0.5.1 fine-tuned on one-iteration patches, each drawn from the affine or the square cut of its
+# keypoint (``--other-cuts``; docs/MODEL.md, "Training on square and affine cuts of the same keypoints"),
+# 45 minutes and then 35 more from the first run's best step. The shipped runs started from the packaged
+# 0.5.1 file through import-onnx, so the chain does too rather than from its own checkpoint.
+ONE_ITERATION = "--shape-iterations 1"
+AFFINE_IT1, SQUARE_IT1 = "--max-anisotropy 3 " + ONE_ITERATION, "--max-anisotropy 1 " + ONE_ITERATION
+VALIDATION_052 = "sceaux-cap3-it1"
+SCENES_052 = (
+    photo_scene("photos-tilt-aa3-it1", f"--max-tilt 2.5 {AFFINE_IT1} --processes 2"),
+    photo_scene("photos-tilt-sq", f"--max-tilt 2.5 {SQUARE_IT1} --processes 2"),  # the same keypoints, square
+    *(recut(name + "-aa3", name + "-aa3-it1", AFFINE_IT1) for name in MULTIVIEW_050),
+    *(recut(name + "-aa3", name + "-sq", SQUARE_IT1) for name in MULTIVIEW_050),
+    recut(VALIDATION + "-aa3", VALIDATION_052, AFFINE_IT1),
+)
+TRAINING_SCENES_052 = ["photos-tilt-aa3-it1", *(name + "-aa3-it1" for name in MULTIVIEW_050)]
+BOTH_CUTS = (
+    "--loss triplet --unit-length --in-batch-pairs 1024 --lr 2e-4 --select matching-score --val-pairs 48"
+    f" --threads 2 --epoch-batches 100 {ONE_ITERATION} --other-cuts "
+    + " ".join(_scene(name.replace("-aa3-it1", "-sq")) for name in TRAINING_SCENES_052)
+)
+TRAIN_052 = (
+    import_onnx("mrdesc-0.5.1", "mrdesc-0.5.1", "castle-P30-aa3"),
+    training(
+        "both-cuts",
+        TRAINING_SCENES_052,
+        VALIDATION_052,
+        f"--init {{work}}/runs/mrdesc-0.5.1.pt --minutes 45 {BOTH_CUTS}",
+    ),
+    training(
+        "both-cuts-more",
+        TRAINING_SCENES_052,
+        VALIDATION_052,
+        f"--init {{work}}/runs/both-cuts/best.pt --minutes 35 {BOTH_CUTS}",
+    ),
+)
 
 FAST_NETWORK = "--bank-channels 8 16 32 --head-channels 64 32 --head-kernels 1 1"
 
@@ -277,16 +324,20 @@ RECIPES = {
             (*SCENES_050, TRAIN_050, EXPORT_050),
             "HardNet's triplet loss on unit-length descriptors, 1,024-pair batches, 120 minutes from scratch",
         ),
-        # 0.5.0's network run with one Baumberg iteration, chosen on validation (docs/MODEL.md, "0.5.1")
         Recipe(
             "mrdesc-0.5.1",
             "0.5.1",
-            (
-                *SCENES_050,
-                TRAIN_050,
-                export("mrdesc-0.5.1", "triplet-scratch", "photos-tilt-aa3", options="--shape-iterations 1"),
-            ),
+            (*SCENES_050, TRAIN_050, EXPORT_051),
             "0.5.0's network, run with one affine shape iteration instead of three",
+        ),
+        Recipe(
+            "mrdesc-0.5.2",
+            "0.5.2",
+            (
+                *(*SCENES_050, TRAIN_050, EXPORT_051, *SCENES_052, *TRAIN_052),
+                export("mrdesc-0.5.2", "both-cuts-more", "castle-P30-aa3-it1"),
+            ),
+            "0.5.1 fine-tuned 45 + 35 minutes on one-iteration patches, each from the affine or the square cut",
         ),
         # a third of 0.5.0's multiply-adds (a bank of 8, 16 and 32 channels, a 1x1 head of 64 and 32); the
         # shipped fast models distilled the packaged 0.5.0 model, a rebuild distils its own

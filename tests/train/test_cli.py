@@ -347,6 +347,32 @@ def test_a_photo_scene_built_by_its_stage_is_complete_and_one_of_other_options_i
     assert stage_complete(stage, data, work)
 
 
+def test_recipe_import_stage_is_done_only_for_the_model_and_calibration_it_names(tmp_path):
+    import torch
+
+    from train.checkpoint import file_sha256
+
+    stage = next(s for s in RECIPES["mrdesc-0.5.2"].stages if s.command[0] == "import-onnx")
+    data, work = tmp_path / "data", tmp_path / "work"
+    model = _write_stage_input(stage, "import-onnx", data, work, b"an exported model")
+    calibration = Path(stage.argv(data, work)[stage.command.index("--calibration") + 1])
+    checkpoint = Path(stage.outputs[0].format(data=data, work=work))
+    checkpoint.parent.mkdir(parents=True)
+
+    def write(scene: Path | None) -> None:
+        torch.save({"source_sha256": file_sha256(model), "calibration": scene and str(scene)}, checkpoint)
+
+    write(calibration)
+    assert stage_complete(stage, data, work)
+    write(tmp_path / "another-scene")
+    assert not stage_complete(stage, data, work)
+    write(None)  # calibrated on the scikit-image photo
+    assert not stage_complete(stage, data, work)
+    write(calibration)
+    model.write_bytes(b"the model exported again")
+    assert not stage_complete(stage, data, work)
+
+
 def test_recipe_refiner_stage_is_done_only_when_its_model_records_the_stage(tmp_path):
     from train.checkpoint import file_sha256
     from train.export import _write_metadata

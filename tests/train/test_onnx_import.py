@@ -5,11 +5,12 @@ import pytest
 import torch
 
 from cvmrdesc.runtime import DescriptorSession, default_model_path
-from train.__main__ import main
+from train.__main__ import main, stage_complete
 from train.checkpoint import load_weights
 from train.export import real_patches
 from train.model import MRDescNet
 from train.onnx_import import network_from_onnx
+from train.recipes import Stage
 
 
 def test_rebuilt_network_matches_onnxruntime_and_trains_from_batch_statistics():
@@ -34,6 +35,11 @@ def test_cli_writes_a_checkpoint_for_init_and_refuses_to_replace_it(tmp_path, ca
     with pytest.raises(SystemExit):
         main(["import-onnx", str(default_model_path()), "--out", str(out)])
     assert "--overwrite" in capsys.readouterr().err
+    # a recipe's import stage is done once this file exists, as written from this model
+    stage = Stage(("import-onnx", str(default_model_path()), "--out", str(out)), (str(out),))
+    assert stage_complete(stage, tmp_path, tmp_path)
+    calibrated = Stage((*stage.command, "--calibration", str(tmp_path)), stage.outputs)
+    assert not stage_complete(calibrated, tmp_path, tmp_path)
 
 
 def test_a_unit_length_triplet_model_is_rebuilt_with_its_normalisation_and_loss(tmp_path):
