@@ -87,10 +87,11 @@ class MRDescExtractor:
         backend: ``"onnxruntime"``, or ``"openvino"`` (extra ``cvmrdesc[openvino]``; the same model file;
             with ``precision="auto"`` bfloat16 on CPUs with AMX, see :class:`cvmrdesc.runtime.OpenVINOSession`).
         variant: which shipped network (leave it out with ``model_path``): ``"standard"`` (the most correct
-            matches) or ``"fast"`` (a quarter of the multiply-adds, distilled from it; docs/MODEL.md).
+            matches) or ``"fast"`` (a quarter of the multiply-adds, distilled from 0.5.0; docs/MODEL.md).
         shape_iterations: Baumberg iterations of the affine shape estimate (1 to 10; no effect with
             ``max_anisotropy`` 1); the model's (its metadata) when None: 1 for both shipped networks, chosen on
-            validation (their training patches had 3; docs/MODEL.md, "0.5.1" and "Shape iterations").
+            validation (their training patches had 3, 0.5.2's fine-tune 1; docs/MODEL.md, "0.5.1" and "Shape
+            iterations").
         refine_geometry: correct each keypoint's angle and size with the learned geometry refiner
             (:class:`cvmrdesc.refiner.GeometryRefiner`) before describing it; compute() then returns the
             refined keypoints. More correct matches across wide baselines (docs/MODEL.md, "Geometry

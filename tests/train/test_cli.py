@@ -354,7 +354,7 @@ def test_recipe_import_stage_is_done_only_for_the_model_and_calibration_it_names
 
     stage = next(s for s in RECIPES["mrdesc-0.5.2"].stages if s.command[0] == "import-onnx")
     data, work = tmp_path / "data", tmp_path / "work"
-    model = _write_stage_input(stage, "import-onnx", data, work, b"an exported model")
+    model = _write_stage_input(stage, "import-onnx", data, work, b"an exported model")  # its one positional
     calibration = Path(stage.argv(data, work)[stage.command.index("--calibration") + 1])
     checkpoint = Path(stage.outputs[0].format(data=data, work=work))
     checkpoint.parent.mkdir(parents=True)
@@ -370,6 +370,8 @@ def test_recipe_import_stage_is_done_only_for_the_model_and_calibration_it_names
     assert not stage_complete(stage, data, work)
     write(calibration)
     model.write_bytes(b"the model exported again")
+    assert not stage_complete(stage, data, work)
+    torch.save({"model": {}, "config": {}}, checkpoint)  # imported before checkpoints recorded their model
     assert not stage_complete(stage, data, work)
 
 
