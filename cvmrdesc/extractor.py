@@ -44,8 +44,8 @@ class MRDescExtractor:
 
     A drop-in for ``cv2.SIFT_create().compute``: ``compute(image, keypoints)`` returns the keypoints
     it was given, unchanged and in order (with ``refine_geometry``, the same points with refined angles and
-    sizes), and an (N, 128) float32 matrix whose row i describes keypoint i, to be matched with
-    ``cv2.NORM_L2`` (``cv2.BFMatcher``, FLANN).
+    sizes), and an (N, 128) float32 matrix (256 wide with ``two_regions``) whose row i describes keypoint i,
+    to be matched with ``cv2.NORM_L2`` (``cv2.BFMatcher``, FLANN).
 
     Each keypoint's support region is a square of side ``support * kp.size`` pixels centred on
     ``kp.pt`` and turned by ``kp.angle``, first stretched to the region's affine shape when
@@ -97,6 +97,12 @@ class MRDescExtractor:
             refined keypoints. More correct matches across wide baselines (docs/MODEL.md, "Geometry
             refiner"), for a second, smaller network per keypoint. Needs ``oriented`` and no ``fixed_size``.
         refiner_path: the refiner's ONNX file with ``refine_geometry``; the shipped one when None.
+        two_regions: describe each keypoint's affine region and its square region (the same keypoint without
+            the shape normalisation), side by side: (N, 256) rows, each half scaled by 1/sqrt(2) so rows
+            stay unit length, matched with ``cv2.NORM_L2`` as usual (the distance is the root of the two
+            squared distances, halved). Twice compute()'s time; on sceaux-castle's validation pairs the FPR95 of
+            0.5.2 falls from 3.24% to 2.92% (docs/MODEL.md, "Two regions a keypoint"). Needs affine regions
+            (``max_anisotropy`` > 1); a row is zero where the square region shows none of the image.
 
     Raises:
         TypeError, ValueError: an option of the wrong type or out of range (the message names it);
@@ -120,6 +126,7 @@ class MRDescExtractor:
         shape_iterations: int | None = None,
         refine_geometry: bool = False,
         refiner_path: str | Path | None = None,
+        two_regions: bool = False,
     ):
         if batch_size is not None:
             batch_size = check_integer("batch_size", batch_size, minimum=1)
@@ -158,6 +165,9 @@ class MRDescExtractor:
         self.patch_size = info.patch_size
         self.detector = detector if detector is not None else cv2.SIFT_create()
         self.refiner = self._geometry_refiner(refine_geometry, refiner_path)
+        self.two_regions = check_flag("two_regions", two_regions)
+        if self.two_regions and self.max_anisotropy == 1:
+            raise ValueError("two_regions adds the square region to the affine one: it needs max_anisotropy > 1")
         self._pool: tuple[ThreadPoolExecutor, int] | None = None  # and the process it was started in
 
     def _geometry_refiner(self, refine_geometry: bool, refiner_path: str | Path | None) -> GeometryRefiner | None:
@@ -200,7 +210,7 @@ class MRDescExtractor:
         return self._session.providers
 
     def descriptorSize(self) -> int:
-        return self._session.info.descriptor_size
+        return self._session.info.descriptor_size * (2 if self.two_regions else 1)
 
     def descriptorType(self) -> int:
         return cv2.CV_32F
@@ -232,12 +242,13 @@ class MRDescExtractor:
             image: (H, W), (H, W, 1), (H, W, 3) BGR or (H, W, 4) BGRA; uint8, uint16 or float32 (any
                 intensity scale, see :func:`cvmrdesc.patches.to_gray_float`).
             keypoints: sequence of ``cv2.KeyPoint`` (pt and size in pixels, angle in degrees, -1 = none).
-            descriptors: optional output buffer, used when it is a C-contiguous float32 (N, 128) array.
+            descriptors: optional output buffer, used when it is a C-contiguous float32 (N, D) array
+                (D = :meth:`descriptorSize`: 128, or 256 with ``two_regions``).
 
         Returns:
             ``(keypoints, descriptors)``: the same keypoints as a tuple (with ``refine_geometry``, new ones at
-            the same points with the refined size and angle, where the region shows the image), and (N, 128)
-            float32 C-contiguous descriptors, row i for keypoint i ((0, 128) for no keypoints, as SIFT returns).
+            the same points with the refined size and angle, where the region shows the image), and (N, D)
+            float32 C-contiguous descriptors, row i for keypoint i ((0, D) for no keypoints, as SIFT returns).
 
         Raises:
             TypeError: ``image`` is not a numpy array of a supported dtype, or an item is not a cv2.KeyPoint.
@@ -283,6 +294,8 @@ class MRDescExtractor:
         """
         if self.refiner is None:
             raise ValueError("compute_hypotheses needs refine_geometry=True: its second geometry is the refined one")
+        if self.two_regions:
+            raise ValueError("compute_hypotheses describes affine regions only: make the extractor without two_regions")
         tilts = check_integer("tilts", tilts, minimum=0)
         tilt = check_real("tilt", tilt, "> 1", lambda v: v > 1)
         if tilts and self.max_anisotropy == 1:
@@ -324,7 +337,8 @@ class MRDescExtractor:
         sampler = self.patch_sampler(gray)
         refiner = self.refiner
         refiner_sampler = refiner.sampler(gray) if refiner is not None else None
-        shown = sampler.describable(geometry)
+        cap = 1.0 if self.two_regions else None  # a pair of regions shows the image where its square one does
+        shown = sampler.describable(geometry, cap)
         out[~shown] = 0.0  # regions that show none of the image: SIFT's zero rows, 1 from every unit-length one
         rows = np.flatnonzero(shown)
         # chunks of near-equal sizes, up to CHUNK_KEYPOINTS, at least one per worker where there are enough
@@ -338,9 +352,7 @@ class MRDescExtractor:
         def describe_rows(into: np.ndarray, chunk: np.ndarray, shapes: np.ndarray) -> None:
             for start in range(0, len(chunk), sampled):
                 part = slice(start, start + sampled)
-                into[chunk[part]] = self._session.run_batched(
-                    sampler(geometry[chunk[part]], shapes[part]), self.batch_size
-                )
+                into[chunk[part]] = self._describe_regions(sampler, geometry[chunk[part]], shapes[part])
 
         def describe(chunk: np.ndarray) -> None:
             shapes = sampler.affine_shapes(geometry[chunk])  # each row on its own: any chunking gives the same
@@ -350,7 +362,7 @@ class MRDescExtractor:
                 # the shapes are kept: estimating them again at the refined sizes doubles their cost, for 0.0013
                 # of validation matching score (docs/MODEL.md, "Geometry refiner")
                 geometry[chunk] = refiner.refine(refiner_sampler, geometry[chunk], shapes)
-                shown[chunk] = kept = sampler.describable(geometry[chunk])  # a shrunk region may show nothing
+                shown[chunk] = kept = sampler.describable(geometry[chunk], cap)  # a shrunk region may show nothing
                 out[chunk[~kept]] = 0.0
                 chunk, shapes = chunk[kept], shapes[kept]
             describe_rows(out, chunk, shapes)
@@ -369,6 +381,16 @@ class MRDescExtractor:
                 for k, g, ok in zip(keypoints, geometry, shown)
             )
         return keypoints, out, given, tilted
+
+    def _describe_regions(self, sampler: PatchSampler, geometry: np.ndarray, shapes: np.ndarray) -> np.ndarray:
+        """(N, D) descriptors of the regions of ``geometry`` (N, 4) and affine ``shapes`` (N, 2, 2); with
+        :attr:`two_regions` the square regions' beside them (identity shapes), both halves scaled by 1/sqrt(2)."""
+        described = self._session.run_batched(sampler(geometry, shapes), self.batch_size)
+        if not self.two_regions:
+            return described
+        square = sampler(geometry, np.broadcast_to(np.eye(2), shapes.shape))
+        both = np.concatenate([described, self._session.run_batched(square, self.batch_size)], axis=1)
+        return both * np.float32(np.sqrt(0.5))
 
     def _run_chunks(self, describe: Callable[[np.ndarray], None], chunks: list[np.ndarray]) -> None:
         """``describe`` every chunk on the thread pool. After a chunk's error (or an interrupt of the wait) the

@@ -260,7 +260,7 @@ class PatchSampler:
         self._levels_lock = threading.Lock()
         self._max_level = max(0, int(np.log2(max(1, min(gray.shape) // 8))))
 
-    def describable(self, geometry: np.ndarray) -> np.ndarray:
+    def describable(self, geometry: np.ndarray, max_anisotropy: float | None = None) -> np.ndarray:
         """Which keypoints have a support region that shows the image.
 
         A region shows nothing of the image when its circumscribed circle (the square's, stretched by
@@ -270,6 +270,8 @@ class PatchSampler:
 
         Args:
             geometry: (N, 4) float: x, y, size, angle per keypoint.
+            max_anisotropy: the axis-ratio cap of the regions to check, the sampler's when None (1: the
+                square regions, which show the image less often than affine ones).
 
         Returns:
             (N,) bool.
@@ -277,7 +279,8 @@ class PatchSampler:
         geometry = np.asarray(geometry, np.float64).reshape(-1, 4)
         height, width = self._levels[0].shape
         x, y, size = geometry[:, 0], geometry[:, 1], geometry[:, 2]
-        radius = self.support * size / 2 * np.sqrt(2 * self.max_anisotropy)
+        cap = self.max_anisotropy if max_anisotropy is None else max_anisotropy
+        radius = self.support * size / 2 * np.sqrt(2 * cap)
         dx = np.maximum(np.maximum(-0.5 - x, x - (width - 0.5)), 0.0)
         dy = np.maximum(np.maximum(-0.5 - y, y - (height - 0.5)), 0.0)
         meets = np.hypot(dx, dy) <= radius

@@ -107,3 +107,48 @@ def test_fpr95_is_a_rate_and_ignores_monotonic_rescaling(rows):
     fpr = fpr_at_recall(distances, matching)
     assert 0.0 <= fpr <= 1.0
     assert fpr_at_recall(3 * distances + 7, matching) == fpr
+
+
+def _ps_scene(folder, patches: np.ndarray, flip_labels: bool = False) -> None:
+    """A PS scene of ``patches`` in pairs (2i, 2i + 1) of one point, with as many non-matching test pairs."""
+    from train.data.ps import PSScene, write_ps
+
+    count = len(patches) // 2
+    info = np.c_[np.arange(2 * count) // 2, np.zeros((2 * count, 5))]
+    matches = np.c_[2 * np.arange(count), 2 * np.arange(count) + 1]
+    negatives = np.c_[2 * np.arange(count), 2 * ((np.arange(count) + 3) % count) + 1]
+    test_pairs = np.r_[np.c_[matches, np.ones(count, int)], np.c_[negatives, np.zeros(count, int)]]
+    if flip_labels:
+        test_pairs[:, 2] = 1 - test_pairs[:, 2]
+    write_ps(folder, PSScene(patches, info, matches, test_pairs))
+
+
+def test_pairs_cli_scores_two_cuts_side_by_side(tmp_path, capsys):
+    import json
+
+    from skimage import data as skdata
+
+    from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
+    from tests.helpers import train_command
+    from train.data.ps import to_uint8
+
+    gray = cv2.cvtColor(skdata.astronaut(), cv2.COLOR_RGB2GRAY)
+    geometry = keypoint_geometry(cv2.SIFT_create(40).detect(gray, None))[:40]
+    geometry = np.repeat(geometry, 2, axis=0)
+    geometry[1::2, 3] += 5  # each point's second view turned a little
+    sampler = PatchSampler(to_gray_float(gray), 9, max_anisotropy=3)
+    _ps_scene(tmp_path / "affine", to_uint8(sampler(geometry)))
+    _ps_scene(tmp_path / "same", to_uint8(sampler(geometry)))
+    out = tmp_path / "o"
+    train_command(
+        ["evaluate", "pairs", str(tmp_path / "affine"), "--other-cut", str(tmp_path / "same")]
+        + ["--descriptors", "mrdesc", "--out", str(out)]
+    )
+    fpr95 = json.loads((out / "results.json").read_text())["fpr95"]
+    # two identical halves, each scaled by 1/sqrt(2): the same distances, so the same rate
+    assert set(fpr95) == {"mrdesc", "mrdesc+same"} and fpr95["mrdesc+same"] == pytest.approx(fpr95["mrdesc"])
+    assert "| mrdesc+same |" in capsys.readouterr().out
+    _ps_scene(tmp_path / "other", to_uint8(sampler(geometry)), flip_labels=True)  # not a recut of the scene
+    with pytest.raises(SystemExit):
+        train_command(["evaluate", "pairs", str(tmp_path / "affine"), "--other-cut", str(tmp_path / "other")])
+    assert "--other-cut" in capsys.readouterr().err

@@ -465,3 +465,39 @@ def test_each_network_cuts_patches_with_its_own_shape_iterations(photo):
         patches = PatchSampler(gray, 9.0, max_anisotropy=3.0, shape_iterations=iterations)(geometry)
         np.testing.assert_allclose(extractor.compute(photo, keypoints)[1], fast.session.run(patches), atol=1e-5)
     assert np.abs(three.compute(photo, keypoints)[1] - fast.compute(photo, keypoints)[1]).max() > 1e-3
+
+
+def test_two_regions_put_the_affine_and_the_square_descriptors_side_by_side(photo):
+    keypoints = sift_keypoints(photo, 300)
+    both = MRDescExtractor.create(precision="fp32", two_regions=True)
+    _, rows = both.compute(photo, keypoints)
+    _, affine = MRDescExtractor.create(precision="fp32").compute(photo, keypoints)
+    _, square = MRDescExtractor.create(precision="fp32", max_anisotropy=1).compute(photo, keypoints)
+    assert both.descriptorSize() == rows.shape[1] == 256 and rows.dtype == np.float32
+    np.testing.assert_allclose(rows * np.sqrt(2), np.concatenate([affine, square], axis=1), atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(rows, axis=1), 1.0, atol=1e-5)  # still unit length
+    H_true = warp_about_centre(photo.shape, 15, 0.8, 0.3)
+    H, inliers, _ = match_homography(both, photo, cv2.warpPerspective(photo, H_true, photo.shape[::-1]))
+    assert inliers > 50 and corner_error(H, H_true, photo.shape) < 3.0  # BFMatcher and findHomography as ever
+
+
+def test_two_regions_give_a_zero_row_where_the_square_region_shows_nothing(photo):
+    both = MRDescExtractor.create(precision="fp32", two_regions=True)
+    # 80 px left of the image: its square region's circle (radius 45 sqrt(2) = 64 px) misses it, its affine
+    # one's (cap 3: 45 sqrt(6) = 110 px) meets it
+    outside = cv2.KeyPoint(-80.0, 200.0, 10.0, 0.0)
+    sampler = both.patch_sampler(to_gray_float(photo))
+    geometry = keypoint_geometry([outside])
+    assert sampler.describable(geometry)[0] and not sampler.describable(geometry, max_anisotropy=1)[0]
+    _, rows = both.compute(photo, [outside, *sift_keypoints(photo, 10)])
+    assert not rows[0].any() and rows[1:].any(axis=1).all()
+
+
+def test_two_regions_need_affine_regions_and_plain_compute():
+    with pytest.raises(ValueError, match="max_anisotropy"):
+        MRDescExtractor.create(two_regions=True, max_anisotropy=1)
+    with pytest.raises(TypeError, match="two_regions"):
+        MRDescExtractor.create(two_regions="yes")
+    refining = MRDescExtractor.create(two_regions=True, refine_geometry=True)
+    with pytest.raises(ValueError, match="two_regions"):
+        refining.compute_hypotheses(np.zeros((64, 64), np.uint8), [])

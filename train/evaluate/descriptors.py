@@ -146,6 +146,7 @@ def _extractor(
     options: dict,
     refine_geometry: bool = False,
     refiner_path: str | None = None,
+    two_regions: bool = False,
 ) -> MRDescExtractor:
     """An MRDesc extractor at a fixed ``precision``, whatever the providers, so figures do not depend on the
     machine (int8 unfused where its fused kernels saturate), with the :data:`PATCH_OPTIONS` of ``options``."""
@@ -158,6 +159,7 @@ def _extractor(
             variant=variant,
             refine_geometry=refine_geometry,
             refiner_path=refiner_path,
+            two_regions=two_regions,
             **_patch_options(options),
         )
 
@@ -165,6 +167,12 @@ def _extractor(
 @register("mrdesc")
 def mrdesc(model_path: str | None = None, variant: str = "standard", **options) -> Describe:
     return _compute(_extractor("fp32", model_path, variant, options))
+
+
+@register("mrdesc-two-regions")
+def mrdesc_two_regions(model_path: str | None = None, **options) -> Describe:
+    """``mrdesc`` with ``two_regions=True``: each keypoint's affine and square regions, (N, 256)."""
+    return _compute(_extractor("fp32", model_path, "standard", options, two_regions=True))
 
 
 @register("mrdesc-refined")

@@ -87,6 +87,19 @@ def read_ps_pairs(folder: str | Path) -> PatchPairs:
     return PatchPairs(scene.patches, scene.point_ids, scene.test_pairs[:, :2], scene.test_pairs[:, 2] == 1)
 
 
+def read_other_cut(folder: str | Path, data: PatchPairs) -> PatchPairs:
+    """The test pairs of ``folder``, another cut of ``data``'s scene: the same points, pairs and labels.
+
+    Raises:
+        ValueError: they differ (naming ``folder``); or as :func:`read_ps_pairs`.
+    """
+    other = read_ps_pairs(folder)
+    same = len(other.patches) == len(data.patches) and np.array_equal(other.point_ids, data.point_ids)
+    if not (same and np.array_equal(other.pairs, data.pairs) and np.array_equal(other.matching, data.matching)):
+        raise ValueError(f"--other-cut {folder}: its patches or test pairs differ from the scene's: not a recut of it")
+    return other
+
+
 def plot_roc(curves: dict, results: dict, path: Path) -> None:
     """ROC curves (log false positive rate), one per descriptor, labelled with its FPR95."""
     import matplotlib
@@ -107,13 +120,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("folder", help="PS scene (patches.npy, test_pairs.txt) or PhotoTour scene (patches*.bmp, info.txt)")
     p.add_argument("--pairs", help="PhotoTour pairs file in the folder, e.g. m50_100000_100000_0.txt")
     p.add_argument("--descriptors", nargs="+", default=["mrdesc", "sift"], choices=sorted(PATCH_REGISTRY))
+    p.add_argument(
+        "--other-cut",
+        help="the PS scene cut another way (train recut): each describer also scored on both cuts, its two "
+        "descriptors of a patch side by side as MRDescExtractor(two_regions=True) describes (row NAME+CUT)",
+    )
     p.add_argument("--out", help="folder for results.json and roc.png (a new one)")
 
 
 def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     """Evaluate as ``args`` say: the pairs, every describer and the output checked before any description."""
     try:
+        if args.pairs and args.other_cut:
+            raise ValueError("--other-cut is for PS scenes; --pairs reads a PhotoTour one")
         data = read_brown(args.folder, args.pairs) if args.pairs else read_ps_pairs(args.folder)
+        other = read_other_cut(args.other_cut, data) if args.other_cut else None
         describers = {
             name: make_patches(name, model_path=args.model, weights_dir=args.weights_dir) for name in args.descriptors
         }
@@ -127,10 +148,15 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     results, curves = {}, {}
     print("| descriptor | FPR95 |\n|---|---|")
     for name, describe in describers.items():
-        distances = pair_distances(describe(np.asarray(data.patches[used])), index[data.pairs])
-        results[name] = fpr_at_recall(distances, data.matching)
-        curves[name] = roc_curve(distances, data.matching)
-        print(f"| {name} | {100 * results[name]:.2f}% |")
+        described = {name: describe(np.asarray(data.patches[used]))}
+        if other is not None:
+            both = np.concatenate([described[name], describe(np.asarray(other.patches[used]))], axis=1)
+            described[f"{name}+{Path(args.other_cut).name}"] = both * np.float32(np.sqrt(0.5))
+        for row, descriptors in described.items():
+            distances = pair_distances(descriptors, index[data.pairs])
+            results[row] = fpr_at_recall(distances, data.matching)
+            curves[row] = roc_curve(distances, data.matching)
+            print(f"| {row} | {100 * results[row]:.2f}% |")
     if args.out:
         with atomic_dir(args.out, args.overwrite) as partial:
             report = {"folder": args.folder, "pairs": args.pairs, "fpr95": results}
