@@ -98,11 +98,13 @@ class MRDescExtractor:
             refiner"), for a second, smaller network per keypoint. Needs ``oriented`` and no ``fixed_size``.
         refiner_path: the refiner's ONNX file with ``refine_geometry``; the shipped one when None.
         two_regions: describe each keypoint's affine region and its square region (the same keypoint without
-            the shape normalisation), side by side: (N, 256) rows, each half scaled by 1/sqrt(2) so rows
-            stay unit length, matched with ``cv2.NORM_L2`` as usual (the distance is the root of the two
-            squared distances, halved). Twice compute()'s time; on sceaux-castle's validation pairs the FPR95 of
-            0.5.2 falls from 3.24% to 2.92% (docs/MODEL.md, "Two regions a keypoint"). Needs affine regions
-            (``max_anisotropy`` > 1); a row is zero where the square region shows none of the image.
+            the shape normalisation), side by side: (N, 256) rows, each half scaled by 1/sqrt(2) (so the
+            shipped models' unit-length descriptors make unit-length rows), matched with ``cv2.NORM_L2`` as
+            usual (the distance is the root of the halved sum of the two squared distances). Each patch is cut
+            and described twice, the affine shapes (and the refiner) once: 1.9-2.0x compute()'s time
+            (measured). On sceaux-castle's validation pairs the FPR95 of 0.5.2 falls from 3.24% to 2.92%
+            (docs/MODEL.md, "Two regions a keypoint"). Needs affine regions (``max_anisotropy`` > 1); a row
+            is zero where the square region shows none of the image.
 
     Raises:
         TypeError, ValueError: an option of the wrong type or out of range (the message names it);
@@ -131,6 +133,7 @@ class MRDescExtractor:
         if batch_size is not None:
             batch_size = check_integer("batch_size", batch_size, minimum=1)
         check_flag("oriented", oriented)
+        check_flag("two_regions", two_regions)
         if fixed_size is not None:
             fixed_size = check_real("fixed_size", fixed_size, "> 0 pixels", lambda v: v > 0)
         if support is not None:
@@ -165,7 +168,7 @@ class MRDescExtractor:
         self.patch_size = info.patch_size
         self.detector = detector if detector is not None else cv2.SIFT_create()
         self.refiner = self._geometry_refiner(refine_geometry, refiner_path)
-        self.two_regions = check_flag("two_regions", two_regions)
+        self.two_regions = two_regions
         if self.two_regions and self.max_anisotropy == 1:
             raise ValueError("two_regions adds the square region to the affine one: it needs max_anisotropy > 1")
         self._pool: tuple[ThreadPoolExecutor, int] | None = None  # and the process it was started in
@@ -292,10 +295,10 @@ class MRDescExtractor:
                 ``max_anisotropy`` 1 (square regions have no affine frame to tilt), or ``tilts`` or ``tilt``
                 out of range; or as :meth:`compute`.
         """
-        if self.refiner is None:
-            raise ValueError("compute_hypotheses needs refine_geometry=True: its second geometry is the refined one")
         if self.two_regions:
             raise ValueError("compute_hypotheses describes affine regions only: make the extractor without two_regions")
+        if self.refiner is None:
+            raise ValueError("compute_hypotheses needs refine_geometry=True: its second geometry is the refined one")
         tilts = check_integer("tilts", tilts, minimum=0)
         tilt = check_real("tilt", tilt, "> 1", lambda v: v > 1)
         if tilts and self.max_anisotropy == 1:
@@ -457,5 +460,6 @@ class MRDescExtractor:
     def __repr__(self) -> str:
         return (
             f"MRDescExtractor(model={self._session.path.name!r}, version={self.model_info.version!r}, "
-            f"support={self.support}, oriented={self.oriented}, providers={self.providers})"
+            f"support={self.support}, oriented={self.oriented}, two_regions={self.two_regions}, "
+            f"providers={self.providers})"
         )

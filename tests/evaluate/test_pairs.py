@@ -4,7 +4,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from train.evaluate.pairs import read_brown
+from train.evaluate.pairs import read_brown, read_ps_pairs
 from train.metrics import fpr_at_recall, pair_distances, roc_curve
 
 
@@ -131,24 +131,29 @@ def test_pairs_cli_scores_two_cuts_side_by_side(tmp_path, capsys):
     from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
     from tests.helpers import train_command
     from train.data.ps import to_uint8
+    from train.evaluate.descriptors import make_patches
 
     gray = cv2.cvtColor(skdata.astronaut(), cv2.COLOR_RGB2GRAY)
-    geometry = keypoint_geometry(cv2.SIFT_create(40).detect(gray, None))[:40]
-    geometry = np.repeat(geometry, 2, axis=0)
-    geometry[1::2, 3] += 5  # each point's second view turned a little
-    sampler = PatchSampler(to_gray_float(gray), 9, max_anisotropy=3)
-    _ps_scene(tmp_path / "affine", to_uint8(sampler(geometry)))
-    _ps_scene(tmp_path / "same", to_uint8(sampler(geometry)))
+    geometry = np.repeat(keypoint_geometry(cv2.SIFT_create(40).detect(gray, None))[:40], 2, axis=0)
+    geometry[1::2, 3] += 25  # each point's second view turned, so that some pairs are hard
+    cuts = {cap: to_uint8(PatchSampler(to_gray_float(gray), 9, max_anisotropy=cap)(geometry)) for cap in (3, 1)}
+    _ps_scene(tmp_path / "affine", cuts[3])
+    _ps_scene(tmp_path / "square", cuts[1])
     out = tmp_path / "o"
     train_command(
-        ["evaluate", "pairs", str(tmp_path / "affine"), "--other-cut", str(tmp_path / "same")]
+        ["evaluate", "pairs", str(tmp_path / "affine"), "--other-cut", str(tmp_path / "square")]
         + ["--descriptors", "mrdesc", "--out", str(out)]
     )
-    fpr95 = json.loads((out / "results.json").read_text())["fpr95"]
-    # two identical halves, each scaled by 1/sqrt(2): the same distances, so the same rate
-    assert set(fpr95) == {"mrdesc", "mrdesc+same"} and fpr95["mrdesc+same"] == pytest.approx(fpr95["mrdesc"])
-    assert "| mrdesc+same |" in capsys.readouterr().out
-    _ps_scene(tmp_path / "other", to_uint8(sampler(geometry)), flip_labels=True)  # not a recut of the scene
-    with pytest.raises(SystemExit):
-        train_command(["evaluate", "pairs", str(tmp_path / "affine"), "--other-cut", str(tmp_path / "other")])
-    assert "--other-cut" in capsys.readouterr().err
+    report = json.loads((out / "results.json").read_text())
+    assert set(report["fpr95"]) == {"mrdesc", "mrdesc+square"} and report["other_cut"] == str(tmp_path / "square")
+    # the same figure from the two cuts' descriptors put side by side here
+    describe, scene = make_patches("mrdesc"), read_ps_pairs(tmp_path / "affine")
+    both = np.concatenate([describe(cuts[3]), describe(cuts[1])], axis=1) / np.sqrt(2)
+    expected = fpr_at_recall(pair_distances(both, scene.pairs), scene.matching)
+    assert report["fpr95"]["mrdesc+square"] == pytest.approx(expected, abs=1e-6)
+    assert "| mrdesc+square |" in capsys.readouterr().out
+    _ps_scene(tmp_path / "other", cuts[1], flip_labels=True)  # not a recut of the scene
+    for argv in (["--other-cut", str(tmp_path / "other")], ["--other-cut", str(tmp_path / "missing")]):
+        with pytest.raises(SystemExit):
+            train_command(["evaluate", "pairs", str(tmp_path / "affine"), *argv])
+        assert "--other-cut" in capsys.readouterr().err

@@ -479,6 +479,22 @@ def test_two_regions_put_the_affine_and_the_square_descriptors_side_by_side(phot
     H_true = warp_about_centre(photo.shape, 15, 0.8, 0.3)
     H, inliers, _ = match_homography(both, photo, cv2.warpPerspective(photo, H_true, photo.shape[::-1]))
     assert inliers > 50 and corner_error(H, H_true, photo.shape) < 3.0  # BFMatcher and findHomography as ever
+    buffer = np.empty((len(keypoints), 256), np.float32)
+    assert both.compute(photo, keypoints, buffer)[1] is buffer and np.array_equal(buffer, rows)
+    assert both.compute(photo, [])[1].shape == (0, 256)
+
+
+def test_two_regions_with_the_refiner_describe_both_regions_at_the_refined_geometry(photo):
+    keypoints = sift_keypoints(photo, 200)
+    refined, rows = MRDescExtractor.create(precision="fp32", two_regions=True, refine_geometry=True).compute(
+        photo, keypoints
+    )
+    _, affine = MRDescExtractor.create(precision="fp32").compute(photo, refined)
+    _, square = MRDescExtractor.create(precision="fp32", max_anisotropy=1).compute(photo, refined)
+    # the refined sizes give new affine shapes here, so the affine halves are close; the square ones equal to
+    # the float32 rounding of the returned keypoints' sizes and angles
+    np.testing.assert_allclose(rows[:, 128:] * np.sqrt(2), square, atol=1e-4)
+    assert np.mean(np.linalg.norm(rows[:, :128] * np.sqrt(2) - affine, axis=1)) < 0.2
 
 
 def test_two_regions_give_a_zero_row_where_the_square_region_shows_nothing(photo):

@@ -91,9 +91,12 @@ def read_other_cut(folder: str | Path, data: PatchPairs) -> PatchPairs:
     """The test pairs of ``folder``, another cut of ``data``'s scene: the same points, pairs and labels.
 
     Raises:
-        ValueError: they differ (naming ``folder``); or as :func:`read_ps_pairs`.
+        ValueError: they differ, or ``folder`` is no readable PS scene with test pairs (naming the option).
     """
-    other = read_ps_pairs(folder)
+    try:
+        other = read_ps_pairs(folder)
+    except (ValueError, OSError) as error:
+        raise ValueError(f"--other-cut: {error}") from None
     same = len(other.patches) == len(data.patches) and np.array_equal(other.point_ids, data.point_ids)
     if not (same and np.array_equal(other.pairs, data.pairs) and np.array_equal(other.matching, data.matching)):
         raise ValueError(f"--other-cut {folder}: its patches or test pairs differ from the scene's: not a recut of it")
@@ -139,7 +142,7 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
             name: make_patches(name, model_path=args.model, weights_dir=args.weights_dir) for name in args.descriptors
         }
         if args.out:
-            check_output(args.out, [args.folder], args.overwrite)
+            check_output(args.out, [args.folder, *filter(None, [args.other_cut])], args.overwrite)
     except (ValueError, OSError) as error:
         p.error(str(error))
     used = np.unique(data.pairs)
@@ -159,6 +162,6 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
             print(f"| {row} | {100 * results[row]:.2f}% |")
     if args.out:
         with atomic_dir(args.out, args.overwrite) as partial:
-            report = {"folder": args.folder, "pairs": args.pairs, "fpr95": results}
+            report = {"folder": args.folder, "pairs": args.pairs, "other_cut": args.other_cut, "fpr95": results}
             (partial / "results.json").write_text(json.dumps(report))
             plot_roc(curves, results, partial / "roc.png")
