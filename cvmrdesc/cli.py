@@ -81,6 +81,13 @@ def _parser() -> argparse.ArgumentParser:
         f"(default {extract_default['hypotheses']})",
     )
     extract.add_argument(
+        "--two-regions",
+        action="store_true",
+        default=None,
+        help="describe each keypoint's affine and square regions side by side (256-D): fewer false matches "
+        f"between patch pairs, for about twice the description (default {extract_default['two_regions']})",
+    )
+    extract.add_argument(
         "--batch-size", type=int, help="patches per inference call (default: the extractor's, 8 on the CPU)"
     )
     match = argparse.ArgumentParser(add_help=False)

@@ -137,11 +137,13 @@ def check_conf(conf: dict) -> None:
     if extract["precision"] not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {extract['precision']!r}")
     check_variant(extract["variant"])
-    for name in ("refine_geometry", "hypotheses"):
+    for name in ("refine_geometry", "hypotheses", "two_regions"):
         if not isinstance(extract[name], bool):
             raise ValueError(f"{name} must be True or False, got {extract[name]!r}")
     if extract["hypotheses"] and not extract["refine_geometry"]:
         raise ValueError("hypotheses needs refine_geometry: its second geometry is the refined one")
+    if extract["hypotheses"] and extract["two_regions"]:
+        raise ValueError("hypotheses describe affine regions only: leave out two_regions with them")
     parse_pairs(match["pairs"])
     if match["ratio"] is not None:
         check_real("ratio", match["ratio"], "in (0, 1]", lambda v: 0 < v <= 1)
@@ -228,6 +230,7 @@ class ImageDescriber:
                 num_threads=self.num_threads,
                 detector=detector,
                 refine_geometry=self.conf["refine_geometry"],
+                two_regions=self.conf["two_regions"],
             )
             versions = _model_versions(self._extractor)
             wanted = {key: self.conf[key] for key in versions}
@@ -252,6 +255,9 @@ def _model_versions(extractor: MRDescExtractor) -> dict[str, str | None]:
     return versions
 
 
+OPT_IN = ("hypotheses", "two_regions")  # extract flags a features file records only when they are on
+
+
 def extraction_config(extract_conf: dict) -> dict:
     """What makes a features file: the extract options with the precision resolved here, and the models."""
     extractor = MRDescExtractor(
@@ -261,12 +267,10 @@ def extraction_config(extract_conf: dict) -> dict:
     )
     return {
         # rows do not depend on the batch size; the model versions name the networks (the refiner's is there
-        # only when it refines) and hypotheses appear only when on, so files written before there were
-        # variants, a refiner or hypotheses resume
-        **{
-            k: v for k, v in extract_conf.items() if k not in ("batch_size", "variant", "refine_geometry", "hypotheses")
-        },
-        **({"hypotheses": True} if extract_conf["hypotheses"] else {}),
+        # only when it refines) and hypotheses and two regions appear only when on, so files written before
+        # there were variants, a refiner, hypotheses or two regions resume
+        **{k: v for k, v in extract_conf.items() if k not in ("batch_size", "variant", "refine_geometry", *OPT_IN)},
+        **{k: True for k in OPT_IN if extract_conf[k]},
         "precision": extractor.session.precision,
         **_model_versions(extractor),
     }

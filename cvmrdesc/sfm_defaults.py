@@ -22,6 +22,9 @@ DEFAULT_CONF = {
         # matched by the nearer (docs/MODEL.md, "0.5.1": the most inlier matches on the Strecha scenes; on
         # sceaux-castle 1.8x the extraction's time and 3.5x the matching's, docs/RESULTS.md)
         "hypotheses": False,
+        # opt-in: each keypoint's affine and square regions side by side, 256-D (MRDescExtractor's two_regions;
+        # docs/MODEL.md, "Two regions a keypoint": FPR95 2.92% against 3.24%, about twice the description's time)
+        "two_regions": False,
     },
     "match": {"pairs": "exhaustive", "ratio": None},
     "reconstruct": {"camera_model": "SIMPLE_RADIAL", "camera_mode": "per_image", "mapper": "incremental", "seed": 0},

@@ -198,6 +198,8 @@ def test_pairs_file(tmp_path):
         ({"extract": {"refine_geometry": "yes"}}, "refine_geometry must be True or False"),
         ({"extract": {"hypotheses": 1}}, "hypotheses must be True or False"),
         ({"extract": {"hypotheses": True}}, "hypotheses needs refine_geometry"),
+        ({"extract": {"two_regions": "yes"}}, "two_regions must be True or False"),
+        ({"extract": {"refine_geometry": True, "hypotheses": True, "two_regions": True}}, "affine regions only"),
         ({"reconstruct": {"camera_model": "FISHY"}}, "camera_model"),
         ({"reconstruct": {"mapper": "magic"}}, "mapper"),
         ({"match": {"ratio": 1.5}}, "ratio"),
@@ -340,6 +342,24 @@ def test_two_geometries_a_keypoint_are_stored_beside_hlocs_descriptors_and_match
     want = mutual_nearest(features[a].hypotheses, features[b].hypotheses)
     np.testing.assert_array_equal(read_matches(tmp_path / "matches.h5", a, b), want)
     assert not np.array_equal(want, mutual_nearest(features[a].descriptors, features[b].descriptors))
+
+
+def test_two_regions_store_256_columns_and_keep_other_files_apart(tmp_path, corner):
+    images, plain = extracted_two_of(corner, tmp_path)
+    conf = {"extract": {**FEW["extract"], "two_regions": True}}
+    with pytest.raises(OutputExistsError, match="other settings"):  # made with affine regions alone
+        sfm.extract(images, plain, conf, progress=False)
+    sfm.extract(images, tmp_path / "two.h5", conf, progress=False)
+    assert json.loads(read_config(tmp_path / "two.h5"))["two_regions"] is True
+    assert "two_regions" not in json.loads(read_config(plain))
+    a, b = sorted(p.name for p in images.iterdir())
+    two, one = read_features(tmp_path / "two.h5", a), read_features(plain, a)
+    np.testing.assert_array_equal(two.keypoints, one.keypoints)
+    assert two.descriptors.shape == (len(one.keypoints), 256)
+    np.testing.assert_allclose(two.descriptors[:, :128] * np.sqrt(2), one.descriptors, atol=1e-5)
+    sfm.match(tmp_path / "two.h5", tmp_path / "matches.h5", progress=False)
+    want = mutual_nearest(two.descriptors, read_features(tmp_path / "two.h5", b).descriptors)
+    np.testing.assert_array_equal(read_matches(tmp_path / "matches.h5", a, b), want)
 
 
 def test_reconstruct_global_single_camera(tmp_path, corner):
