@@ -39,6 +39,12 @@ TILT_DIRECTIONS = 6
 TILT = 2.0
 
 
+def side_by_side(affine: np.ndarray, square: np.ndarray) -> np.ndarray:
+    """(N, D) descriptors of the affine regions and (N, D) of the square ones -> (N, 2D) ``two_regions`` rows,
+    each half scaled by 1/sqrt(2): unit-length halves give unit-length rows."""
+    return np.concatenate([affine, square], axis=1) * np.float32(np.sqrt(0.5))
+
+
 class MRDescExtractor:
     """Describe OpenCV keypoints with the multi-resolution descriptor network (Mitra et al.).
 
@@ -168,7 +174,7 @@ class MRDescExtractor:
         self.patch_size = info.patch_size
         self.detector = detector if detector is not None else cv2.SIFT_create()
         self.refiner = self._geometry_refiner(refine_geometry, refiner_path)
-        self.two_regions = two_regions
+        self.two_regions = bool(two_regions)
         if self.two_regions and self.max_anisotropy == 1:
             raise ValueError("two_regions adds the square region to the affine one: it needs max_anisotropy > 1")
         self._pool: tuple[ThreadPoolExecutor, int] | None = None  # and the process it was started in
@@ -387,13 +393,12 @@ class MRDescExtractor:
 
     def _describe_regions(self, sampler: PatchSampler, geometry: np.ndarray, shapes: np.ndarray) -> np.ndarray:
         """(N, D) descriptors of the regions of ``geometry`` (N, 4) and affine ``shapes`` (N, 2, 2); with
-        :attr:`two_regions` the square regions' beside them (identity shapes), both halves scaled by 1/sqrt(2)."""
+        :attr:`two_regions` the square regions' beside them (identity shapes; :func:`side_by_side`)."""
         described = self._session.run_batched(sampler(geometry, shapes), self.batch_size)
         if not self.two_regions:
             return described
         square = sampler(geometry, np.broadcast_to(np.eye(2), shapes.shape))
-        both = np.concatenate([described, self._session.run_batched(square, self.batch_size)], axis=1)
-        return both * np.float32(np.sqrt(0.5))
+        return side_by_side(described, self._session.run_batched(square, self.batch_size))
 
     def _run_chunks(self, describe: Callable[[np.ndarray], None], chunks: list[np.ndarray]) -> None:
         """``describe`` every chunk on the thread pool. After a chunk's error (or an interrupt of the wait) the

@@ -53,8 +53,7 @@ def _bench(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
 def stage_complete(stage: recipes.Stage, data: str | Path, work: str | Path) -> bool:
     """Every output exists and records that it was made by this stage as written now (a scene's build
     options, a run's training config, the models' recipe and checkpoint, an imported checkpoint its model
-    and calibration); outputs that cannot be read
-    count as not made."""
+    and calibration); outputs that cannot be read count as not made."""
     outputs = [Path(out.format(data=data, work=work)) for out in stage.outputs]
     if not all(path.is_file() for path in outputs):
         return False

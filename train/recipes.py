@@ -112,11 +112,11 @@ def recut(name: str, out: str, options: str) -> Stage:
     return Stage(command, (_scene(out) + "/scene.json",))
 
 
-def import_onnx(name: str, out: str, calibration: str) -> Stage:
-    """Recipe ``name``'s exported fp32 model as a trainable checkpoint ``WORK/runs/OUT.pt`` (its batch norms
-    rebuilt from scene ``calibration``'s patches: :mod:`train.onnx_import`)."""
+def import_onnx(exported: Stage, out: str, calibration: str) -> Stage:
+    """The fp32 model of export stage ``exported`` as a trainable checkpoint ``WORK/runs/OUT.pt`` (its batch
+    norms rebuilt from scene ``calibration``'s patches: :mod:`train.onnx_import`)."""
     checkpoint = "{work}/runs/" + out + ".pt"
-    model = "{work}/models/" + name + "/mrdesc.onnx"
+    model = exported.outputs[0]  # the fp32 file, MODEL_SUFFIXES' first
     return Stage(("import-onnx", model, "--out", checkpoint, "--calibration", _scene(calibration)), (checkpoint,))
 
 
@@ -220,7 +220,7 @@ BOTH_CUTS = (
     + " ".join(_scene(name.replace("-aa3-it1", "-sq")) for name in TRAINING_SCENES_052)
 )
 TRAIN_052 = (
-    import_onnx("mrdesc-0.5.1", "mrdesc-0.5.1", "castle-P30-aa3"),
+    import_onnx(EXPORT_051, "mrdesc-0.5.1", "castle-P30-aa3"),
     training(
         "both-cuts",
         TRAINING_SCENES_052,
@@ -334,7 +334,11 @@ RECIPES = {
             "mrdesc-0.5.2",
             "0.5.2",
             (
-                *(*SCENES_050, TRAIN_050, EXPORT_051, *SCENES_052, *TRAIN_052),
+                *SCENES_050,
+                TRAIN_050,
+                EXPORT_051,
+                *SCENES_052,
+                *TRAIN_052,
                 export("mrdesc-0.5.2", "both-cuts-more", "castle-P30-aa3-it1"),
             ),
             "0.5.1 fine-tuned 45 + 35 minutes on one-iteration patches, each from the affine or the square cut",

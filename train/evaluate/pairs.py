@@ -17,6 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from cvmrdesc.extractor import side_by_side
 from cvmrdesc.files import atomic_dir, check_output, read_image
 from train.data.ps import read_ps
 from train.evaluate.descriptors import PATCH_REGISTRY, make_patches
@@ -153,8 +154,8 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     for name, describe in describers.items():
         described = {name: describe(np.asarray(data.patches[used]))}
         if other is not None:
-            both = np.concatenate([described[name], describe(np.asarray(other.patches[used]))], axis=1)
-            described[f"{name}+{Path(args.other_cut).name}"] = both * np.float32(np.sqrt(0.5))
+            square = describe(np.asarray(other.patches[used]))
+            described[f"{name}+{Path(args.other_cut).name}"] = side_by_side(described[name], square)
         for row, descriptors in described.items():
             distances = pair_distances(descriptors, index[data.pairs])
             results[row] = fpr_at_recall(distances, data.matching)
