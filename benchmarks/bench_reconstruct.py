@@ -7,7 +7,8 @@ image (SIMPLE_RADIAL); COLMAP's side is pycolmap's defaults otherwise: its SIFT 
 exhaustive matching with its verification. ``mrdesc-colmap-keypoints`` runs MRDesc on COLMAP's
 keypoints (its detector at its own threshold, on OpenCV's grey image, so the counts differ slightly from
 COLMAP's own run); ``colmap-sift-as-many`` is COLMAP's pipeline with ``cvmrdesc reconstruct``'s cap on
-features (at COLMAP's own threshold); ``mrdesc-fast`` is ``cvmrdesc reconstruct --variant fast``. Prints
+features (at COLMAP's own threshold); ``mrdesc-fast`` is ``cvmrdesc reconstruct --variant fast``,
+``mrdesc-two-regions`` ``cvmrdesc reconstruct --two-regions``. Prints
 keypoints per image, registered images, 3D points, track length, reprojection error and the seconds of
 each stage, with the CPU named.
 """
@@ -66,6 +67,11 @@ def mrdesc_fast(image_dir: Path, out: Path) -> sfm.Summary:
     return sfm.reconstruct(image_dir, out, {"extract": {"variant": "fast"}}, progress=False)[1]
 
 
+def mrdesc_two_regions(image_dir: Path, out: Path) -> sfm.Summary:
+    """``cvmrdesc reconstruct IMAGE_DIR --out OUT --two-regions``: affine and square regions a keypoint, 256-D."""
+    return sfm.reconstruct(image_dir, out, {"extract": {"two_regions": True}}, progress=False)[1]
+
+
 def mrdesc_on_colmaps_keypoints(image_dir: Path, out: Path) -> sfm.Summary:
     """MRDesc on the keypoints of COLMAP's pipeline (its detector at its own threshold): nearly only the
     descriptor differs."""
@@ -90,6 +96,7 @@ def colmap_sift_as_many(image_dir: Path, out: Path) -> sfm.Summary:
 PIPELINES = {
     "mrdesc": mrdesc,
     "mrdesc-fast": mrdesc_fast,
+    "mrdesc-two-regions": mrdesc_two_regions,
     "mrdesc-colmap-keypoints": mrdesc_on_colmaps_keypoints,
     "colmap-sift": colmap_sift,
     "colmap-sift-as-many": colmap_sift_as_many,
@@ -97,6 +104,7 @@ PIPELINES = {
 LABELS = {
     "mrdesc": "MRDesc (cvmrdesc reconstruct)",
     "mrdesc-fast": "MRDesc fast (--variant fast)",
+    "mrdesc-two-regions": "MRDesc two regions (--two-regions)",
     "mrdesc-colmap-keypoints": "MRDesc on COLMAP's keypoints",
     "colmap-sift": "COLMAP SIFT",
     "colmap-sift-as-many": f"COLMAP SIFT, {DEFAULT_CONF['extract']['num_keypoints']:,} features",

@@ -471,12 +471,21 @@ def verified_pairs(database_path: Path) -> tuple[int, int]:
 
 
 def map_images(
-    database_path: Path, image_dir: Path, models_dir: Path, mapper: str = "incremental", seed: int = 0
+    database_path: Path,
+    image_dir: Path,
+    models_dir: Path,
+    mapper: str = "incremental",
+    seed: int = 0,
+    refine_intrinsics: bool = True,
 ) -> pycolmap.Reconstruction:
-    """COLMAP mapping; returns the model with the most registered images (empty if none)."""
+    """COLMAP mapping; returns the model with the most registered images (empty if none). With
+    ``refine_intrinsics`` False, bundle adjustment keeps the database's focal lengths and extra parameters
+    (the principal point is kept either way, COLMAP's default)."""
     if mapper == "incremental":
         options = pycolmap.IncrementalPipelineOptions()
         options.random_seed = seed
+        options.ba_refine_focal_length = options.ba_refine_extra_params = refine_intrinsics
+        options.mapper.abs_pose_refine_focal_length = options.mapper.abs_pose_refine_extra_params = refine_intrinsics
         # multithreaded bundle adjustment sums in a timing-dependent order, which changes which points survive
         options.num_threads = 1
         # the structure-less fallback of pycolmap 4.2.1 re-registered two of lund's images in turn for 13
@@ -487,6 +496,8 @@ def map_images(
         options = pycolmap.GlobalPipelineOptions()
         options.random_seed = seed
         options.num_threads = 1
+        adjustment = options.mapper.bundle_adjustment
+        adjustment.refine_focal_length = adjustment.refine_extra_params = refine_intrinsics
         models = pycolmap.global_mapping(database_path, image_dir, models_dir, options)
     return max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()), default=pycolmap.Reconstruction())
 

@@ -50,11 +50,12 @@ def strecha_text(K: np.ndarray, R: np.ndarray, C: np.ndarray, width: int, height
     return "".join(" ".join(f"{v:.12g}" for v in row) + "\n" for row in rows) + f"{width} {height}\n"
 
 
-def render_corner_scene(folder: Path, num_views: int = 6) -> None:
+def render_corner_scene(folder: Path, num_views: int = 6, principal_point: tuple[float, float] = (320, 240)) -> None:
     """Photographs pasted on the inside of a room corner (walls x=0, y=0, floor z=0, side 4) seen from outside it.
 
     Every camera sits in the positive octant, so each ray meets at most one face: the faces can be warped into
-    the image one by one without occlusion handling. Writes images/NNNN.png and cameras/NNNN.png.camera.
+    the image one by one without occlusion handling. 640 x 480 images, focal length 500 px, ``principal_point``
+    in OpenCV's pixel convention. Writes images/NNNN.png and cameras/NNNN.png.camera.
     """
     (folder / "images").mkdir(parents=True)
     (folder / "cameras").mkdir()
@@ -67,7 +68,7 @@ def render_corner_scene(folder: Path, num_views: int = 6) -> None:
         np.array([[-step, 0, 4], [0, 0, 0], [0, -step, 4]]),
         np.array([[0, step, 0], [step, 0, 0], [0, 0, 0]]),
     ]
-    K = np.array([[500, 0, 320], [0, 500, 240], [0, 0, 1.0]])
+    K = np.array([[500, 0, principal_point[0]], [0, 500, principal_point[1]], [0, 0, 1.0]])
     for k, angle in enumerate(np.radians(np.linspace(25, 65, num_views))):
         centre = np.array([7 * np.cos(angle), 7 * np.sin(angle), 3.0 + 1.5 * (k % 2)])
         R = look_at(centre, np.array([1.5, 1.5, 1.2]))

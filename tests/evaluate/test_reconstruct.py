@@ -1,12 +1,14 @@
 """The reconstruction benchmark: its metrics on constructed cases, the pipeline on a rendered scene and on Strecha."""
 
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
 import pycolmap
 import pytest
 
+from cvmrdesc.sfm import map_images
 from tests.helpers import DATA, look_at, render_corner_scene, strecha_text, train_command, truncated_jpeg
 from train.evaluate.descriptors import make
 from train.evaluate.reconstruct import (
@@ -16,6 +18,7 @@ from train.evaluate.reconstruct import (
     reconstruct,
     reconstruction_statistics,
     rotation_error_deg,
+    shared_intrinsics,
     similarity_alignment,
 )
 
@@ -209,6 +212,58 @@ def test_cli_on_rendered_scene(tmp_path, capsys):
     assert exit_info.value.code == 2 and "--overwrite" in capsys.readouterr().err and stale.is_dir()
     train_command([*command, "--out", str(tmp_path / "out"), "--overwrite"])
     assert not stale.exists() and (tmp_path / "out" / "reconstruct.json").is_file()
+
+
+def test_known_intrinsics_take_out_the_principal_point_bias(tmp_path):
+    # the true principal point 30 and 25 px off the image centre, where COLMAP keeps it when it calibrates
+    render_corner_scene(tmp_path / "corner", principal_point=(290, 215))
+    sift = make("sift")
+    reports = {
+        known: reconstruct(tmp_path / "corner", "sift", sift, 1500, tmp_path / str(known), known_intrinsics=known)
+        for known in (False, True)
+    }
+    assert all(r.num_registered == 6 for r in reports.values())
+    (camera,) = reconstruction_of(tmp_path / "True" / "sift").cameras.values()
+    assert camera.params.tolist() == [500, 500, 290.5, 215.5]  # kept as given, in COLMAP's pixel convention
+    (tmp_path / "global").mkdir()
+    database = tmp_path / "True" / "sift" / "database.db"
+    model = map_images(database, tmp_path / "corner" / "images", tmp_path / "global", "global", refine_intrinsics=False)
+    assert model.num_reg_images() == 6
+    assert [c.params.tolist() for c in model.cameras.values()] == [[500, 500, 290.5, 215.5]]
+    # measured: 3.97 degrees self-calibrated, 0.057 with the true K
+    assert reports[False].rotation_error_mean_deg > 1.0
+    assert reports[True].rotation_error_mean_deg < 0.2
+
+
+def reconstruction_of(work: Path) -> pycolmap.Reconstruction:
+    (model,) = (work / "sparse").iterdir()
+    return pycolmap.Reconstruction(model)
+
+
+def test_shared_intrinsics_refuse_two_cameras():
+    K = np.array([[500, 0, 320], [0, 500, 240], [0, 0, 1.0]])
+    cameras = {
+        name: StrechaCamera(K * [[s], [s], [1]], np.zeros(3), np.eye(3), np.zeros(3), 640, 480)
+        for name, s in (("a", 1), ("b", 2))
+    }
+    assert shared_intrinsics("scene", ["a"], cameras) is cameras["a"].K
+    with pytest.raises(ValueError, match="the K of b differs from a's"):
+        shared_intrinsics("scene", ["a", "b"], cameras)
+
+
+def test_known_intrinsics_need_every_camera(tmp_path, capsys, monkeypatch):
+    import train.evaluate.reconstruct as module
+
+    render_corner_scene(tmp_path / "corner", num_views=3)
+    (tmp_path / "corner" / "cameras" / "0001.png.camera").unlink()
+    monkeypatch.setattr(
+        module, "make_available", lambda *a, **k: pytest.fail("described before the cameras were checked")
+    )
+    command = ["evaluate", "reconstruct", str(tmp_path / "corner"), "--descriptors", "sift", "--known-intrinsics"]
+    with pytest.raises(SystemExit) as exit_info:
+        train_command([*command, "--out", str(tmp_path / "out")])
+    assert exit_info.value.code == 2 and "0001.png.camera" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
 
 
 @pytest.mark.slow

@@ -71,6 +71,7 @@ def sparse_reconstruction(
     camera_model: str = "PINHOLE",
     seed: int = 0,
     camera_mode: pycolmap.CameraMode = pycolmap.CameraMode.SINGLE,
+    intrinsics: np.ndarray | None = None,
 ) -> SparseModel:
     """COLMAP verification and incremental mapping on given keypoints and descriptors
     (:mod:`cvmrdesc.sfm`'s steps).
@@ -79,8 +80,12 @@ def sparse_reconstruction(
     ``camera_model``; putative matches are mutual nearest neighbours under L2. The database and
     sparse models go into ``work``, which must be new or empty. COLMAP's points2D of image ``name``
     are ``keypoints[name]`` in order, so a track element's ``point2D_idx`` indexes that list.
-    ``seed`` fixes COLMAP's RANSAC and mapper sampling.
+    ``seed`` fixes COLMAP's RANSAC and mapper sampling. ``intrinsics``, a (3, 3) K in OpenCV's pixel
+    convention (as the keypoints), makes the shared PINHOLE camera known: verification estimates
+    essential matrices with it and mapping keeps it as it is.
     """
+    if intrinsics is not None and (camera_model, camera_mode) != ("PINHOLE", pycolmap.CameraMode.SINGLE):
+        raise ValueError(f"known intrinsics need one shared PINHOLE camera, got {camera_model} {camera_mode}")
     work.mkdir(parents=True, exist_ok=True)
     database_path = work / "database.db"
     start = time.perf_counter()
@@ -88,12 +93,14 @@ def sparse_reconstruction(
     matching_s = time.perf_counter() - start
     points = {name: np.array([k.pt for k in keypoints[name]], np.float32) for name in names}
     write_database(database_path, image_dir, points, matches, camera_model, camera_mode)
+    if intrinsics is not None:
+        set_known_camera(database_path, intrinsics)
     start = time.perf_counter()
     num_verified_pairs, num_inliers = verify(database_path, pairs, seed)
     verification_s = time.perf_counter() - start
     start = time.perf_counter()
     (work / "sparse").mkdir(exist_ok=True)
-    largest = map_images(database_path, image_dir, work / "sparse", "incremental", seed)
+    largest = map_images(database_path, image_dir, work / "sparse", "incremental", seed, intrinsics is None)
     mapping_s = time.perf_counter() - start
     return SparseModel(
         largest,
@@ -104,6 +111,17 @@ def sparse_reconstruction(
         verification_s,
         mapping_s,
     )
+
+
+def set_known_camera(database_path: Path, K: np.ndarray) -> None:
+    """Give the database's one PINHOLE camera the intrinsics ``K`` ((3, 3), OpenCV's pixel convention),
+    marked as known (COLMAP's prior focal length)."""
+    with pycolmap.Database.open(database_path) as database:
+        (camera,) = database.read_all_cameras()
+        # COLMAP puts the centre of the top-left pixel at (0.5, 0.5), OpenCV at (0, 0)
+        camera.params = [K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5]
+        camera.has_prior_focal_length = True
+        database.update_camera(camera)
 
 
 def readable_images(folder: Path) -> tuple[list[str], dict[str, np.ndarray]]:

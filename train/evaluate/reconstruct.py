@@ -1,7 +1,8 @@
 """3D reconstruction with a descriptor on the Strecha scenes, as in Mitra et al.'s evaluation:
 
 python -m train evaluate reconstruct SCENE_DIR [SCENE_DIR...] --descriptors sift rootsift mrdesc
-    [--keypoints 4000] [--model FILE] [--refiner FILE] [--weights-dir DIR] [--out OUTDIR] [--overwrite]
+    [--keypoints 4000] [--known-intrinsics] [--model FILE] [--refiner FILE] [--weights-dir DIR] [--out OUTDIR]
+    [--overwrite]
 
 Per image: OpenCV SIFT keypoints, the descriptor under test; per image pair (exhaustive): mutual nearest
 neighbours under L2; then COLMAP (pycolmap) geometric verification and incremental mapping with one shared
@@ -12,7 +13,10 @@ length, inlier matches) plus images registered and the camera errors against the
 similarity alignment of the camera centres, and the relative rotation error of every pair of cameras, which
 needs no alignment. The principal point stays at the image centre (COLMAP's default: refining it is
 ill-posed); on fountain-P11 the true one is 8 px away, which alone costs about 0.3 degrees of rotation, so
-rotation errors of that size are the camera model's, not the descriptor's.
+rotation errors of that size are the camera model's, not the descriptor's. ``--known-intrinsics`` takes
+that out: the shared camera gets the ground truth's K (the scene's ``*.camera`` files, read in OpenCV's pixel
+convention, as the keypoints), verification estimates essential matrices and bundle adjustment keeps K fixed,
+so that the camera errors measure the matches alone.
 """
 
 from __future__ import annotations
@@ -235,6 +239,23 @@ def read_scene(scene_dir: str | Path) -> tuple[Path, list[str], dict[str, np.nda
     return image_dir, names, images, ground_truth
 
 
+def shared_intrinsics(scene_dir: str | Path, names: list[str], ground_truth: dict[str, StrechaCamera]) -> np.ndarray:
+    """The (3, 3) K that every image of a scene shares, from its ground-truth cameras.
+
+    Raises:
+        ValueError: an image has no ``*.camera`` file, or two images' K differ (names them).
+    """
+    cameras = Path(scene_dir) / "cameras"
+    missing = [name for name in names if name not in ground_truth]
+    if missing:
+        raise ValueError(f"known intrinsics need a camera for every image: no {cameras / (missing[0] + '.camera')}")
+    K = ground_truth[names[0]].K
+    for name in names[1:]:
+        if not np.allclose(ground_truth[name].K, K, rtol=1e-9, atol=0):
+            raise ValueError(f"known intrinsics need one shared camera: the K of {name} differs from {names[0]}'s")
+    return K
+
+
 def detect_and_describe(
     images: dict[str, np.ndarray], names: list[str], describe: Describe, num_keypoints: int
 ) -> tuple[dict, dict, float, float]:
@@ -258,15 +279,19 @@ def reconstruct(
     num_keypoints: int = 4000,
     work_dir: str | Path | None = None,
     seed: int = 0,
+    known_intrinsics: bool = False,
 ) -> ReconstructionReport:
     """Reconstruct one scene with ``describe`` on OpenCV SIFT keypoints and measure it.
 
     ``describe(image, keypoints)`` gets a grey uint8 image (H, W) and returns an (N, D) float32 array, row i
     for keypoint i. Ground-truth cameras are read from ``scene_dir/cameras/NAME.camera`` where present.
     COLMAP's database and sparse model go into ``work_dir/descriptor`` (a temporary folder if None), which must
-    be new or empty. ``seed`` fixes COLMAP's RANSAC and mapper sampling.
+    be new or empty. ``seed`` fixes COLMAP's RANSAC and mapper sampling. ``known_intrinsics`` gives the shared
+    camera the ground truth's K (:func:`shared_intrinsics`), kept fixed, so that the camera errors measure the
+    matches rather than the self-calibration (the fixed principal point's bias above).
     """
     image_dir, names, images, ground_truth = read_scene(scene_dir)
+    intrinsics = shared_intrinsics(scene_dir, names, ground_truth) if known_intrinsics else None
     with tempfile.TemporaryDirectory() if work_dir is None else contextlib.nullcontext(work_dir) as root:
         keypoints, descriptors, detect_s, describe_s = detect_and_describe(images, names, describe, num_keypoints)
         model = sparse_reconstruction(
@@ -278,6 +303,7 @@ def reconstruct(
             list(combinations(names, 2)),
             "PINHOLE",
             seed,
+            intrinsics=intrinsics,
         )
 
     largest = model.reconstruction
@@ -341,6 +367,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--descriptors", nargs="+", default=["sift", "rootsift", "mrdesc"], choices=sorted(REGISTRY))
     p.add_argument("--keypoints", type=int, default=4000)
     p.add_argument("--out", default="runs/reconstruct", help="new folder for reconstruct.json and work/ (COLMAP files)")
+    p.add_argument(
+        "--known-intrinsics",
+        action="store_true",
+        help="give the shared camera the ground truth's K and keep it fixed (default: self-calibrated)",
+    )
 
 
 def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
@@ -348,7 +379,9 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     and moved into place at the end."""
     try:  # every image and camera, and the output, checked before any description
         for scene in args.scenes:
-            read_scene(scene)
+            _, names, _, ground_truth = read_scene(scene)
+            if args.known_intrinsics:
+                shared_intrinsics(scene, names, ground_truth)
         check_output(args.out, args.scenes, args.overwrite)
     except (ValueError, OSError) as error:
         p.error(str(error))
@@ -360,9 +393,13 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     with atomic_dir(args.out, args.overwrite) as out:
         for scene in args.scenes:
             work = out / "work" / Path(scene).name
-            reports = [reconstruct(scene, name, d, args.keypoints, work) for name, d in describers.items()]
-            print(f"\n### {Path(scene).name} ({args.keypoints} SIFT keypoints)\n\n{markdown_table(reports)}")
+            reports = [
+                reconstruct(scene, name, d, args.keypoints, work, known_intrinsics=args.known_intrinsics)
+                for name, d in describers.items()
+            ]
+            camera = ", ground-truth intrinsics" if args.known_intrinsics else ""
+            print(f"\n### {Path(scene).name} ({args.keypoints} SIFT keypoints{camera})\n\n{markdown_table(reports)}")
             results += [dataclasses.asdict(r) for r in reports]
-        settings = {key: getattr(args, key) for key in ("model", "refiner", *PATCH_OPTIONS)}
+        settings = {key: getattr(args, key) for key in ("model", "refiner", "known_intrinsics", *PATCH_OPTIONS)}
         report = {"scenes": args.scenes, "keypoints": args.keypoints, "settings": settings, "results": results}
         (out / "reconstruct.json").write_text(json.dumps(report, indent=1))
