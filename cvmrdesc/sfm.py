@@ -45,6 +45,8 @@ from cvmrdesc.runtime import MODEL_SUFFIXES, PRECISIONS, check_integer, check_re
 from cvmrdesc.sfm_defaults import DEFAULT_CONF
 
 LOG = logging.getLogger("cvmrdesc.sfm")
+# COLMAP puts the centre of the top-left pixel at (0.5, 0.5), OpenCV at (0, 0): COLMAP = OpenCV + this
+COLMAP_PIXEL_OFFSET = 0.5
 
 
 class ColmapSift:
@@ -88,7 +90,12 @@ class ColmapSift:
             raise ValueError(f"mask is {mask.shape[:2]}, the image {image.shape[:2]}: they must be the same size")
         points, _ = self._extractor.extract_from_uint8_array(np.ascontiguousarray(image))
         keypoints = [
-            cv2.KeyPoint(p.x - 0.5, p.y - 0.5, 2.0 * p.compute_scale(), np.rad2deg(p.compute_orientation()) % 360.0)
+            cv2.KeyPoint(
+                p.x - COLMAP_PIXEL_OFFSET,
+                p.y - COLMAP_PIXEL_OFFSET,
+                2.0 * p.compute_scale(),
+                np.rad2deg(p.compute_orientation()) % 360.0,
+            )
             for p in points
         ]
         if mask is None:
@@ -445,8 +452,7 @@ def write_database(
     with pycolmap.Database.open(database_path) as database:
         image_ids = {image.name: image.image_id for image in database.read_all_images()}
         for name, xy in keypoints.items():
-            # COLMAP puts the centre of the top-left pixel at (0.5, 0.5), OpenCV at (0, 0)
-            database.write_keypoints(image_ids[name], np.asarray(xy, np.float32).reshape(-1, 2) + 0.5)
+            database.write_keypoints(image_ids[name], np.asarray(xy, np.float32).reshape(-1, 2) + COLMAP_PIXEL_OFFSET)
         for (a, b), pair_matches in matches.items():
             database.write_matches(image_ids[a], image_ids[b], np.asarray(pair_matches, np.uint32).reshape(-1, 2))
 

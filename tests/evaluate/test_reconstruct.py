@@ -1,5 +1,6 @@
 """The reconstruction benchmark: its metrics on constructed cases, the pipeline on a rendered scene and on Strecha."""
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -225,8 +226,12 @@ def test_known_intrinsics_take_out_the_principal_point_bias(tmp_path):
     assert all(r.num_registered == 6 for r in reports.values())
     (camera,) = reconstruction_of(tmp_path / "True" / "sift").cameras.values()
     assert camera.params.tolist() == [500, 500, 290.5, 215.5]  # kept as given, in COLMAP's pixel convention
-    (tmp_path / "global").mkdir()
     database = tmp_path / "True" / "sift" / "database.db"
+    with pycolmap.Database.open(database) as db:
+        _, geometries = db.read_two_view_geometries()
+    # a known camera makes the verification estimate essential matrices
+    assert {g.config for g in geometries} == {pycolmap.TwoViewGeometryConfiguration.CALIBRATED}
+    (tmp_path / "global").mkdir()
     model = map_images(database, tmp_path / "corner" / "images", tmp_path / "global", "global", refine_intrinsics=False)
     assert model.num_reg_images() == 6
     assert [c.params.tolist() for c in model.cameras.values()] == [[500, 500, 290.5, 215.5]]
@@ -236,19 +241,31 @@ def test_known_intrinsics_take_out_the_principal_point_bias(tmp_path):
 
 
 def reconstruction_of(work: Path) -> pycolmap.Reconstruction:
+    """The one model that :func:`reconstruct` left in its work folder ``work``."""
     (model,) = (work / "sparse").iterdir()
     return pycolmap.Reconstruction(model)
 
 
-def test_shared_intrinsics_refuse_two_cameras():
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({}, None),
+        ({"K": np.diag([1000.0, 1000, 1])}, "the K of .*b.camera is not a's"),
+        ({"width": 320}, "b.camera is for 320 x 480 px, the image is 640 x 480"),
+        ({"distortion": np.array([0.1, 0, 0])}, "b.camera: known intrinsics need zero distortion and skew"),
+        ({"K": np.array([[500, 1, 320], [0, 500, 240], [0, 0, 1.0]])}, "b.camera: .* zero distortion and skew"),
+    ],
+)
+def test_shared_intrinsics_check_every_camera(change, message):
     K = np.array([[500, 0, 320], [0, 500, 240], [0, 0, 1.0]])
-    cameras = {
-        name: StrechaCamera(K * [[s], [s], [1]], np.zeros(3), np.eye(3), np.zeros(3), 640, 480)
-        for name, s in (("a", 1), ("b", 2))
-    }
-    assert shared_intrinsics("scene", ["a"], cameras) is cameras["a"].K
-    with pytest.raises(ValueError, match="the K of b differs from a's"):
-        shared_intrinsics("scene", ["a", "b"], cameras)
+    camera = StrechaCamera(K, np.zeros(3), np.eye(3), np.zeros(3), 640, 480)
+    cameras = {"a": camera, "b": dataclasses.replace(camera, **change)}
+    images = dict.fromkeys(cameras, np.zeros((480, 640), np.uint8))
+    if message is None:
+        assert shared_intrinsics("scene", images, cameras) is K
+    else:
+        with pytest.raises(ValueError, match=message):
+            shared_intrinsics("scene", images, cameras)
 
 
 def test_known_intrinsics_need_every_camera(tmp_path, capsys, monkeypatch):

@@ -33,7 +33,7 @@ from tqdm import tqdm
 from cvmrdesc.files import ImageReadError, atomic_dir, check_output, list_images, read_image
 from cvmrdesc.matching import mutual_nearest
 from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
-from cvmrdesc.sfm import image_pairs, map_images, verify, write_database
+from cvmrdesc.sfm import COLMAP_PIXEL_OFFSET, image_pairs, map_images, verify, write_database
 from train.data.ps import PSScene, SceneInfo, save_scene, split_tracks, to_uint8, track_pairs
 from train.features import rootsift
 
@@ -100,7 +100,9 @@ def sparse_reconstruction(
     verification_s = time.perf_counter() - start
     start = time.perf_counter()
     (work / "sparse").mkdir(exist_ok=True)
-    largest = map_images(database_path, image_dir, work / "sparse", "incremental", seed, intrinsics is None)
+    largest = map_images(
+        database_path, image_dir, work / "sparse", "incremental", seed, refine_intrinsics=intrinsics is None
+    )
     mapping_s = time.perf_counter() - start
     return SparseModel(
         largest,
@@ -115,11 +117,17 @@ def sparse_reconstruction(
 
 def set_known_camera(database_path: Path, K: np.ndarray) -> None:
     """Give the database's one PINHOLE camera the intrinsics ``K`` ((3, 3), OpenCV's pixel convention),
-    marked as known (COLMAP's prior focal length)."""
+    marked as known (COLMAP's prior focal length, which makes verification estimate essential matrices).
+
+    Raises:
+        ValueError: the database holds another camera model, or more than one camera.
+    """
     with pycolmap.Database.open(database_path) as database:
-        (camera,) = database.read_all_cameras()
-        # COLMAP puts the centre of the top-left pixel at (0.5, 0.5), OpenCV at (0, 0)
-        camera.params = [K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5]
+        cameras = database.read_all_cameras()
+        if len(cameras) != 1 or cameras[0].model != pycolmap.CameraModelId.PINHOLE:
+            raise ValueError(f"{database_path}: known intrinsics need one PINHOLE camera, found {cameras}")
+        (camera,) = cameras
+        camera.params = [K[0, 0], K[1, 1], K[0, 2] + COLMAP_PIXEL_OFFSET, K[1, 2] + COLMAP_PIXEL_OFFSET]
         camera.has_prior_focal_length = True
         database.update_camera(camera)
 

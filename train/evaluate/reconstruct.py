@@ -239,21 +239,34 @@ def read_scene(scene_dir: str | Path) -> tuple[Path, list[str], dict[str, np.nda
     return image_dir, names, images, ground_truth
 
 
-def shared_intrinsics(scene_dir: str | Path, names: list[str], ground_truth: dict[str, StrechaCamera]) -> np.ndarray:
-    """The (3, 3) K that every image of a scene shares, from its ground-truth cameras.
+def shared_intrinsics(
+    scene_dir: str | Path, images: dict[str, np.ndarray], ground_truth: dict[str, StrechaCamera]
+) -> np.ndarray:
+    """The (3, 3) K that every image of a scene shares, from its ground-truth cameras, for a PINHOLE camera.
+
+    Args:
+        scene_dir: the scene folder (its ``cameras/`` are named in errors).
+        images: grey (H, W) images by name, in the scene's order.
+        ground_truth: the cameras of :func:`read_scene`, by image name.
 
     Raises:
-        ValueError: an image has no ``*.camera`` file, or two images' K differ (names them).
+        ValueError: an image has no ``*.camera`` file, or one whose size is not the image's, whose distortion or
+            skew is not zero (PINHOLE has neither), or whose K is not the first image's; names the file.
     """
     cameras = Path(scene_dir) / "cameras"
-    missing = [name for name in names if name not in ground_truth]
-    if missing:
-        raise ValueError(f"known intrinsics need a camera for every image: no {cameras / (missing[0] + '.camera')}")
-    K = ground_truth[names[0]].K
-    for name in names[1:]:
-        if not np.allclose(ground_truth[name].K, K, rtol=1e-9, atol=0):
-            raise ValueError(f"known intrinsics need one shared camera: the K of {name} differs from {names[0]}'s")
-    return K
+    names = list(images)
+    for name in names:
+        path = cameras / f"{name}.camera"
+        if name not in ground_truth:
+            raise ValueError(f"known intrinsics need a camera for every image: no {path}")
+        camera, (height, width) = ground_truth[name], images[name].shape
+        if (camera.width, camera.height) != (width, height):
+            raise ValueError(f"{path} is for {camera.width} x {camera.height} px, the image is {width} x {height}")
+        if camera.distortion.any() or camera.K[0, 1] != 0:
+            raise ValueError(f"{path}: known intrinsics need zero distortion and skew (a PINHOLE camera)")
+        if not np.allclose(camera.K, ground_truth[names[0]].K, rtol=1e-9, atol=0):
+            raise ValueError(f"known intrinsics need one shared camera: the K of {path} is not {names[0]}'s")
+    return ground_truth[names[0]].K
 
 
 def detect_and_describe(
@@ -291,7 +304,7 @@ def reconstruct(
     matches rather than the self-calibration (the fixed principal point's bias above).
     """
     image_dir, names, images, ground_truth = read_scene(scene_dir)
-    intrinsics = shared_intrinsics(scene_dir, names, ground_truth) if known_intrinsics else None
+    intrinsics = shared_intrinsics(scene_dir, images, ground_truth) if known_intrinsics else None
     with tempfile.TemporaryDirectory() if work_dir is None else contextlib.nullcontext(work_dir) as root:
         keypoints, descriptors, detect_s, describe_s = detect_and_describe(images, names, describe, num_keypoints)
         model = sparse_reconstruction(
@@ -379,9 +392,9 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     and moved into place at the end."""
     try:  # every image and camera, and the output, checked before any description
         for scene in args.scenes:
-            _, names, _, ground_truth = read_scene(scene)
+            _, _, images, ground_truth = read_scene(scene)
             if args.known_intrinsics:
-                shared_intrinsics(scene, names, ground_truth)
+                shared_intrinsics(scene, images, ground_truth)
         check_output(args.out, args.scenes, args.overwrite)
     except (ValueError, OSError) as error:
         p.error(str(error))
