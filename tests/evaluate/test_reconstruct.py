@@ -13,6 +13,7 @@ from cvmrdesc.sfm import map_images
 from tests.helpers import DATA, look_at, render_corner_scene, strecha_text, train_command, truncated_jpeg
 from train.evaluate.descriptors import make
 from train.evaluate.reconstruct import (
+    ReconstructionReport,
     StrechaCamera,
     pose_errors,
     read_strecha_camera,
@@ -21,6 +22,7 @@ from train.evaluate.reconstruct import (
     rotation_error_deg,
     shared_intrinsics,
     similarity_alignment,
+    spread_table,
 )
 
 STRECHA = DATA / "eval" / "strecha"
@@ -204,8 +206,8 @@ def test_cli_on_rendered_scene(tmp_path, capsys):
     assert result["mean_reprojection_error_px"] < 1.0
     assert result["rotation_error_median_deg"] < 0.5
     assert result["position_error_median"] < 0.05  # the cameras stand about 7 units from the corner
-    assert (tmp_path / "out" / "work" / "corner" / "sift" / "database.db").is_file()
-    stale = tmp_path / "out" / "work" / "corner" / "sift" / "sparse" / "1"
+    assert (tmp_path / "out" / "work" / "corner" / "sift" / "seed-0" / "database.db").is_file()
+    stale = tmp_path / "out" / "work" / "corner" / "sift" / "seed-0" / "sparse" / "1"
     stale.mkdir()  # as an earlier run could leave: a rerun builds every work folder afresh
     command = ["evaluate", "reconstruct", str(scene), "--descriptors", "sift", "--keypoints", "600"]
     with pytest.raises(SystemExit) as exit_info:  # an existing output is refused without --overwrite
@@ -215,18 +217,55 @@ def test_cli_on_rendered_scene(tmp_path, capsys):
     assert not stale.exists() and (tmp_path / "out" / "reconstruct.json").is_file()
 
 
+def test_seeds_map_one_description_each(tmp_path, capsys, monkeypatch):
+    import train.evaluate.reconstruct as module
+
+    scene = tmp_path / "corner"
+    render_corner_scene(scene, num_views=4)
+    described = []
+    real = module.detect_and_describe
+    monkeypatch.setattr(module, "detect_and_describe", lambda *a: described.append(a[2]) or real(*a))
+    command = ["evaluate", "reconstruct", str(scene), "--descriptors", "sift", "--keypoints", "800"]
+    train_command([*command, "--seeds", "3", "0", "--out", str(tmp_path / "out")])
+    printed = capsys.readouterr().out
+    assert "| metric | sift, seed 3 | sift, seed 0 |" in printed and "Over seeds 3, 0:" in printed
+    assert "| sift | 2 | 4/4 |" in printed
+    report = json.loads((tmp_path / "out" / "reconstruct.json").read_text())
+    assert [r["seed"] for r in report["results"]] == [3, 0] and report["settings"]["seeds"] == [3, 0]
+    assert len(described) == 1  # both seeds map the one description
+    for seed in (3, 0):
+        assert (tmp_path / "out" / "work" / "corner" / "sift" / f"seed-{seed}" / "database.db").is_file()
+    for seeds in (["1", "1"], ["-1"]):
+        with pytest.raises(SystemExit) as exit_info:
+            train_command([*command, "--seeds", *seeds, "--out", str(tmp_path / "again")])
+        assert exit_info.value.code == 2 and "--seeds must be distinct and non-negative" in capsys.readouterr().err
+
+
+def test_spread_table_gives_mean_and_range_over_seeds():
+    def run(descriptor, seed, points, rotation, registered=11):
+        fields = {f.name: None for f in dataclasses.fields(ReconstructionReport)}
+        fields.update(scene="s", descriptor=descriptor, seed=seed, num_images=11, num_registered=registered)
+        fields.update(num_points=points, num_inlier_matches=10 * points, rotation_error_mean_deg=rotation)
+        return ReconstructionReport(**fields)
+
+    table = spread_table([run("sift", 0, 1000, 0.4), run("sift", 1, 1200, 0.5, 10), run("mrdesc", 0, 2000, None)])
+    rows = table.splitlines()
+    assert rows[2] == "| sift | 2 | 10/11 | 1,100 (1,000-1,200) | 11,000 (10,000-12,000) | 0.450 (0.400-0.500) | - |"
+    assert rows[3] == "| mrdesc | 1 | 11/11 | 2,000 (2,000-2,000) | 20,000 (20,000-20,000) | - | - |"
+
+
 def test_known_intrinsics_take_out_the_principal_point_bias(tmp_path):
     # the true principal point 30 and 25 px off the image centre, where COLMAP keeps it when it calibrates
     render_corner_scene(tmp_path / "corner", principal_point=(290, 215))
     sift = make("sift")
     reports = {
-        known: reconstruct(tmp_path / "corner", "sift", sift, 1500, tmp_path / str(known), known_intrinsics=known)
+        known: reconstruct(tmp_path / "corner", "sift", sift, 1500, tmp_path / str(known), known_intrinsics=known)[0]
         for known in (False, True)
     }
     assert all(r.num_registered == 6 for r in reports.values())
-    (camera,) = reconstruction_of(tmp_path / "True" / "sift").cameras.values()
+    (camera,) = reconstruction_of(tmp_path / "True" / "sift" / "seed-0").cameras.values()
     assert camera.params.tolist() == [500, 500, 290.5, 215.5]  # kept as given, in COLMAP's pixel convention
-    database = tmp_path / "True" / "sift" / "database.db"
+    database = tmp_path / "True" / "sift" / "seed-0" / "database.db"
     with pycolmap.Database.open(database) as db:
         _, geometries = db.read_two_view_geometries()
     # a known camera makes the verification estimate essential matrices
@@ -289,7 +328,7 @@ def test_known_intrinsics_need_every_camera(tmp_path, capsys, monkeypatch):
     reason=f"Strecha fountain-P11 not found at {STRECHA} (set CVMRDESC_DATA to the data folder)",
 )
 def test_fountain_sift(tmp_path):
-    report = reconstruct(STRECHA / "fountain-P11", "sift", make("sift"), 4000, tmp_path)
+    (report,) = reconstruct(STRECHA / "fountain-P11", "sift", make("sift"), 4000, tmp_path)
     assert report.num_registered == report.num_images == 11
     assert report.num_points > 2000 and report.mean_reprojection_error_px < 1.0
     # the principal point stays at the image centre, 8 px from the true one: about 0.3 degrees of rotation

@@ -1,8 +1,8 @@
 """3D reconstruction with a descriptor on the Strecha scenes, as in Mitra et al.'s evaluation:
 
 python -m train evaluate reconstruct SCENE_DIR [SCENE_DIR...] --descriptors sift rootsift mrdesc
-    [--keypoints 4000] [--known-intrinsics] [--model FILE] [--refiner FILE] [--weights-dir DIR] [--out OUTDIR]
-    [--overwrite]
+    [--keypoints 4000] [--known-intrinsics] [--seeds 0 1 2 3] [--model FILE] [--refiner FILE] [--weights-dir DIR]
+    [--out OUTDIR] [--overwrite]
 
 Per image: OpenCV SIFT keypoints, the descriptor under test; per image pair (exhaustive): mutual nearest
 neighbours under L2; then COLMAP (pycolmap) geometric verification and incremental mapping with one shared
@@ -16,7 +16,10 @@ ill-posed); on fountain-P11 the true one is 8 px away, which alone costs about 0
 rotation errors of that size are the camera model's, not the descriptor's. ``--known-intrinsics`` takes
 that out: the shared camera gets the ground truth's K (the scene's ``*.camera`` files, read in OpenCV's pixel
 convention, as the keypoints), verification estimates essential matrices and bundle adjustment keeps K fixed,
-so that the camera errors measure the matches alone.
+so that the camera errors measure the matches alone. ``--seeds`` maps every description again with other seeds of
+COLMAP's RANSAC and mapper sampling and adds a table of each descriptor's mean and range over them: the camera
+errors move by up to a tenth of a degree from seed to seed (Herz-Jesus-P8's aligned rotation error spans 0.39 to
+0.48 degrees with SIFT over seeds 0-3), as much as the descriptors differ.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ import dataclasses
 import json
 import tempfile
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from itertools import combinations
 from pathlib import Path
@@ -36,7 +40,7 @@ import numpy as np
 import pycolmap
 
 from cvmrdesc.files import atomic_dir, check_output, list_images, read_image
-from train.data.sfm import sparse_reconstruction
+from train.data.sfm import SparseModel, sparse_reconstruction
 from train.evaluate.descriptors import PATCH_OPTIONS, REGISTRY, Describe, describer_options, make_available
 
 
@@ -185,6 +189,7 @@ class ReconstructionReport:
 
     scene: str
     descriptor: str
+    seed: int
     num_images: int
     num_registered: int
     num_points: int
@@ -291,39 +296,63 @@ def reconstruct(
     describe: Describe,
     num_keypoints: int = 4000,
     work_dir: str | Path | None = None,
-    seed: int = 0,
+    seeds: Sequence[int] = (0,),
     known_intrinsics: bool = False,
-) -> ReconstructionReport:
-    """Reconstruct one scene with ``describe`` on OpenCV SIFT keypoints and measure it.
+) -> list[ReconstructionReport]:
+    """Reconstruct one scene with ``describe`` on OpenCV SIFT keypoints, once per seed, and measure each run.
 
     ``describe(image, keypoints)`` gets a grey uint8 image (H, W) and returns an (N, D) float32 array, row i
-    for keypoint i. Ground-truth cameras are read from ``scene_dir/cameras/NAME.camera`` where present.
-    COLMAP's database and sparse model go into ``work_dir/descriptor`` (a temporary folder if None), which must
-    be new or empty. ``seed`` fixes COLMAP's RANSAC and mapper sampling. ``known_intrinsics`` gives the shared
-    camera the ground truth's K (:func:`shared_intrinsics`), kept fixed, so that the camera errors measure the
-    matches rather than the self-calibration (the fixed principal point's bias above).
+    for keypoint i; every seed maps the same descriptors. Ground-truth cameras are read from
+    ``scene_dir/cameras/NAME.camera`` where present. COLMAP's database and sparse model of each seed go into
+    ``work_dir/descriptor/seed-S`` (a temporary folder if None), which must be new or empty. A seed fixes
+    COLMAP's RANSAC and mapper sampling. ``known_intrinsics`` gives the shared camera the ground truth's K
+    (:func:`shared_intrinsics`), kept fixed, so that the camera errors measure the matches rather than the
+    self-calibration (the fixed principal point's bias above).
+
+    Returns:
+        One report per seed, in the order of ``seeds`` (the detection and description times are the one
+        description's).
     """
     image_dir, names, images, ground_truth = read_scene(scene_dir)
     intrinsics = shared_intrinsics(scene_dir, images, ground_truth) if known_intrinsics else None
+    keypoints, descriptors, detect_s, describe_s = detect_and_describe(images, names, describe, num_keypoints)
+    reports = []
     with tempfile.TemporaryDirectory() if work_dir is None else contextlib.nullcontext(work_dir) as root:
-        keypoints, descriptors, detect_s, describe_s = detect_and_describe(images, names, describe, num_keypoints)
-        model = sparse_reconstruction(
-            image_dir,
-            names,
-            keypoints,
-            descriptors,
-            Path(root) / descriptor,
-            list(combinations(names, 2)),
-            "PINHOLE",
-            seed,
-            intrinsics=intrinsics,
-        )
+        for seed in seeds:
+            work = Path(root) / descriptor / f"seed-{seed}"
+            model = sparse_reconstruction(
+                image_dir,
+                names,
+                keypoints,
+                descriptors,
+                work,
+                list(combinations(names, 2)),
+                "PINHOLE",
+                seed,
+                intrinsics=intrinsics,
+            )
+            reports.append(measure(scene_dir, descriptor, seed, len(names), model, ground_truth, detect_s, describe_s))
+    return reports
 
+
+def measure(
+    scene_dir: str | Path,
+    descriptor: str,
+    seed: int,
+    num_images: int,
+    model: SparseModel,
+    ground_truth: dict[str, StrechaCamera],
+    detect_s: float,
+    describe_s: float,
+) -> ReconstructionReport:
+    """The report of one run: ``model``'s largest reconstruction against the ground truth, its matching and
+    verification counts, and the stage times."""
     largest = model.reconstruction
     return ReconstructionReport(
         scene=Path(scene_dir).name,
         descriptor=descriptor,
-        num_images=len(names),
+        seed=seed,
+        num_images=num_images,
         num_registered=largest.num_reg_images(),
         **reconstruction_statistics(largest),
         **pose_errors(largest, ground_truth),
@@ -367,9 +396,43 @@ def _pair(mean: float | None, median: float | None) -> str:
 
 
 def markdown_table(reports: list[ReconstructionReport]) -> str:
-    """One markdown table for one scene: a row per metric, a column per descriptor."""
-    lines = [f"| metric | {' | '.join(r.descriptor for r in reports)} |", f"|---|{'---|' * len(reports)}"]
+    """One markdown table for one scene: a row per metric, a column per run (descriptor, and seed where the
+    runs have several)."""
+    seeded = len({r.seed for r in reports}) > 1
+    names = [f"{r.descriptor}, seed {r.seed}" if seeded else r.descriptor for r in reports]
+    lines = [f"| metric | {' | '.join(names)} |", f"|---|{'---|' * len(reports)}"]
     lines += [f"| {label} | {' | '.join(cell(r) for r in reports)} |" for label, cell in ROWS]
+    return "\n".join(lines)
+
+
+SPREAD_COLUMNS = (
+    ("3D points", "num_points", 0),
+    ("inlier matches", "num_inlier_matches", 0),
+    ("rotation error mean (deg)", "rotation_error_mean_deg", 3),
+    ("relative rotation error mean (deg)", "relative_rotation_error_mean_deg", 3),
+)
+
+
+def _spread(values: list[float | None], digits: int) -> str:
+    """``mean (least-largest)`` of one figure over a descriptor's seeds; "-" where a run had none."""
+    if any(v is None for v in values):
+        return "-"
+    return f"{np.mean(values):,.{digits}f} ({min(values):,.{digits}f}-{max(values):,.{digits}f})"
+
+
+def spread_table(reports: list[ReconstructionReport]) -> str:
+    """One markdown table for one scene run with several seeds: a row per descriptor, each figure's mean over
+    the seeds with its least and largest value, and the fewest images registered."""
+    descriptors = list(dict.fromkeys(r.descriptor for r in reports))
+    lines = [
+        f"| descriptor | seeds | images registered (fewest) | {' | '.join(label for label, _, _ in SPREAD_COLUMNS)} |",
+        f"|---|---|---|{'---|' * len(SPREAD_COLUMNS)}",
+    ]
+    for name in descriptors:
+        runs = [r for r in reports if r.descriptor == name]
+        cells = [_spread([getattr(r, key) for r in runs], digits) for _, key, digits in SPREAD_COLUMNS]
+        registered = f"{min(r.num_registered for r in runs)}/{runs[0].num_images}"
+        lines.append(f"| {name} | {len(runs)} | {registered} | {' | '.join(cells)} |")
     return "\n".join(lines)
 
 
@@ -385,11 +448,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="give the shared camera the ground truth's K and keep it fixed (default: self-calibrated)",
     )
+    p.add_argument(
+        "--seeds",
+        nargs="+",
+        type=int,
+        default=[0],
+        help="map each description once per seed of COLMAP's sampling, and tabulate the spread (default: 0)",
+    )
 
 
 def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     """Reconstruct every scene with every descriptor; ``OUT`` (its COLMAP work folders too) is built afresh
     and moved into place at the end."""
+    if min(args.seeds) < 0 or len(set(args.seeds)) < len(args.seeds):
+        p.error(f"--seeds must be distinct and non-negative, got {args.seeds}")
     try:  # every image and camera, and the output, checked before any description
         for scene in args.scenes:
             _, _, images, ground_truth = read_scene(scene)
@@ -407,12 +479,17 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
         for scene in args.scenes:
             work = out / "work" / Path(scene).name
             reports = [
-                reconstruct(scene, name, d, args.keypoints, work, known_intrinsics=args.known_intrinsics)
+                report
                 for name, d in describers.items()
+                for report in reconstruct(scene, name, d, args.keypoints, work, args.seeds, args.known_intrinsics)
             ]
             camera = ", ground-truth intrinsics" if args.known_intrinsics else ""
             print(f"\n### {Path(scene).name} ({args.keypoints} SIFT keypoints{camera})\n\n{markdown_table(reports)}")
+            if len(args.seeds) > 1:
+                print(f"\nOver seeds {', '.join(map(str, args.seeds))}:\n\n{spread_table(reports)}")
             results += [dataclasses.asdict(r) for r in reports]
-        settings = {key: getattr(args, key) for key in ("model", "refiner", "known_intrinsics", *PATCH_OPTIONS)}
+        settings = {
+            key: getattr(args, key) for key in ("model", "refiner", "known_intrinsics", "seeds", *PATCH_OPTIONS)
+        }
         report = {"scenes": args.scenes, "keypoints": args.keypoints, "settings": settings, "results": results}
         (out / "reconstruct.json").write_text(json.dumps(report, indent=1))
