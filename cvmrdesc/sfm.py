@@ -508,6 +508,28 @@ def map_images(
     return max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()), default=pycolmap.Reconstruction())
 
 
+def adjust_robustly(
+    reconstruction: pycolmap.Reconstruction, loss_scale_px: float, refine_intrinsics: bool = True
+) -> None:
+    """One more global bundle adjustment of ``reconstruction``, in place, under a Cauchy loss of scale
+    ``loss_scale_px`` pixels on the reprojection errors.
+
+    COLMAP's mapper ends on a least-squares adjustment that weighs every observation within its 4 px filter
+    alike; under the Cauchy loss an observation that reprojects a few times worse than the scale weighs less.
+    The principal point stays where it is; the focal lengths and extra parameters are refined when
+    ``refine_intrinsics``. One thread, so that a run repeats exactly.
+    """
+    check_real("loss_scale_px", loss_scale_px, "> 0", lambda v: v > 0)
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = options.refine_extra_params = refine_intrinsics
+    options.refine_principal_point = False
+    options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    options.ceres.loss_function_scale = loss_scale_px
+    options.ceres.solver_options.num_threads = 1
+    options.print_summary = False
+    pycolmap.bundle_adjustment(reconstruction, options)
+
+
 @dataclass
 class Summary:
     """What a reconstruction gave, and the seconds of each stage."""

@@ -9,13 +9,14 @@ import numpy as np
 import pycolmap
 import pytest
 
-from cvmrdesc.sfm import map_images
+from cvmrdesc.sfm import adjust_robustly, map_images
 from tests.helpers import DATA, look_at, render_corner_scene, strecha_text, train_command, truncated_jpeg
 from train.evaluate.descriptors import make
 from train.evaluate.reconstruct import (
     ReconstructionReport,
     StrechaCamera,
     pose_errors,
+    read_scene,
     read_strecha_camera,
     reconstruct,
     reconstruction_statistics,
@@ -239,6 +240,49 @@ def test_seeds_map_one_description_each(tmp_path, capsys, monkeypatch):
         with pytest.raises(SystemExit) as exit_info:
             train_command([*command, "--seeds", *seeds, "--out", str(tmp_path / "again")])
         assert exit_info.value.code == 2 and "--seeds must be distinct and non-negative" in capsys.readouterr().err
+
+
+def test_robust_adjustment_discounts_displaced_observations(tmp_path):
+    render_corner_scene(tmp_path / "corner")
+    reconstruct(tmp_path / "corner", "sift", make("sift"), 1500, tmp_path, known_intrinsics=True)
+    _, _, _, truth = read_scene(tmp_path / "corner")
+
+    def displaced() -> pycolmap.Reconstruction:
+        """The mapped model with one observation in ten moved 3 px along each axis (the same ones each call)."""
+        rng, model = np.random.default_rng(0), reconstruction_of(tmp_path / "sift" / "seed-0")
+        for image in model.images.values():
+            for point in image.points2D:
+                if point.has_point3D() and rng.random() < 0.1:
+                    point.xy = point.xy + 3.0 * rng.choice([-1, 1], 2)
+        return model
+
+    plain, robust = displaced(), displaced()
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = options.refine_extra_params = options.refine_principal_point = False
+    options.print_summary = False
+    pycolmap.bundle_adjustment(plain, options)  # least squares, as COLMAP's mapper ends
+    adjust_robustly(robust, 0.5, refine_intrinsics=False)
+    assert [c.params.tolist() for c in robust.cameras.values()] == [[500, 500, 320.5, 240.5]]  # K kept
+    plain_errors, robust_errors = pose_errors(plain, truth), pose_errors(robust, truth)
+    # measured: 0.075 / 0.067 degrees aligned / relative in least squares, 0.051 / 0.024 under the Cauchy loss
+    assert robust_errors["rotation_error_mean_deg"] < 0.8 * plain_errors["rotation_error_mean_deg"]
+    assert robust_errors["relative_rotation_error_mean_deg"] < 0.5 * plain_errors["relative_rotation_error_mean_deg"]
+    with pytest.raises(ValueError, match="loss_scale_px must be finite and > 0"):
+        adjust_robustly(robust, 0.0)
+
+
+def test_cli_robust_loss(tmp_path, capsys):
+    render_corner_scene(tmp_path / "corner", num_views=4)
+    command = ["evaluate", "reconstruct", str(tmp_path / "corner"), "--descriptors", "sift", "--keypoints", "800"]
+    train_command([*command, "--robust-loss", "0.5", "--out", str(tmp_path / "out")])
+    assert "(800 SIFT keypoints, Cauchy loss of 0.5 px last)" in capsys.readouterr().out
+    report = json.loads((tmp_path / "out" / "reconstruct.json").read_text())
+    assert report["settings"]["robust_loss"] == 0.5 and report["results"][0]["num_registered"] == 4
+    assert (tmp_path / "out" / "work" / "corner" / "sift" / "seed-0" / "robust" / "points3D.bin").is_file()
+    for bad in ("0", "nan"):
+        with pytest.raises(SystemExit) as exit_info:
+            train_command([*command, "--robust-loss", bad, "--out", str(tmp_path / "again")])
+        assert exit_info.value.code == 2 and "--robust-loss must be a finite number" in capsys.readouterr().err
 
 
 def test_spread_table_gives_mean_and_range_over_seeds():

@@ -33,7 +33,7 @@ from tqdm import tqdm
 from cvmrdesc.files import ImageReadError, atomic_dir, check_output, list_images, read_image
 from cvmrdesc.matching import mutual_nearest
 from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
-from cvmrdesc.sfm import COLMAP_PIXEL_OFFSET, image_pairs, map_images, verify, write_database
+from cvmrdesc.sfm import COLMAP_PIXEL_OFFSET, adjust_robustly, image_pairs, map_images, verify, write_database
 from train.data.ps import PSScene, SceneInfo, save_scene, split_tracks, to_uint8, track_pairs
 from train.features import rootsift
 
@@ -72,6 +72,7 @@ def sparse_reconstruction(
     seed: int = 0,
     camera_mode: pycolmap.CameraMode = pycolmap.CameraMode.SINGLE,
     intrinsics: np.ndarray | None = None,
+    robust_loss_px: float | None = None,
 ) -> SparseModel:
     """COLMAP verification and incremental mapping on given keypoints and descriptors
     (:mod:`cvmrdesc.sfm`'s steps).
@@ -82,7 +83,9 @@ def sparse_reconstruction(
     are ``keypoints[name]`` in order, so a track element's ``point2D_idx`` indexes that list.
     ``seed`` fixes COLMAP's RANSAC and mapper sampling. ``intrinsics``, a (3, 3) K in OpenCV's pixel
     convention (as the keypoints), makes the shared PINHOLE camera known: verification estimates
-    essential matrices with it and mapping keeps it as it is.
+    essential matrices with it and mapping keeps it as it is. ``robust_loss_px`` adds a last bundle adjustment
+    of the largest model under a Cauchy loss of that scale (:func:`cvmrdesc.sfm.adjust_robustly`, K kept when
+    known), written to ``work/robust``; its seconds count as mapping.
     """
     if intrinsics is not None and (camera_model, camera_mode) != ("PINHOLE", pycolmap.CameraMode.SINGLE):
         raise ValueError(f"known intrinsics need one shared PINHOLE camera, got {camera_model} {camera_mode}")
@@ -103,6 +106,10 @@ def sparse_reconstruction(
     largest = map_images(
         database_path, image_dir, work / "sparse", "incremental", seed, refine_intrinsics=intrinsics is None
     )
+    if robust_loss_px is not None and largest.num_points3D():
+        adjust_robustly(largest, robust_loss_px, refine_intrinsics=intrinsics is None)
+        (work / "robust").mkdir()
+        largest.write(work / "robust")
     mapping_s = time.perf_counter() - start
     return SparseModel(
         largest,

@@ -1,8 +1,8 @@
 """3D reconstruction with a descriptor on the Strecha scenes, as in Mitra et al.'s evaluation:
 
 python -m train evaluate reconstruct SCENE_DIR [SCENE_DIR...] --descriptors sift rootsift mrdesc
-    [--keypoints 4000] [--known-intrinsics] [--seeds 0 1 2 3] [--model FILE] [--refiner FILE] [--weights-dir DIR]
-    [--out OUTDIR] [--overwrite]
+    [--keypoints 4000] [--known-intrinsics] [--robust-loss PX] [--seeds 0 1 2 3] [--model FILE] [--refiner FILE]
+    [--weights-dir DIR] [--out OUTDIR] [--overwrite]
 
 Per image: OpenCV SIFT keypoints, the descriptor under test; per image pair (exhaustive): mutual nearest
 neighbours under L2; then COLMAP (pycolmap) geometric verification and incremental mapping with one shared
@@ -19,7 +19,8 @@ convention, as the keypoints), verification estimates essential matrices and bun
 so that the camera errors measure the matches alone. ``--seeds`` maps every description again with other seeds of
 COLMAP's RANSAC and mapper sampling and adds a table of each descriptor's mean and range over them: the camera
 errors move by up to a tenth of a degree from seed to seed (Herz-Jesus-P8's aligned rotation error spans 0.39 to
-0.48 degrees with SIFT over seeds 0-3), as much as the descriptors differ.
+0.48 degrees with SIFT over seeds 0-3), as much as the descriptors differ. ``--robust-loss PX`` ends each
+mapping with one more bundle adjustment under a Cauchy loss of PX pixels, where COLMAP's ends in least squares.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ import argparse
 import contextlib
 import dataclasses
 import json
+import math
 import tempfile
 import time
 from collections.abc import Sequence
@@ -298,6 +300,7 @@ def reconstruct(
     work_dir: str | Path | None = None,
     seeds: Sequence[int] = (0,),
     known_intrinsics: bool = False,
+    robust_loss_px: float | None = None,
 ) -> list[ReconstructionReport]:
     """Reconstruct one scene with ``describe`` on OpenCV SIFT keypoints, once per seed, and measure each run.
 
@@ -307,7 +310,8 @@ def reconstruct(
     ``work_dir/descriptor/seed-S`` (a temporary folder if None), which must be new or empty. A seed fixes
     COLMAP's RANSAC and mapper sampling. ``known_intrinsics`` gives the shared camera the ground truth's K
     (:func:`shared_intrinsics`), kept fixed, so that the camera errors measure the matches rather than the
-    self-calibration (the fixed principal point's bias above).
+    self-calibration (the fixed principal point's bias above). ``robust_loss_px`` ends each mapping with a
+    bundle adjustment under a Cauchy loss of that scale in pixels (:func:`train.data.sfm.sparse_reconstruction`).
 
     Returns:
         One report per seed, in the order of ``seeds`` (the detection and description times are the one
@@ -330,6 +334,7 @@ def reconstruct(
                 "PINHOLE",
                 seed,
                 intrinsics=intrinsics,
+                robust_loss_px=robust_loss_px,
             )
             reports.append(measure(scene_dir, descriptor, seed, len(names), model, ground_truth, detect_s, describe_s))
     return reports
@@ -449,6 +454,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="give the shared camera the ground truth's K and keep it fixed (default: self-calibrated)",
     )
     p.add_argument(
+        "--robust-loss",
+        type=float,
+        metavar="PX",
+        help="end each mapping with a bundle adjustment under a Cauchy loss of this scale in pixels (default: none)",
+    )
+    p.add_argument(
         "--seeds",
         nargs="+",
         type=int,
@@ -462,6 +473,8 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     and moved into place at the end."""
     if min(args.seeds) < 0 or len(set(args.seeds)) < len(args.seeds):
         p.error(f"--seeds must be distinct and non-negative, got {args.seeds}")
+    if args.robust_loss is not None and not (math.isfinite(args.robust_loss) and args.robust_loss > 0):
+        p.error(f"--robust-loss must be a finite number of pixels > 0, got {args.robust_loss}")
     try:  # every image and camera, and the output, checked before any description
         for scene in args.scenes:
             _, _, images, ground_truth = read_scene(scene)
@@ -481,15 +494,19 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
             reports = [
                 report
                 for name, d in describers.items()
-                for report in reconstruct(scene, name, d, args.keypoints, work, args.seeds, args.known_intrinsics)
+                for report in reconstruct(
+                    scene, name, d, args.keypoints, work, args.seeds, args.known_intrinsics, args.robust_loss
+                )
             ]
             camera = ", ground-truth intrinsics" if args.known_intrinsics else ""
+            camera += f", Cauchy loss of {args.robust_loss} px last" if args.robust_loss else ""
             print(f"\n### {Path(scene).name} ({args.keypoints} SIFT keypoints{camera})\n\n{markdown_table(reports)}")
             if len(args.seeds) > 1:
                 print(f"\nOver seeds {', '.join(map(str, args.seeds))}:\n\n{spread_table(reports)}")
             results += [dataclasses.asdict(r) for r in reports]
         settings = {
-            key: getattr(args, key) for key in ("model", "refiner", "known_intrinsics", "seeds", *PATCH_OPTIONS)
+            key: getattr(args, key)
+            for key in ("model", "refiner", "known_intrinsics", "robust_loss", "seeds", *PATCH_OPTIONS)
         }
         report = {"scenes": args.scenes, "keypoints": args.keypoints, "settings": settings, "results": results}
         (out / "reconstruct.json").write_text(json.dumps(report, indent=1))
