@@ -282,7 +282,7 @@ def test_cli_robust_loss(tmp_path, capsys):
     for bad in ("0", "nan"):
         with pytest.raises(SystemExit) as exit_info:
             train_command([*command, "--robust-loss", bad, "--out", str(tmp_path / "again")])
-        assert exit_info.value.code == 2 and "--robust-loss must be a finite number" in capsys.readouterr().err
+        assert exit_info.value.code == 2 and "--robust-loss must be finite and > 0" in capsys.readouterr().err
 
 
 def test_spread_table_gives_mean_and_range_over_seeds():

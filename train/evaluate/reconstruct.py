@@ -29,7 +29,6 @@ import argparse
 import contextlib
 import dataclasses
 import json
-import math
 import tempfile
 import time
 from collections.abc import Sequence
@@ -42,6 +41,7 @@ import numpy as np
 import pycolmap
 
 from cvmrdesc.files import atomic_dir, check_output, list_images, read_image
+from cvmrdesc.runtime import check_real
 from train.data.sfm import SparseModel, sparse_reconstruction
 from train.evaluate.descriptors import PATCH_OPTIONS, REGISTRY, Describe, describer_options, make_available
 
@@ -320,7 +320,7 @@ def reconstruct(
     image_dir, names, images, ground_truth = read_scene(scene_dir)
     intrinsics = shared_intrinsics(scene_dir, images, ground_truth) if known_intrinsics else None
     keypoints, descriptors, detect_s, describe_s = detect_and_describe(images, names, describe, num_keypoints)
-    reports = []
+    pairs, reports = list(combinations(names, 2)), []
     with tempfile.TemporaryDirectory() if work_dir is None else contextlib.nullcontext(work_dir) as root:
         for seed in seeds:
             work = Path(root) / descriptor / f"seed-{seed}"
@@ -330,7 +330,7 @@ def reconstruct(
                 keypoints,
                 descriptors,
                 work,
-                list(combinations(names, 2)),
+                pairs,
                 "PINHOLE",
                 seed,
                 intrinsics=intrinsics,
@@ -473,9 +473,9 @@ def run_command(args: argparse.Namespace, p: argparse.ArgumentParser) -> None:
     and moved into place at the end."""
     if min(args.seeds) < 0 or len(set(args.seeds)) < len(args.seeds):
         p.error(f"--seeds must be distinct and non-negative, got {args.seeds}")
-    if args.robust_loss is not None and not (math.isfinite(args.robust_loss) and args.robust_loss > 0):
-        p.error(f"--robust-loss must be a finite number of pixels > 0, got {args.robust_loss}")
-    try:  # every image and camera, and the output, checked before any description
+    try:  # every option, image and camera, and the output, checked before any description
+        if args.robust_loss is not None:
+            check_real("--robust-loss", args.robust_loss, "> 0", lambda v: v > 0)
         for scene in args.scenes:
             _, _, images, ground_truth = read_scene(scene)
             if args.known_intrinsics:
