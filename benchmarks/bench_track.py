@@ -8,14 +8,16 @@ coffee photo moving over a textured background, hidden for six of 48 frames. SIF
 ``--descriptors`` entry each get a tracker; after one warm-up pass, ``--rounds`` rounds run every tracker
 over all frames in turn, so a load that comes and goes weighs on all of them alike. Printed per
 descriptor: the median frame rate, the median of its per-round ratios to SIFT's, the milliseconds a frame
-spends detecting (SIFT for all), describing, and matching with the homography, and the frames tracked.
+spends on its features (SIFT's keypoints and the descriptors), of which on detection where that is apart,
+and on matching with the homography, and the frames tracked. SIFT's own tracker detects and describes in one
+pass (``detectAndCompute``), as SIFT's users do: detect then compute would build its scale space twice.
 
 Why one process: SIFT's detection, the same work in every run, took 26-27 ms a frame in some fresh
 processes and 11 ms in others on this machine, with the same frames, depending on what the process had
 allocated before (glibc trims and regrows its heap around each detection; docs/RESULTS.md, Speed). Two
 runs of track.py then compare allocator states as much as descriptors. track.py now keeps glibc's heap
 grown (samples/heap.py), and so does this benchmark; every tracker still detects in the same process, and
-the printed detection times show whether they detected alike.
+the MRDesc trackers' printed detection times show whether they detected alike.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -37,39 +40,39 @@ from heap import keep_heap_grown  # noqa: E402
 from synthetic import bundled_photo, planar_target_video  # noqa: E402
 from track import PlanarTracker  # noqa: E402
 
-STAGES = ("detect", "describe")
+STAGES = ("features", "detect")
 
 
-class Timed:
-    """Forwards ``detect`` and ``compute`` to a Feature2D (SIFT or an MRDesc extractor), adding the seconds
-    they take to ``seconds[stage]``; anything else is forwarded untimed."""
+def timed(function: Callable, stage: str, seconds: dict[str, float]) -> Callable:
+    """``function``, adding the seconds each call takes to ``seconds[stage]``."""
 
-    def __init__(self, feature2d: Any, stage: str, seconds: dict[str, float]):
-        self.feature2d, self.stage, self.seconds = feature2d, stage, seconds
-
-    def _timed(self, method: str, *args: Any) -> Any:
+    def run(*args: Any) -> Any:
         start = time.perf_counter()
         try:
-            return getattr(self.feature2d, method)(*args)
+            return function(*args)
         finally:
-            self.seconds[self.stage] += time.perf_counter() - start
+            seconds[stage] += time.perf_counter() - start
 
-    def detect(self, *args: Any) -> Any:
-        return self._timed("detect", *args)
+    return run
 
-    def compute(self, *args: Any) -> Any:
-        return self._timed("compute", *args)
+
+class TimedDetector:
+    """A detector whose ``detect`` adds its seconds to ``seconds["detect"]``; anything else is forwarded untimed."""
+
+    def __init__(self, detector: Any, seconds: dict[str, float]):
+        self.detector, self.detect = detector, timed(detector.detect, "detect", seconds)
 
     def __getattr__(self, name: str) -> Any:
-        return getattr(self.feature2d, name)
+        return getattr(self.detector, name)
 
 
 def timed_tracker(reference: np.ndarray, descriptor: str, keypoints: int) -> tuple[PlanarTracker, dict[str, float]]:
-    """track.py's tracker for ``descriptor``, its detector and describer timed into the returned seconds."""
+    """track.py's tracker for ``descriptor``, its features (and detection, where apart) timed into the seconds."""
     tracker = PlanarTracker(reference, descriptor, keypoints)
     seconds = dict.fromkeys(STAGES, 0.0)
-    tracker.detector = Timed(tracker.detector, "detect", seconds)
-    tracker.describer = Timed(tracker.describer, "describe", seconds)
+    tracker.features = timed(tracker.features, "features", seconds)
+    if tracker.describer is not tracker.detector:  # SIFT detects and describes in one pass: nothing apart to time
+        tracker.detector = TimedDetector(tracker.detector, seconds)
     return tracker, seconds
 
 
@@ -82,7 +85,7 @@ def one_pass(tracker: PlanarTracker, seconds: dict[str, float], frames: list[np.
     total = time.perf_counter() - start
     per_frame = {stage: 1e3 * seconds[stage] / len(frames) for stage in STAGES}
     # knnMatch, ratio test, homography and the loop's own overhead
-    per_frame["match"] = 1e3 * total / len(frames) - sum(per_frame.values())
+    per_frame["match"] = 1e3 * total / len(frames) - per_frame["features"]
     return {"frames_per_s": len(frames) / total, "ms_per_frame": per_frame, "tracked": tracked}
 
 
@@ -133,15 +136,16 @@ def main() -> None:
     runs = measure(reference, frames, ["sift", *dict.fromkeys(args.descriptors)], args.keypoints, args.rounds)
     report = {"cpu": cpu_description(), "frames": len(frames), "keypoints": args.keypoints, "descriptors": {}}
     print(f"CPU: {report['cpu']}\n{len(frames)} synthetic frames, {args.rounds} rounds, medians (tracked: last round)")
-    print("| descriptor | frames/s | ratio to SIFT | detect ms | describe ms | match ms | tracked |")
+    print("| descriptor | frames/s | ratio to SIFT | features ms | of which detect | match ms | tracked |")
     print("|---|---|---|---|---|---|---|")
     sift_rates = np.array([run["frames_per_s"] for run in runs["sift"]])
     for name, passes in runs.items():
         figures = report["descriptors"][name] = summary(passes, sift_rates)
         ms = figures["ms_per_frame"]
+        detect = f"{ms['detect']:.1f}" if name != "sift" else "one pass"
         print(
-            f"| {name} | {figures['frames_per_s']:.1f} | {figures['ratio_to_sift']:.2f} | {ms['detect']:.1f} | "
-            f"{ms['describe']:.1f} | {ms['match']:.1f} | {figures['tracked']} |"
+            f"| {name} | {figures['frames_per_s']:.1f} | {figures['ratio_to_sift']:.2f} | {ms['features']:.1f} | "
+            f"{detect} | {ms['match']:.1f} | {figures['tracked']} |"
         )
     write_json(args, report)
 

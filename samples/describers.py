@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import cv2
+import numpy as np
 
 from cvmrdesc import MRDescExtractor
 
@@ -15,3 +16,17 @@ def describer(name: str, sift: cv2.Feature2D) -> cv2.Feature2D | MRDescExtractor
         raise ValueError(f"descriptor must be one of {tuple(DESCRIPTORS)}, got {name!r}")
     variant = DESCRIPTORS[name]
     return sift if variant is None else MRDescExtractor.create(variant=variant)
+
+
+def detect_and_describe(
+    detector: cv2.Feature2D, describe: cv2.Feature2D | MRDescExtractor, image: np.ndarray
+) -> tuple[tuple[cv2.KeyPoint, ...], np.ndarray]:
+    """``detector``'s keypoints on ``image`` and their descriptors from ``describe`` (what :func:`describer` gave).
+
+    SIFT describing its own keypoints does both in one pass, as a SIFT user would: detect then compute builds
+    its scale space twice (50 against 31 ms a frame of track.py's synthetic default, 2026-12-21, with the same
+    keypoints and descriptors), which made the samples' SIFT runs slower than SIFT is.
+    """
+    if describe is detector:
+        return detector.detectAndCompute(image, None)
+    return describe.compute(image, detector.detect(image, None))

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from describers import DESCRIPTORS, describer
+from describers import DESCRIPTORS, describer, detect_and_describe
 
 from cvmrdesc.files import check_output, list_images, read_images, write_image
 
@@ -51,7 +51,7 @@ def image_features(images: list[np.ndarray], descriptor: str, num_keypoints: int
     describe = describer(descriptor, detector)
     features = []
     for index, image in enumerate(images):
-        keypoints, descriptors = describe.compute(image, detector.detect(image, None))
+        keypoints, descriptors = detect_and_describe(detector, describe, image)
         feature = cv2.detail.ImageFeatures()
         feature.img_idx, feature.img_size = index, (image.shape[1], image.shape[0])
         feature.keypoints, feature.descriptors = keypoints, cv2.UMat(descriptors)

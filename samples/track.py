@@ -17,13 +17,13 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from describers import DESCRIPTORS, describer
+from describers import DESCRIPTORS, describer, detect_and_describe
 from heap import keep_heap_grown
 
 from cvmrdesc.files import ImageReadError, atomic_file, check_output, read_image, write_image
 
-# a tracker lives on its frame rate: on the synthetic default the fast network ran at 0.78x to 0.86x SIFT's with
-# 0.52 px of mean corner error, the standard one at 0.57x to 0.66x with 0.44 px (SIFT: 0.60 px; runs of
+# a tracker lives on its frame rate: on the synthetic default the fast network ran at 0.43x to 0.48x SIFT's with
+# 0.52 px of mean corner error, the standard one (0.5.2) at 0.30x to 0.35x with 0.47 px (SIFT, in one pass: 0.60 px;
 # benchmarks/bench_track.py, docs/RESULTS.md, Speed)
 DEFAULT_DESCRIPTOR = "mrdesc-fast"
 
@@ -66,7 +66,7 @@ class PlanarTracker:
 
     def __call__(self, frame: np.ndarray) -> tuple[np.ndarray | None, int]:
         """Homography reference -> frame (None when lost) and its number of inliers."""
-        keypoints, descriptors = self.describer.compute(frame, self.detector.detect(frame, None))
+        keypoints, descriptors = self.features(frame)
         if len(keypoints) < 4:
             return None, 0
         pairs = self.matcher.knnMatch(self.ref_descriptors, descriptors, k=2)
@@ -84,6 +84,10 @@ class PlanarTracker:
         ):
             return None, inliers
         return H, inliers
+
+    def features(self, frame: np.ndarray) -> tuple[tuple[cv2.KeyPoint, ...], np.ndarray]:
+        """The frame's keypoints and descriptors (SIFT's own in one pass: :func:`describers.detect_and_describe`)."""
+        return detect_and_describe(self.detector, self.describer, frame)
 
     def quad(self, H: np.ndarray) -> np.ndarray:
         """(4, 2) corners of the reference in the frame."""

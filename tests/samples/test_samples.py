@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "samples"))
-from describers import describer  # noqa: E402
+from describers import describer, detect_and_describe  # noqa: E402
 from stitch_panorama import camera_homography, pixel_homography, stitch  # noqa: E402
 from synthetic import bundled_photo, corner_error, planar_target_video, rotating_camera_views  # noqa: E402
 from track import track  # noqa: E402
@@ -58,3 +58,27 @@ def test_each_descriptor_name_gives_its_describer():
     assert fast.startswith("fast-") and not standard.startswith("fast-")
     with pytest.raises(ValueError, match="descriptor must be one of"):
         describer("orb", sift)
+
+
+class CallLog:
+    """SIFT, recording which of detect, compute and detectAndCompute were called."""
+
+    def __init__(self, sift: cv2.Feature2D):
+        self.sift, self.calls = sift, []
+
+    def __getattr__(self, name: str):
+        self.calls.append(name)
+        return getattr(self.sift, name)
+
+
+def test_sift_describes_its_own_keypoints_in_one_pass_with_the_two_pass_result():
+    image = bundled_photo("coffee")
+    sift = cv2.SIFT_create(500)
+    logged = CallLog(sift)
+    keypoints, descriptors = detect_and_describe(logged, describer("sift", logged), image)
+    assert logged.calls == ["detectAndCompute"]  # one scale space, not one for detect and one for compute
+    apart_keypoints, apart = sift.compute(image, sift.detect(image, None))
+    assert [k.pt for k in keypoints] == [k.pt for k in apart_keypoints] and np.array_equal(descriptors, apart)
+    fast = describer("mrdesc-fast", sift)
+    keypoints, descriptors = detect_and_describe(sift, fast, image)
+    assert [k.pt for k in keypoints] == [k.pt for k in apart_keypoints] and descriptors.shape == (len(apart), 128)
