@@ -5,8 +5,8 @@
         [--memory-keypoints 100000] [--json out.json [--overwrite]]
 
 For each keypoint count: descriptors/s and ms per image of every describer (MRDesc in each precision,
-SIFT, VGG, and TFeat in torch when ``--weights-dir`` has its weights), MRDesc's ratio to each, and its
-time split into image conversion, patch sampling (the affine shape estimation within it shown apart) and
+SIFT, VGG, and TFeat in torch and in onnxruntime when ``--weights-dir`` has its weights), MRDesc's ratio to
+each, and its time split into image conversion, patch sampling (the affine shape estimation within it shown apart) and
 inference, each stage timed alone: with onnxruntime both run on one core, and compute() runs as many
 chunks of keypoints at once as it has cores, so the shares are of its CPU time. ``--model`` adds MRDesc
 with another ONNX file (a candidate network, ``mrdesc-NAME``) to the timings and the split, ``--refined``
@@ -34,6 +34,7 @@ from cvmrdesc import MRDescExtractor
 from cvmrdesc.cpu import int8_saturates
 from cvmrdesc.patches import keypoint_geometry, to_gray_float
 from cvmrdesc.runtime import VARIANTS
+from train.evaluate.descriptors import vgg_for_sift
 
 # VmHWM (Linux) is the resident high-water mark of this process image; ru_maxrss would also count the
 # parent's resident set at fork time.
@@ -179,11 +180,14 @@ def describers(args, candidates: dict[str, str]) -> dict:
     for name, path in candidates.items():
         found[name] = MRDescExtractor(model_path=path, num_threads=args.threads)
     found["sift"] = cv2.SIFT_create()
-    found["vgg"] = cv2.xfeatures2d.VGG_create()
+    found["vgg"] = vgg_for_sift()
     if args.weights_dir:
         from train.evaluate.descriptors import make
+        from train.evaluate.tfeat import OnnxTFeat
 
-        found["tfeat"] = ComputeAdapter(make("tfeat", weights_dir=args.weights_dir))
+        tfeat = make("tfeat", weights_dir=args.weights_dir)
+        found["tfeat"] = ComputeAdapter(tfeat)
+        found["tfeat-onnx"] = ComputeAdapter(OnnxTFeat(tfeat, args.threads))
     return found
 
 
@@ -208,7 +212,9 @@ def main() -> None:
     parser.add_argument(
         "--variants", nargs="+", default=["standard"], choices=VARIANTS, help="shipped networks to time"
     )
-    parser.add_argument("--weights-dir", help="folder with tfeat-liberty.params (TFeat in torch; needs [train])")
+    parser.add_argument(
+        "--weights-dir", help="folder with tfeat-liberty.params (TFeat in torch and onnxruntime; needs [train])"
+    )
     parser.add_argument(
         "--model", action="append", default=[], metavar="NAME=FILE", help="also MRDesc with this ONNX file"
     )

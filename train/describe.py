@@ -49,6 +49,10 @@ class TorchDescriber:
 
     @torch.no_grad()
     def describe_geometry(self, image: np.ndarray, geometry: np.ndarray) -> np.ndarray:
+        return describe_patches(self.model, self.patches(image, geometry), self.batch_size, self.device)
+
+    def patches(self, image: np.ndarray, geometry: np.ndarray) -> np.ndarray:
+        """(N, P, P) float32 patches of the regions of ``geometry`` (N, 4), as this describer cuts them."""
         sampler = PatchSampler(
             to_gray_float(image),
             self.support,
@@ -57,7 +61,7 @@ class TorchDescriber:
             self.max_anisotropy,
             self.shape_iterations,
         )
-        return describe_patches(self.model, sampler(geometry), self.batch_size, self.device)
+        return sampler(geometry)
 
 
 @torch.no_grad()

@@ -51,3 +51,58 @@ def test_tfeat_load_names_a_file_without_tfeat_weights(tmp_path):
     (tmp_path / "junk.pth").write_text("not a torch file")
     with pytest.raises(CheckpointError, match="junk.pth"):
         TFeat.load(tmp_path / "junk.pth")
+
+
+def test_affine_tfeat_reads_mrdesc_regions_and_square_tfeat_does_not(tmp_path):
+    import cv2
+    import numpy as np
+    from skimage import data
+
+    from cvmrdesc import MRDescExtractor
+    from train.evaluate.descriptors import make
+
+    torch.save({"state_dict": TFeat(True).state_dict()}, tmp_path / "hardtfeat.pth")
+    image = cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2GRAY)
+    tilted = cv2.resize(image, (512, 256), interpolation=cv2.INTER_AREA)  # squashed 2:1: anisotropic regions
+    keypoints = cv2.SIFT_create(200).detect(tilted, None)
+    square = make("hardtfeat", weights_dir=str(tmp_path))
+    affine = make("hardtfeat-affine", weights_dir=str(tmp_path))
+    mrdesc = MRDescExtractor.create()
+    assert (affine.max_anisotropy, affine.shape_iterations) == (mrdesc.max_anisotropy, mrdesc.shape_iterations)
+    assert mrdesc.max_anisotropy > 1  # affine regions
+    assert square.max_anisotropy == 1.0
+    apart = np.linalg.norm(square(tilted, keypoints) - affine(tilted, keypoints), axis=1)
+    assert np.median(apart) > 0.2  # other regions, so other descriptors (0.64 when written)
+
+
+def test_vgg_uses_the_window_opencv_gives_for_sift_keypoints():
+    import cv2
+    import numpy as np
+    from skimage import data
+
+    from train.evaluate.descriptors import make
+
+    image = cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2GRAY)
+    keypoints = cv2.SIFT_create(100).detect(image, None)
+    described = make("vgg")(image, keypoints)
+    _, expected = cv2.xfeatures2d.VGG_create(scale_factor=6.75).compute(image, keypoints)
+    _, default_window = cv2.xfeatures2d.VGG_create().compute(image, keypoints)
+    assert np.array_equal(described, expected) and not np.array_equal(described, default_window)
+
+
+def test_tfeat_in_onnxruntime_describes_as_in_torch(tmp_path):
+    import cv2
+    from skimage import data
+
+    from train.evaluate.descriptors import make
+    from train.evaluate.tfeat import OnnxTFeat
+
+    torch.manual_seed(0)
+    torch.save(TFeat().state_dict(), tmp_path / "tfeat-liberty.params")
+    image = cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2GRAY)
+    keypoints = cv2.SIFT_create(300).detect(image, None)
+    in_torch = make("tfeat", weights_dir=str(tmp_path))
+    expected = in_torch(image, keypoints)
+    described = OnnxTFeat(in_torch, threads=1)(image, keypoints)
+    assert described.shape == expected.shape == (len(keypoints), 128)
+    torch.testing.assert_close(torch.from_numpy(described), torch.from_numpy(expected), atol=1e-5, rtol=0)

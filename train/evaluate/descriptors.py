@@ -36,6 +36,8 @@ PATCH_REGISTRY: dict[str, Callable[..., DescribePatches]] = {}
 NORMS: dict[str, int] = {"teblid": cv2.NORM_HAMMING}  # descriptors matched with another norm than L2
 WEIGHTS = {"tfeat": "tfeat-liberty.params", "hardtfeat": "hardtfeat.pth"}  # file names in --weights-dir
 TFEAT_SUPPORT = 12.0  # TFeat's support factor (the best measured for it)
+# OpenCV's window scale for SIFT keypoints in VGG's and TEBLID's documentation (VGG's default 6.25 is KAZE's, SURF's)
+SIFT_WINDOW = 6.75
 
 
 def norm_of(name: str) -> int:
@@ -265,33 +267,60 @@ def _tfeat(name: str, weights_dir: str | None):
     return TFeat.load(weights_path(weights_dir, name))
 
 
-@register("tfeat")
-def tfeat(weights_dir: str | None = None, **_) -> Describe:
-    """TFeat trained on Liberty, 32x32 patches of side 12 x kp.size."""
+def _tfeat_describer(name: str, weights_dir: str | None, affine: bool) -> Describe:
+    """TFeat's or HardTFeat's network on 32x32 patches of side 12 x kp.size: square regions, or with ``affine``
+    MRDesc's affine-normalised ones (the cap and shape iterations of the shipped model's metadata)."""
     from train.describe import TorchDescriber
     from train.evaluate.tfeat import PATCH_SIZE
 
-    return TorchDescriber(_tfeat("tfeat", weights_dir), TFEAT_SUPPORT, patch_size=PATCH_SIZE)
+    regions = {}
+    if affine:
+        from cvmrdesc.runtime import DescriptorSession
+
+        info = DescriptorSession(num_threads=1).info
+        regions = {"max_anisotropy": info.max_anisotropy, "shape_iterations": info.shape_iterations}
+    return TorchDescriber(_tfeat(name, weights_dir), TFEAT_SUPPORT, patch_size=PATCH_SIZE, **regions)
+
+
+@register("tfeat")
+def tfeat(weights_dir: str | None = None, **_) -> Describe:
+    """TFeat trained on Liberty, 32x32 patches of side 12 x kp.size."""
+    return _tfeat_describer("tfeat", weights_dir, affine=False)
 
 
 @register("hardtfeat")
 def hardtfeat(weights_dir: str | None = None, **_) -> Describe:
     """HardTFeat (ducha-aiki/affnet), 32x32 patches of side 12 x kp.size."""
-    from train.describe import TorchDescriber
-    from train.evaluate.tfeat import PATCH_SIZE
+    return _tfeat_describer("hardtfeat", weights_dir, affine=False)
 
-    return TorchDescriber(_tfeat("hardtfeat", weights_dir), TFEAT_SUPPORT, patch_size=PATCH_SIZE)
+
+@register("tfeat-affine")
+def tfeat_affine(weights_dir: str | None = None, **_) -> Describe:
+    """TFeat on the affine-normalised regions MRDesc reads: a baseline given MRDesc's own region geometry."""
+    return _tfeat_describer("tfeat", weights_dir, affine=True)
+
+
+@register("hardtfeat-affine")
+def hardtfeat_affine(weights_dir: str | None = None, **_) -> Describe:
+    """HardTFeat on the affine-normalised regions MRDesc reads."""
+    return _tfeat_describer("hardtfeat", weights_dir, affine=True)
+
+
+def vgg_for_sift() -> cv2.Feature2D:
+    """OpenCV's VGG-120 with the window its documentation gives for SIFT keypoints."""
+    return cv2.xfeatures2d.VGG_create(scale_factor=SIFT_WINDOW)
 
 
 @register("vgg")
 def vgg(**_) -> Describe:
-    return _compute(cv2.xfeatures2d.VGG_create())
+    """OpenCV's VGG-120 (:func:`vgg_for_sift`)."""
+    return _compute(vgg_for_sift())
 
 
 @register("teblid")
 def teblid(**_) -> Describe:
     """TEBLID (Suarez et al. 2021), 256-bit binary, matched with the Hamming norm; window for SIFT keypoints."""
-    return _compute(cv2.xfeatures2d.TEBLID_create(6.75))
+    return _compute(cv2.xfeatures2d.TEBLID_create(SIFT_WINDOW))
 
 
 def _resized(patches: np.ndarray, size: int, interpolation: int) -> np.ndarray:
