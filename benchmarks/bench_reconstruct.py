@@ -7,7 +7,9 @@ image (SIMPLE_RADIAL); COLMAP's side is pycolmap's defaults otherwise: its SIFT 
 exhaustive matching with its verification. ``mrdesc-colmap-keypoints`` runs MRDesc on COLMAP's
 keypoints (its detector at its own threshold, on OpenCV's grey image, so the counts differ slightly from
 COLMAP's own run); ``colmap-sift-as-many`` is COLMAP's pipeline with ``cvmrdesc reconstruct``'s cap on
-features (at COLMAP's own threshold); ``mrdesc-fast`` is ``cvmrdesc reconstruct --variant fast``,
+features (at COLMAP's own threshold); ``colmap-sift-same-detector`` COLMAP's pipeline at
+``cvmrdesc reconstruct``'s cap and threshold, and ``colmap-dsp-sift-same-detector`` the same with COLMAP's
+affine shapes and domain-size pooling; ``mrdesc-fast`` is ``cvmrdesc reconstruct --variant fast``,
 ``mrdesc-two-regions`` ``cvmrdesc reconstruct --two-regions``. Prints
 keypoints per image, registered images, 3D points, track length, reprojection error and the seconds of
 each stage, with the CPU named.
@@ -27,16 +29,13 @@ from cvmrdesc.files import list_images
 from cvmrdesc.sfm_defaults import DEFAULT_CONF
 
 
-def colmap_sift(image_dir: Path, out: Path, max_num_features: int | None = None) -> sfm.Summary:
-    """pycolmap's default SIFT extraction (or up to ``max_num_features`` blobs), exhaustive matching and
-    incremental mapping."""
+def colmap_sift(image_dir: Path, out: Path, extraction: pycolmap.FeatureExtractionOptions | None = None) -> sfm.Summary:
+    """pycolmap's SIFT extraction (its defaults, or ``extraction``), exhaustive matching and incremental mapping."""
     out.mkdir(parents=True)
     database = out / "database.db"
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "SIMPLE_RADIAL"
-    extraction = pycolmap.FeatureExtractionOptions()
-    if max_num_features is not None:
-        extraction.sift.max_num_features = max_num_features
+    extraction = extraction or pycolmap.FeatureExtractionOptions()
     seconds = {}
     start = time.perf_counter()
     pycolmap.extract_features(
@@ -90,7 +89,29 @@ def mrdesc_on_colmaps_keypoints(image_dir: Path, out: Path) -> sfm.Summary:
 def colmap_sift_as_many(image_dir: Path, out: Path) -> sfm.Summary:
     """COLMAP's pipeline with ``cvmrdesc reconstruct``'s default cap on blobs (at COLMAP's own threshold):
     what the cap alone gives COLMAP."""
-    return colmap_sift(image_dir, out, DEFAULT_CONF["extract"]["num_keypoints"])
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.sift.max_num_features = DEFAULT_CONF["extract"]["num_keypoints"]
+    return colmap_sift(image_dir, out, extraction)
+
+
+def _same_detector() -> pycolmap.FeatureExtractionOptions:
+    """COLMAP's extraction at ``cvmrdesc reconstruct``'s default cap and threshold: the blobs MRDesc describes."""
+    extract = DEFAULT_CONF["extract"]
+    return sfm.colmap_sift_options(extract["num_keypoints"], extract["contrast_threshold"])
+
+
+def colmap_sift_same_detector(image_dir: Path, out: Path) -> sfm.Summary:
+    """COLMAP's pipeline on the blobs ``cvmrdesc reconstruct`` describes (its cap and threshold): the
+    descriptor and the matching differ, not the detector's settings."""
+    return colmap_sift(image_dir, out, _same_detector())
+
+
+def colmap_dsp_sift_same_detector(image_dir: Path, out: Path) -> sfm.Summary:
+    """The same with COLMAP's own quality options on, as a demanding COLMAP user runs it: affine shapes
+    (MRDesc reads affine regions too) and domain-size pooling (DSP-SIFT)."""
+    extraction = _same_detector()
+    extraction.sift.estimate_affine_shape = extraction.sift.domain_size_pooling = True
+    return colmap_sift(image_dir, out, extraction)
 
 
 PIPELINES = {
@@ -100,6 +121,8 @@ PIPELINES = {
     "mrdesc-colmap-keypoints": mrdesc_on_colmaps_keypoints,
     "colmap-sift": colmap_sift,
     "colmap-sift-as-many": colmap_sift_as_many,
+    "colmap-sift-same-detector": colmap_sift_same_detector,
+    "colmap-dsp-sift-same-detector": colmap_dsp_sift_same_detector,
 }
 LABELS = {
     "mrdesc": "MRDesc (cvmrdesc reconstruct)",
@@ -108,6 +131,8 @@ LABELS = {
     "mrdesc-colmap-keypoints": "MRDesc on COLMAP's keypoints",
     "colmap-sift": "COLMAP SIFT",
     "colmap-sift-as-many": f"COLMAP SIFT, {DEFAULT_CONF['extract']['num_keypoints']:,} features",
+    "colmap-sift-same-detector": "COLMAP SIFT at cvmrdesc's cap and threshold",
+    "colmap-dsp-sift-same-detector": "COLMAP DSP-SIFT, affine shapes, at cvmrdesc's cap and threshold",
 }
 
 

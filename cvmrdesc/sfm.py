@@ -49,6 +49,15 @@ LOG = logging.getLogger("cvmrdesc.sfm")
 COLMAP_PIXEL_OFFSET = 0.5
 
 
+def colmap_sift_options(num_keypoints: int, contrast_threshold: float) -> pycolmap.FeatureExtractionOptions:
+    """COLMAP's SIFT extraction options with ``num_keypoints`` as ``max_num_features`` and ``contrast_threshold``
+    in OpenCV's convention (COLMAP's peak threshold is it divided by the 3 layers per octave: 0.02 -> 0.00667)."""
+    options = pycolmap.FeatureExtractionOptions()
+    options.sift.max_num_features = num_keypoints
+    options.sift.peak_threshold = contrast_threshold / options.sift.octave_resolution
+    return options
+
+
 class ColmapSift:
     """COLMAP's own SIFT detector (pycolmap, on the CPU) behind OpenCV's ``detect``: the keypoints of
     COLMAP's default pipeline for images up to its 3,200 px (larger ones it would first downscale;
@@ -68,9 +77,7 @@ class ColmapSift:
     """
 
     def __init__(self, num_keypoints: int, contrast_threshold: float):
-        options = pycolmap.FeatureExtractionOptions()
-        options.sift.max_num_features = num_keypoints
-        options.sift.peak_threshold = contrast_threshold / options.sift.octave_resolution
+        options = colmap_sift_options(num_keypoints, contrast_threshold)
         # the device decides, not use_gpu: SiftGPU's keypoints differ from the CPU's, and Ray actors
         # would compete for one GPU
         self._extractor = pycolmap.FeatureExtractor.create(options, pycolmap.Device.cpu)
