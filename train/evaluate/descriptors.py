@@ -35,7 +35,9 @@ REGISTRY: dict[str, Callable[..., Describe]] = {}
 PATCH_REGISTRY: dict[str, Callable[..., DescribePatches]] = {}
 NORMS: dict[str, int] = {"teblid": cv2.NORM_HAMMING}  # descriptors matched with another norm than L2
 WEIGHTS = {"tfeat": "tfeat-liberty.params", "hardtfeat": "hardtfeat.pth"}  # file names in --weights-dir
-TFEAT_SUPPORT = 12.0  # TFeat's support factor (the best measured for it)
+# set in the first session, no measurement recorded; on sceaux's square patches 9 gives both TFeat networks a
+# lower FPR95 (docs/MODEL.md, Quality), and graf, test data, cannot choose it: left as it was
+TFEAT_SUPPORT = 12.0
 # OpenCV's window scale for SIFT keypoints in VGG's and TEBLID's documentation (VGG's default 6.25 is KAZE's, SURF's)
 SIFT_WINDOW = 6.75
 
