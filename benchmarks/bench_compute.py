@@ -183,7 +183,7 @@ def describers(args, candidates: dict[str, str]) -> dict:
     found["vgg"] = vgg_for_sift()
     if args.weights_dir:
         from train.evaluate.descriptors import make
-        from train.evaluate.tfeat import OnnxTFeat
+        from train.evaluate.tfeat_onnx import OnnxTFeat
 
         tfeat = make("tfeat", weights_dir=args.weights_dir)
         found["tfeat"] = ComputeAdapter(tfeat)

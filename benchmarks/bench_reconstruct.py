@@ -30,12 +30,14 @@ from cvmrdesc.sfm_defaults import DEFAULT_CONF
 
 
 def colmap_sift(image_dir: Path, out: Path, extraction: pycolmap.FeatureExtractionOptions | None = None) -> sfm.Summary:
-    """pycolmap's SIFT extraction (its defaults, or ``extraction``), exhaustive matching and incremental mapping."""
+    """pycolmap's SIFT extraction (its defaults, or ``extraction``) on the CPU, as ``cvmrdesc reconstruct``'s
+    detector runs (SiftGPU's keypoints differ), exhaustive matching and incremental mapping."""
     out.mkdir(parents=True)
     database = out / "database.db"
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "SIMPLE_RADIAL"
-    extraction = extraction or pycolmap.FeatureExtractionOptions()
+    if extraction is None:
+        extraction = pycolmap.FeatureExtractionOptions()
     seconds = {}
     start = time.perf_counter()
     pycolmap.extract_features(
@@ -44,6 +46,7 @@ def colmap_sift(image_dir: Path, out: Path, extraction: pycolmap.FeatureExtracti
         camera_mode=pycolmap.CameraMode.PER_IMAGE,
         reader_options=reader,
         extraction_options=extraction,
+        device=pycolmap.Device.cpu,
     )
     seconds["extract"] = time.perf_counter() - start
     start = time.perf_counter()

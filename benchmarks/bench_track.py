@@ -86,6 +86,8 @@ def one_pass(tracker: PlanarTracker, seconds: dict[str, float], frames: list[np.
     per_frame = {stage: 1e3 * seconds[stage] / len(frames) for stage in STAGES}
     # knnMatch, ratio test, homography and the loop's own overhead
     per_frame["match"] = 1e3 * total / len(frames) - per_frame["features"]
+    if not isinstance(tracker.detector, TimedDetector):
+        per_frame["detect"] = None  # one pass (SIFT's own): no detection apart to time
     return {"frames_per_s": len(frames) / total, "ms_per_frame": per_frame, "tracked": tracked}
 
 
@@ -108,8 +110,8 @@ def summary(passes: list[dict], sift_rates: np.ndarray) -> dict:
         "frames_per_s": float(np.median(rates)),
         "ratio_to_sift": float(np.median(rates / sift_rates)),
         "ms_per_frame": {
-            stage: float(np.median([run["ms_per_frame"][stage] for run in passes]))
-            for stage in passes[0]["ms_per_frame"]
+            stage: None if first is None else float(np.median([run["ms_per_frame"][stage] for run in passes]))
+            for stage, first in passes[0]["ms_per_frame"].items()
         },
         "tracked": passes[-1]["tracked"],
         "passes": passes,
@@ -142,7 +144,7 @@ def main() -> None:
     for name, passes in runs.items():
         figures = report["descriptors"][name] = summary(passes, sift_rates)
         ms = figures["ms_per_frame"]
-        detect = f"{ms['detect']:.1f}" if name != "sift" else "one pass"
+        detect = "one pass" if ms["detect"] is None else f"{ms['detect']:.1f}"
         print(
             f"| {name} | {figures['frames_per_s']:.1f} | {figures['ratio_to_sift']:.2f} | {ms['features']:.1f} | "
             f"{detect} | {ms['match']:.1f} | {figures['tracked']} |"

@@ -18,10 +18,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import onnxruntime as ort
 
 from cvmrdesc.patches import SHAPE_ITERATIONS, PatchSampler, image_angles, normalised_angles
-from cvmrdesc.runtime import META_PREFIX, check_threads, load_onnx, model_metadata, run_in_batches
+from cvmrdesc.runtime import META_PREFIX, load_onnx, model_metadata, run_in_batches, session_options
 
 REFINER_FILE = "geometry-refiner.onnx"
 REFINER_KIND = "geometry-refiner"
@@ -56,10 +55,7 @@ class GeometryRefiner:
         self.path = Path(model_path) if model_path is not None else _MODELS / REFINER_FILE
         if not self.path.is_file():
             raise FileNotFoundError(f"geometry refiner model not found: {self.path}")
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = check_threads(num_threads)
-        options.inter_op_num_threads = 1
-        self.session = load_onnx(self.path, options, providers or ["CPUExecutionProvider"])
+        self.session = load_onnx(self.path, session_options(num_threads), providers or ["CPUExecutionProvider"])
         meta = model_metadata(self.session)
         if meta.get("kind") != REFINER_KIND:
             raise ValueError(

@@ -131,6 +131,16 @@ def check_threads(num_threads: object) -> int:
     return num_threads
 
 
+def session_options(num_threads: object) -> ort.SessionOptions:
+    """onnxruntime options for ``num_threads`` intra-op threads (0: one per core; :func:`check_threads`), one
+    inter-op thread (the graphs are one chain) and every graph optimisation."""
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = check_threads(num_threads)
+    options.inter_op_num_threads = 1
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    return options
+
+
 def check_variant(variant: object) -> str:
     """``variant`` if it names a shipped network, else a ValueError listing them."""
     if not isinstance(variant, str) or variant not in VARIANTS:
@@ -321,10 +331,7 @@ class DescriptorSession:
             raise IsADirectoryError(f"model_path {path} is a folder, not an ONNX model file")
         if not path.is_file():
             raise FileNotFoundError(f"descriptor model not found: {path}")
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = check_threads(num_threads)
-        options.inter_op_num_threads = 1
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        options = session_options(num_threads)
         # fused, the int8 kernels would clip (27% of a descriptor's length off at worst); not for other providers
         # (TensorRT and the like): the unfused graph would hand them float weights instead of their int8 path
         if int8_saturates() and providers[0] in ("CPUExecutionProvider", "CUDAExecutionProvider"):

@@ -19,14 +19,12 @@ def describer(name: str, sift: cv2.Feature2D) -> cv2.Feature2D | MRDescExtractor
 
 
 def detect_and_describe(
-    detector: cv2.Feature2D, describe: cv2.Feature2D | MRDescExtractor, image: np.ndarray
+    detector: cv2.Feature2D, extractor: cv2.Feature2D | MRDescExtractor, image: np.ndarray
 ) -> tuple[tuple[cv2.KeyPoint, ...], np.ndarray]:
-    """``detector``'s keypoints on ``image`` and their descriptors from ``describe`` (what :func:`describer` gave).
-
-    SIFT describing its own keypoints does both in one pass, as a SIFT user would: detect then compute builds
-    its scale space twice (50 against 31 ms a frame of track.py's synthetic default, 2026-12-21, with the same
-    keypoints and descriptors), which made the samples' SIFT runs slower than SIFT is.
-    """
-    if describe is detector:
+    """``detector``'s keypoints on ``image`` and their descriptors from ``extractor`` (what :func:`describer`
+    gave). SIFT describing its own keypoints does both in one pass, as a SIFT user would: detect then compute
+    builds its scale space twice, for the same keypoints and descriptors (docs/RESULTS.md, Speed, "SIFT's
+    tracker in one pass")."""
+    if extractor is detector:
         return detector.detectAndCompute(image, None)
-    return describe.compute(image, detector.detect(image, None))
+    return extractor.compute(image, detector.detect(image, None))

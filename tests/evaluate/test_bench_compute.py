@@ -53,3 +53,18 @@ def test_the_refined_extractor_is_timed_with_its_refinement_stage(tmp_path):
     row = json.loads(out.read_text())["runs"][0]
     assert row["mrdesc-refined"]["stages"]["refinement_s"] > 0 and "refinement_s" not in row["mrdesc-fp32"]["stages"]
     assert "mrdesc-refined stages:" in done.stdout and "refinement" in done.stdout
+
+
+def test_tfeat_is_timed_in_torch_and_on_onnxruntime_with_the_ratios_to_each(tmp_path):
+    import torch
+
+    from train.evaluate.tfeat import TFeat
+
+    torch.save(TFeat().state_dict(), tmp_path / "tfeat-liberty.params")
+    out = tmp_path / "figures.json"
+    done = bench("--weights-dir", tmp_path, "--json", out)
+    assert done.returncode == 0, done.stderr
+    row = json.loads(out.read_text())["runs"][0]
+    for name in ("tfeat", "tfeat-onnx"):
+        assert row[name]["descriptors_per_s"] > 0
+        assert row["mrdesc-fp32"]["ratios"][f"to_{name}"] > 0

@@ -22,9 +22,9 @@ def test_each_descriptor_tracks_beside_sift_and_the_json_is_not_overwritten(tmp_
     assert 0 < fast["ratio_to_sift"] and fast["frames_per_s"] > 0
     assert sift["tracked"] == fast["tracked"] == 8  # the target is in view in the first 8 frames
     # SIFT detects and describes in one pass; MRDesc describes SIFT's keypoints, detected apart
-    assert sift["ms_per_frame"]["features"] > 0 and sift["ms_per_frame"]["detect"] == 0
+    assert sift["ms_per_frame"]["features"] > 0 and sift["ms_per_frame"]["detect"] is None
     assert fast["ms_per_frame"]["features"] > fast["ms_per_frame"]["detect"] > 0
-    assert "| mrdesc-fast |" in done.stdout and report["cpu"] in done.stdout
+    assert "| mrdesc-fast |" in done.stdout and "| one pass |" in done.stdout and report["cpu"] in done.stdout
     before = out.read_text()
     refused = bench("--descriptors", "mrdesc-fast", "--json", out)
     assert refused.returncode != 0 and "--overwrite" in refused.stderr and out.read_text() == before

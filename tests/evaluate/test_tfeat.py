@@ -53,26 +53,31 @@ def test_tfeat_load_names_a_file_without_tfeat_weights(tmp_path):
         TFeat.load(tmp_path / "junk.pth")
 
 
-def test_affine_tfeat_reads_mrdesc_regions_and_square_tfeat_does_not(tmp_path):
+@pytest.mark.parametrize("name", ["tfeat", "hardtfeat"])
+def test_affine_tfeat_reads_the_regions_mrdesc_reads_in_the_run(tmp_path, name):
     import cv2
     import numpy as np
     from skimage import data
 
     from cvmrdesc import MRDescExtractor
-    from train.evaluate.descriptors import make
+    from train.evaluate.descriptors import WEIGHTS, make
 
-    torch.save({"state_dict": TFeat(True).state_dict()}, tmp_path / "hardtfeat.pth")
+    hard = name == "hardtfeat"
+    weights = TFeat(hard).state_dict()
+    torch.save({"state_dict": weights} if hard else weights, tmp_path / WEIGHTS[name])
     image = cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2GRAY)
     tilted = cv2.resize(image, (512, 256), interpolation=cv2.INTER_AREA)  # squashed 2:1: anisotropic regions
     keypoints = cv2.SIFT_create(200).detect(tilted, None)
-    square = make("hardtfeat", weights_dir=str(tmp_path))
-    affine = make("hardtfeat-affine", weights_dir=str(tmp_path))
+    square = make(name, weights_dir=str(tmp_path))
+    affine = make(f"{name}-affine", weights_dir=str(tmp_path))
     mrdesc = MRDescExtractor.create()
     assert (affine.max_anisotropy, affine.shape_iterations) == (mrdesc.max_anisotropy, mrdesc.shape_iterations)
-    assert mrdesc.max_anisotropy > 1  # affine regions
-    assert square.max_anisotropy == 1.0
+    assert mrdesc.max_anisotropy > 1 and square.max_anisotropy == 1.0
     apart = np.linalg.norm(square(tilted, keypoints) - affine(tilted, keypoints), axis=1)
-    assert np.median(apart) > 0.2  # other regions, so other descriptors (0.64 when written)
+    assert np.median(apart) > 0.1 * np.median(np.linalg.norm(square(tilted, keypoints), axis=1))  # other regions
+    # the run's own region options reach the baseline as they reach mrdesc
+    capped = make(f"{name}-affine", weights_dir=str(tmp_path), max_anisotropy=2.0, shape_iterations=2)
+    assert (capped.max_anisotropy, capped.shape_iterations) == (2.0, 2)
 
 
 def test_vgg_uses_the_window_opencv_gives_for_sift_keypoints():
@@ -95,7 +100,7 @@ def test_tfeat_in_onnxruntime_describes_as_in_torch(tmp_path):
     from skimage import data
 
     from train.evaluate.descriptors import make
-    from train.evaluate.tfeat import OnnxTFeat
+    from train.evaluate.tfeat_onnx import OnnxTFeat
 
     torch.manual_seed(0)
     torch.save(TFeat().state_dict(), tmp_path / "tfeat-liberty.params")

@@ -251,6 +251,23 @@ def test_colmap_keypoints_respect_the_mask_and_the_count(photo):
     assert 0 < len(left) < len(everywhere) and all(k.pt[0] < 256 for k in left)
 
 
+def test_colmaps_own_extraction_at_the_detectors_options_finds_the_detectors_keypoints(tmp_path, photo):
+    """bench_reconstruct's same-detector baselines: COLMAP's pipeline given ``colmap_sift_options`` detects the
+    blobs that ``ColmapSift`` at the same cap and threshold gives MRDesc."""
+    (tmp_path / "images").mkdir()
+    cv2.imwrite(str(tmp_path / "images" / "photo.png"), photo)
+    options = sfm.colmap_sift_options(500, 0.01)
+    assert options.sift.max_num_features == 500 and options.sift.peak_threshold == pytest.approx(0.01 / 3)
+    database = tmp_path / "database.db"
+    pycolmap.extract_features(database, tmp_path / "images", extraction_options=options, device=pycolmap.Device.cpu)
+    with pycolmap.Database.open(database) as db:
+        colmaps = db.read_keypoints(db.read_all_images()[0].image_id)[:, :2] - sfm.COLMAP_PIXEL_OFFSET
+    ours = np.array([k.pt for k in sfm.ColmapSift(500, 0.01).detect(photo)])
+    assert len(colmaps) == len(ours)  # COLMAP's defaults give 2.2x as many here
+    nearest = np.linalg.norm(ours[:, None] - colmaps[None], axis=-1).min(1)
+    assert np.mean(nearest < 0.01) > 0.99  # all of them when written
+
+
 def test_reconstruct_on_opencvs_sift_keypoints(tmp_path, corner):
     conf = {"extract": {"num_keypoints": 800, "detector": "sift", "contrast_threshold": 0.02}}
     _, summary = sfm.reconstruct(corner, tmp_path / "out", conf, progress=False)

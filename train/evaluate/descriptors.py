@@ -269,43 +269,42 @@ def _tfeat(name: str, weights_dir: str | None):
     return TFeat.load(weights_path(weights_dir, name))
 
 
-def _tfeat_describer(name: str, weights_dir: str | None, affine: bool) -> Describe:
-    """TFeat's or HardTFeat's network on 32x32 patches of side 12 x kp.size: square regions, or with ``affine``
-    MRDesc's affine-normalised ones (the cap and shape iterations of the shipped model's metadata)."""
+def _tfeat_describer(name: str, weights_dir: str | None, regions_of: dict | None = None) -> Describe:
+    """TFeat's or HardTFeat's network on 32x32 patches of side 12 x kp.size: square regions, or with
+    ``regions_of`` (the ``mrdesc`` describer's options) the affine-normalised regions that MRDesc reads in
+    this run (its model's cap and shape iterations, or the run's own)."""
     from train.describe import TorchDescriber
     from train.evaluate.tfeat import PATCH_SIZE
 
     regions = {}
-    if affine:
-        from cvmrdesc.runtime import DescriptorSession
-
-        info = DescriptorSession(num_threads=1).info
-        regions = {"max_anisotropy": info.max_anisotropy, "shape_iterations": info.shape_iterations}
+    if regions_of is not None:
+        mrdesc = _extractor("fp32", regions_of.get("model_path"), "standard", regions_of)
+        regions = {"max_anisotropy": mrdesc.max_anisotropy, "shape_iterations": mrdesc.shape_iterations}
     return TorchDescriber(_tfeat(name, weights_dir), TFEAT_SUPPORT, patch_size=PATCH_SIZE, **regions)
 
 
 @register("tfeat")
 def tfeat(weights_dir: str | None = None, **_) -> Describe:
     """TFeat trained on Liberty, 32x32 patches of side 12 x kp.size."""
-    return _tfeat_describer("tfeat", weights_dir, affine=False)
+    return _tfeat_describer("tfeat", weights_dir)
 
 
 @register("hardtfeat")
 def hardtfeat(weights_dir: str | None = None, **_) -> Describe:
     """HardTFeat (ducha-aiki/affnet), 32x32 patches of side 12 x kp.size."""
-    return _tfeat_describer("hardtfeat", weights_dir, affine=False)
+    return _tfeat_describer("hardtfeat", weights_dir)
 
 
 @register("tfeat-affine")
-def tfeat_affine(weights_dir: str | None = None, **_) -> Describe:
+def tfeat_affine(weights_dir: str | None = None, **options) -> Describe:
     """TFeat on the affine-normalised regions MRDesc reads: a baseline given MRDesc's own region geometry."""
-    return _tfeat_describer("tfeat", weights_dir, affine=True)
+    return _tfeat_describer("tfeat", weights_dir, options)
 
 
 @register("hardtfeat-affine")
-def hardtfeat_affine(weights_dir: str | None = None, **_) -> Describe:
+def hardtfeat_affine(weights_dir: str | None = None, **options) -> Describe:
     """HardTFeat on the affine-normalised regions MRDesc reads."""
-    return _tfeat_describer("hardtfeat", weights_dir, affine=True)
+    return _tfeat_describer("hardtfeat", weights_dir, options)
 
 
 def vgg_for_sift() -> cv2.Feature2D:

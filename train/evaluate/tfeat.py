@@ -8,22 +8,12 @@ per-patch standardised input, a final 8x8 convolution and L2-normalised output).
 
 from __future__ import annotations
 
-import tempfile
-from collections.abc import Sequence
 from pathlib import Path
 
-import cv2
-import numpy as np
-import onnxruntime as ort
 import torch
 from torch import nn
 
-from cvmrdesc.patches import keypoint_geometry
-from cvmrdesc.runtime import available_cores, load_onnx, run_in_batches
 from train.checkpoint import CheckpointError, load_weights
-from train.describe import TorchDescriber
-from train.export import export_graph
-from train.model import DESCRIPTOR_SIZE
 
 PATCH_SIZE = 32
 
@@ -70,31 +60,3 @@ class TFeat(nn.Module):
             {k: v for k, v in state.items() if k.split(".")[0] in ("features", "classifier", "descr")}
         )
         return model.eval()
-
-
-class OnnxTFeat:
-    """A TFeat describer's network run by onnxruntime instead of torch, on the patches it cuts: the baseline
-    on MRDesc's own engine, for speed (torch's eager TFeat is what #13 names; the two give the same
-    descriptors within 1e-5).
-
-    Args:
-        describer: the torch describer (``train.evaluate.descriptors.make("tfeat", ...)``).
-        threads: onnxruntime's intra-op threads (0 = one per core).
-    """
-
-    def __init__(self, describer: TorchDescriber, threads: int = 0):
-        self.describer = describer
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = threads or available_cores()
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        with tempfile.TemporaryDirectory() as folder:
-            path = Path(folder) / "tfeat.onnx"
-            export_graph(describer.model.eval(), path, {}, PATCH_SIZE, ("patches", "descriptors"), "TFeat")
-            self.session = load_onnx(path, options, ["CPUExecutionProvider"])
-
-    def __call__(self, image: np.ndarray, keypoints: Sequence[cv2.KeyPoint]) -> np.ndarray:
-        patches = self.describer.patches(image, keypoint_geometry(keypoints))[:, None]
-        return run_in_batches(self._run, patches, self.describer.batch_size, DESCRIPTOR_SIZE)
-
-    def _run(self, patches: np.ndarray) -> np.ndarray:
-        return self.session.run(None, {"patches": patches})[0]
