@@ -35,12 +35,10 @@ from benchmarks.machine import cpu_description
 from benchmarks.report import add_json_arguments, check_json, write_json
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "samples"))
-from describers import DESCRIPTORS  # noqa: E402
+from describers import DESCRIPTORS, in_one_pass  # noqa: E402
 from heap import keep_heap_grown  # noqa: E402
 from synthetic import bundled_photo, planar_target_video  # noqa: E402
 from track import PlanarTracker  # noqa: E402
-
-STAGES = ("features", "detect")
 
 
 def timed(function: Callable, stage: str, seconds: dict[str, float]) -> Callable:
@@ -67,27 +65,28 @@ class TimedDetector:
 
 
 def timed_tracker(reference: np.ndarray, descriptor: str, keypoints: int) -> tuple[PlanarTracker, dict[str, float]]:
-    """track.py's tracker for ``descriptor``, its features (and detection, where apart) timed into the seconds."""
+    """track.py's tracker for ``descriptor``, its features (and detection, where apart) timed into the seconds:
+    ``seconds`` holds a "detect" entry only where the detection runs apart from the description."""
     tracker = PlanarTracker(reference, descriptor, keypoints)
-    seconds = dict.fromkeys(STAGES, 0.0)
+    seconds = {"features": 0.0}
     tracker.features = timed(tracker.features, "features", seconds)
-    if tracker.describer is not tracker.detector:  # SIFT detects and describes in one pass: nothing apart to time
+    if not in_one_pass(tracker.detector, tracker.describer):  # SIFT's own pass has no detection apart to time
+        seconds["detect"] = 0.0
         tracker.detector = TimedDetector(tracker.detector, seconds)
     return tracker, seconds
 
 
 def one_pass(tracker: PlanarTracker, seconds: dict[str, float], frames: list[np.ndarray]) -> dict:
     """Frame rate, milliseconds per frame by stage, and frames tracked, of one pass over ``frames``."""
-    for stage in STAGES:
+    for stage in seconds:
         seconds[stage] = 0.0
     start = time.perf_counter()
     tracked = sum(H is not None for H, _ in map(tracker, frames))
     total = time.perf_counter() - start
-    per_frame = {stage: 1e3 * seconds[stage] / len(frames) for stage in STAGES}
+    per_frame = {stage: 1e3 * seconds[stage] / len(frames) for stage in seconds}
+    per_frame.setdefault("detect", None)  # one pass (SIFT's own): no detection apart to time
     # knnMatch, ratio test, homography and the loop's own overhead
     per_frame["match"] = 1e3 * total / len(frames) - per_frame["features"]
-    if not isinstance(tracker.detector, TimedDetector):
-        per_frame["detect"] = None  # one pass (SIFT's own): no detection apart to time
     return {"frames_per_s": len(frames) / total, "ms_per_frame": per_frame, "tracked": tracked}
 
 

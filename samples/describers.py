@@ -18,6 +18,11 @@ def describer(name: str, sift: cv2.Feature2D) -> cv2.Feature2D | MRDescExtractor
     return sift if variant is None else MRDescExtractor.create(variant=variant)
 
 
+def in_one_pass(detector: cv2.Feature2D, extractor: cv2.Feature2D | MRDescExtractor) -> bool:
+    """Whether ``extractor`` describes ``detector``'s own keypoints (SIFT's), so that both run in one pass."""
+    return extractor is detector
+
+
 def detect_and_describe(
     detector: cv2.Feature2D, extractor: cv2.Feature2D | MRDescExtractor, image: np.ndarray
 ) -> tuple[tuple[cv2.KeyPoint, ...], np.ndarray]:
@@ -25,6 +30,6 @@ def detect_and_describe(
     gave). SIFT describing its own keypoints does both in one pass, as a SIFT user would: detect then compute
     builds its scale space twice, for the same keypoints and descriptors (docs/RESULTS.md, Speed, "SIFT's
     tracker in one pass")."""
-    if extractor is detector:
+    if in_one_pass(detector, extractor):
         return detector.detectAndCompute(image, None)
     return extractor.compute(image, detector.detect(image, None))
