@@ -115,6 +115,19 @@ def _parser() -> argparse.ArgumentParser:
         "--camera-mode",
         help=f"per_image (one camera per image) or single (one for all) (default {map_default['camera_mode']})",
     )
+    p.add_argument(
+        "--camera-params",
+        help="known intrinsics for every camera: --camera-model's parameters, comma-separated in COLMAP's order and "
+        f"pixel convention (OpenCV's cx, cy + 0.5), e.g. PINHOLE fx,fy,cx,cy (default {map_default['camera_params']}: "
+        "from EXIF or the image size)",
+    )
+    p.add_argument(
+        "--fixed-intrinsics",
+        action="store_true",
+        default=None,
+        help="with --camera-params: keep them through bundle adjustment, for a calibrated camera (default "
+        f"{map_default['fixed_intrinsics']})",
+    )
     p.add_argument("--mapper", help=f"incremental or global mapping (default {map_default['mapper']})")
     p.add_argument("--seed", type=int, help=f"seed of COLMAP's RANSAC and mapper (default {map_default['seed']})")
     return parser

@@ -49,6 +49,13 @@ LOG = logging.getLogger("cvmrdesc.sfm")
 COLMAP_PIXEL_OFFSET = 0.5
 
 
+def pinhole_params(K: np.ndarray) -> str:
+    """An OpenCV camera matrix ((3, 3), no skew) as a PINHOLE camera's ``camera_params``: "fx,fy,cx,cy" in
+    COLMAP's pixel convention, each number written exactly."""
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2] + COLMAP_PIXEL_OFFSET, K[1, 2] + COLMAP_PIXEL_OFFSET
+    return ",".join(repr(float(value)) for value in (fx, fy, cx, cy))
+
+
 def colmap_sift_options(num_keypoints: int, contrast_threshold: float) -> pycolmap.FeatureExtractionOptions:
     """COLMAP's SIFT extraction options with ``num_keypoints`` as ``max_num_features`` and ``contrast_threshold``
     in OpenCV's convention (COLMAP's peak threshold is it divided by the 3 layers per octave: 0.02 -> 0.00667)."""
@@ -163,10 +170,33 @@ def check_conf(conf: dict) -> None:
         check_real("ratio", match["ratio"], "in (0, 1]", lambda v: 0 < v <= 1)
     if rec["camera_model"] not in pycolmap.CameraModelId.__members__ or rec["camera_model"] == "INVALID":
         raise ValueError(f"camera_model {rec['camera_model']!r} is not a COLMAP camera model")
+    if rec["camera_params"] is not None:
+        check_camera_params(rec["camera_model"], rec["camera_params"])
+    if not isinstance(rec["fixed_intrinsics"], bool):
+        raise ValueError(f"fixed_intrinsics must be True or False, got {rec['fixed_intrinsics']!r}")
+    if rec["fixed_intrinsics"] and rec["camera_params"] is None:
+        raise ValueError("fixed_intrinsics needs camera_params: it would keep COLMAP's guess of the focal length")
     if rec["camera_mode"] not in CAMERA_MODES:
         raise ValueError(f"camera_mode must be one of {sorted(CAMERA_MODES)}, got {rec['camera_mode']!r}")
     if rec["mapper"] not in MAPPERS:
         raise ValueError(f"mapper must be one of {MAPPERS}, got {rec['mapper']!r}")
+
+
+def check_camera_params(camera_model: str, camera_params: str) -> None:
+    """``camera_params`` as COLMAP's ImageReader reads them for ``camera_model``: as many comma-separated
+    finite numbers as the model has parameters, its focal lengths positive (ValueError naming the order)."""
+    camera = pycolmap.Camera.create_from_model_name(0, camera_model, 1.0, 1, 1)
+    order = f"{camera_model}'s {len(camera.params)} parameters ({camera.params_info})"
+    if not isinstance(camera_params, str):
+        raise ValueError(f"camera_params must be a string of {order}, got {camera_params!r}")
+    try:
+        values = np.array([float(value) for value in camera_params.split(",")])
+    except ValueError:
+        raise ValueError(f"camera_params {camera_params!r} must be {order}, comma-separated numbers") from None
+    if len(values) != len(camera.params) or not np.isfinite(values).all():
+        raise ValueError(f"camera_params {camera_params!r} must be {order}, finite")
+    if (values[list(camera.focal_length_idxs())] <= 0).any():
+        raise ValueError(f"camera_params {camera_params!r}: the focal lengths of {order} must be > 0")
 
 
 def parse_pairs(pairs: str | Path) -> tuple[str, int | Path | None]:
@@ -449,11 +479,16 @@ def write_database(
     matches: dict[tuple[str, str], np.ndarray],
     camera_model: str = "SIMPLE_RADIAL",
     camera_mode: pycolmap.CameraMode = pycolmap.CameraMode.PER_IMAGE,
+    camera_params: str | None = None,
 ) -> None:
     """A new COLMAP database with the images, their keypoints ((N, 2), OpenCV pixel convention) and
-    putative matches ((M, 2) index pairs); cameras from the images' sizes and EXIF, as COLMAP does."""
+    putative matches ((M, 2) index pairs); cameras from the images' sizes and EXIF, as COLMAP does, or every
+    camera at ``camera_params`` (COLMAP's convention, :func:`check_camera_params`), marked as a known focal
+    length, which makes verification estimate essential matrices."""
     options = pycolmap.ImageReaderOptions()
     options.camera_model = camera_model
+    if camera_params is not None:
+        options.camera_params = camera_params
     pycolmap.Database.open(database_path).close()  # import_images needs the file to exist
     pycolmap.import_images(database_path, image_dir, camera_mode, list(keypoints), options)
     with pycolmap.Database.open(database_path) as database:
@@ -624,14 +659,16 @@ def map_from_files(
     matches = {(a, b): read_matches(out_dir / "matches.h5", a, b) for a, b in pairs}
     with tempfile.TemporaryDirectory(dir=out_dir) as work:
         database = Path(work) / "database.db"
-        write_database(database, image_dir, keypoints, matches, conf["camera_model"], CAMERA_MODES[conf["camera_mode"]])
+        mode = CAMERA_MODES[conf["camera_mode"]]
+        write_database(database, image_dir, keypoints, matches, conf["camera_model"], mode, conf["camera_params"])
         seconds["database"] = time.perf_counter() - start
         start = time.perf_counter()
         verified = verify(database, pairs, conf["seed"])
         seconds["verify"] = time.perf_counter() - start
         start = time.perf_counter()
         (Path(work) / "models").mkdir()
-        model = map_images(database, image_dir, Path(work) / "models", conf["mapper"], conf["seed"])
+        refine = not conf["fixed_intrinsics"]
+        model = map_images(database, image_dir, Path(work) / "models", conf["mapper"], conf["seed"], refine)
         seconds["map"] = time.perf_counter() - start
         if model.num_reg_images() < 2:
             raise ValueError(

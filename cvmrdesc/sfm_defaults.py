@@ -27,5 +27,17 @@ DEFAULT_CONF = {
         "two_regions": False,
     },
     "match": {"pairs": "exhaustive", "ratio": None},
-    "reconstruct": {"camera_model": "SIMPLE_RADIAL", "camera_mode": "per_image", "mapper": "incremental", "seed": 0},
+    "reconstruct": {
+        "camera_model": "SIMPLE_RADIAL",
+        "camera_mode": "per_image",
+        # COLMAP's ImageReader.camera_params: the model's parameters, comma-separated in COLMAP's order and pixel
+        # convention, for every camera instead of guesses from EXIF or the image size
+        "camera_params": None,
+        # a known calibration: bundle adjustment keeps camera_params' focal lengths and distortion; with the
+        # Strecha scenes' true K it took the aligned rotation errors from 0.35-0.57 to 0.03-0.31 degrees
+        # (train's --known-intrinsics; docs/RESULTS.md, "Known intrinsics")
+        "fixed_intrinsics": False,
+        "mapper": "incremental",
+        "seed": 0,
+    },
 }

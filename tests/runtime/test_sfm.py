@@ -202,6 +202,13 @@ def test_pairs_file(tmp_path):
         ({"extract": {"refine_geometry": True, "hypotheses": True, "two_regions": True}}, "affine regions only"),
         ({"reconstruct": {"camera_model": "FISHY"}}, "camera_model"),
         ({"reconstruct": {"mapper": "magic"}}, "mapper"),
+        ({"reconstruct": {"camera_params": "500,320,240"}}, r"SIMPLE_RADIAL's 4 parameters \(f, cx, cy, k\), finite"),
+        ({"reconstruct": {"camera_params": "500,320,240,nan"}}, "finite"),
+        ({"reconstruct": {"camera_params": "f=500,320,240,0"}}, "comma-separated numbers"),
+        ({"reconstruct": {"camera_params": 500}}, "must be a string"),
+        ({"reconstruct": {"camera_model": "PINHOLE", "camera_params": "500,0,320,240"}}, "focal lengths"),
+        ({"reconstruct": {"fixed_intrinsics": True}}, "fixed_intrinsics needs camera_params"),
+        ({"reconstruct": {"fixed_intrinsics": "yes"}}, "fixed_intrinsics must be True or False"),
         ({"match": {"ratio": 1.5}}, "ratio"),
         ({"mapping": {}}, "unknown configuration step"),
     ],
@@ -383,6 +390,29 @@ def test_reconstruct_global_single_camera(tmp_path, corner):
     conf = {**FEW, "reconstruct": {"mapper": "global", "camera_mode": "single"}}
     model, summary = sfm.reconstruct(corner, tmp_path / "out", conf, progress=False)
     assert summary.registered == 6 and summary.points > 300 and len(model.cameras) == 1
+
+
+def test_known_intrinsics_are_kept_or_refined(tmp_path, corner, capsys):
+    """The rendering's K (focal length 500 px, principal point (320, 240) in OpenCV's convention)."""
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    assert sfm.pinhole_params(K) == "500.0,500.0,320.5,240.5"
+    known = ["--camera-model", "PINHOLE", "--camera-mode", "single", "--num-keypoints", "800", "--quiet"]
+    out = tmp_path / "fixed"
+    wrong = "550,550,320.5,240.5"  # 10% off
+    assert (
+        main(["reconstruct", str(corner), "--out", str(out), *known, "--camera-params", wrong, "--fixed-intrinsics"])
+        == 0
+    )
+    assert "registered 6/6 images" in capsys.readouterr().out
+    (camera,) = pycolmap.Reconstruction(out / "sparse" / "0").cameras.values()
+    np.testing.assert_array_equal(camera.params, [550, 550, 320.5, 240.5])  # kept, wrong as it is
+    with pycolmap.Database.open(out / "database.db") as database:
+        assert database.read_all_cameras()[0].has_prior_focal_length  # verification used it
+    conf = {**FEW, "reconstruct": {"camera_model": "PINHOLE", "camera_mode": "single", "camera_params": wrong}}
+    model, summary = sfm.reconstruct(corner, tmp_path / "refined", conf, progress=False)
+    (camera,) = model.cameras.values()
+    assert summary.registered == 6 and abs(camera.focal_length_x - 500) < 5 and abs(camera.focal_length_y - 500) < 5
+    np.testing.assert_array_equal(camera.params[2:], [320.5, 240.5])  # COLMAP keeps the principal point
 
 
 def test_cli(tmp_path, corner, capsys):

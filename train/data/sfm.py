@@ -33,7 +33,7 @@ from tqdm import tqdm
 from cvmrdesc.files import ImageReadError, atomic_dir, check_output, list_images, read_image
 from cvmrdesc.matching import mutual_nearest
 from cvmrdesc.patches import PatchSampler, keypoint_geometry, to_gray_float
-from cvmrdesc.sfm import COLMAP_PIXEL_OFFSET, adjust_robustly, image_pairs, map_images, verify, write_database
+from cvmrdesc.sfm import adjust_robustly, image_pairs, map_images, pinhole_params, verify, write_database
 from train.data.ps import PSScene, SceneInfo, save_scene, split_tracks, to_uint8, track_pairs
 from train.features import rootsift
 
@@ -95,9 +95,8 @@ def sparse_reconstruction(
     matches = {(a, b): mutual_nearest(descriptors[a], descriptors[b]) for a, b in pairs}
     matching_s = time.perf_counter() - start
     points = {name: np.array([k.pt for k in keypoints[name]], np.float32) for name in names}
-    write_database(database_path, image_dir, points, matches, camera_model, camera_mode)
-    if intrinsics is not None:
-        set_known_camera(database_path, intrinsics)
+    params = None if intrinsics is None else pinhole_params(intrinsics)
+    write_database(database_path, image_dir, points, matches, camera_model, camera_mode, params)
     start = time.perf_counter()
     num_verified_pairs, num_inliers = verify(database_path, pairs, seed)
     verification_s = time.perf_counter() - start
@@ -120,23 +119,6 @@ def sparse_reconstruction(
         verification_s,
         mapping_s,
     )
-
-
-def set_known_camera(database_path: Path, K: np.ndarray) -> None:
-    """Give the database's one PINHOLE camera the intrinsics ``K`` ((3, 3), OpenCV's pixel convention),
-    marked as known (COLMAP's prior focal length, which makes verification estimate essential matrices).
-
-    Raises:
-        ValueError: the database holds another camera model, or more than one camera.
-    """
-    with pycolmap.Database.open(database_path) as database:
-        cameras = database.read_all_cameras()
-        if len(cameras) != 1 or cameras[0].model != pycolmap.CameraModelId.PINHOLE:
-            raise ValueError(f"{database_path}: known intrinsics need one PINHOLE camera, found {cameras}")
-        (camera,) = cameras
-        camera.params = [K[0, 0], K[1, 1], K[0, 2] + COLMAP_PIXEL_OFFSET, K[1, 2] + COLMAP_PIXEL_OFFSET]
-        camera.has_prior_focal_length = True
-        database.update_camera(camera)
 
 
 def readable_images(folder: Path) -> tuple[list[str], dict[str, np.ndarray]]:
