@@ -118,8 +118,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--camera-params",
         help="known intrinsics for every camera: --camera-model's parameters, comma-separated in COLMAP's order and "
-        f"pixel convention (OpenCV's cx, cy + 0.5), e.g. PINHOLE fx,fy,cx,cy (default {map_default['camera_params']}: "
-        "from EXIF or the image size)",
+        f"pixel convention (OpenCV's cx, cy + 0.5), e.g. PINHOLE fx,fy,cx,cy; the same for every image, so images "
+        f"of one size (default {map_default['camera_params']}: from EXIF or the image size)",
     )
     p.add_argument(
         "--fixed-intrinsics",

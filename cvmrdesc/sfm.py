@@ -51,7 +51,14 @@ COLMAP_PIXEL_OFFSET = 0.5
 
 def pinhole_params(K: np.ndarray) -> str:
     """An OpenCV camera matrix ((3, 3), no skew) as a PINHOLE camera's ``camera_params``: "fx,fy,cx,cy" in
-    COLMAP's pixel convention, each number written exactly."""
+    COLMAP's pixel convention, each number written exactly.
+
+    Raises:
+        ValueError: ``K`` is not (3, 3) or has skew, which PINHOLE cannot hold.
+    """
+    K = np.asarray(K, np.float64)
+    if K.shape != (3, 3) or K[0, 1] != 0:
+        raise ValueError(f"K must be a (3, 3) camera matrix without skew, got {K.tolist()}")
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2] + COLMAP_PIXEL_OFFSET, K[1, 2] + COLMAP_PIXEL_OFFSET
     return ",".join(repr(float(value)) for value in (fx, fy, cx, cy))
 
@@ -186,17 +193,23 @@ def check_camera_params(camera_model: str, camera_params: str) -> None:
     """``camera_params`` as COLMAP's ImageReader reads them for ``camera_model``: as many comma-separated
     finite numbers as the model has parameters, its focal lengths positive (ValueError naming the order)."""
     camera = pycolmap.Camera.create_from_model_name(0, camera_model, 1.0, 1, 1)
-    order = f"{camera_model}'s {len(camera.params)} parameters ({camera.params_info})"
+    order = f"{camera_model} takes {len(camera.params)} ({camera.params_info})"
     if not isinstance(camera_params, str):
-        raise ValueError(f"camera_params must be a string of {order}, got {camera_params!r}")
+        raise ValueError(f"camera_params must be a string of comma-separated numbers ({order}), got {camera_params!r}")
     try:
         values = np.array([float(value) for value in camera_params.split(",")])
     except ValueError:
-        raise ValueError(f"camera_params {camera_params!r} must be {order}, comma-separated numbers") from None
-    if len(values) != len(camera.params) or not np.isfinite(values).all():
-        raise ValueError(f"camera_params {camera_params!r} must be {order}, finite")
+        raise ValueError(f"camera_params {camera_params!r} must be comma-separated numbers ({order})") from None
+    if len(values) != len(camera.params):
+        raise ValueError(f"camera_params {camera_params!r} has {len(values)} values; {order}")
+    if not np.isfinite(values).all():
+        raise ValueError(f"camera_params {camera_params!r} must be finite")
     if (values[list(camera.focal_length_idxs())] <= 0).any():
-        raise ValueError(f"camera_params {camera_params!r}: the focal lengths of {order} must be > 0")
+        raise ValueError(f"camera_params {camera_params!r}: the focal lengths must be > 0 ({order})")
+    options = pycolmap.ImageReaderOptions()
+    options.camera_model, options.camera_params = camera_model, camera_params
+    if not options.check():  # COLMAP reads numbers more strictly than float() does ("1_0")
+        raise ValueError(f"camera_params {camera_params!r}: COLMAP does not read these as numbers ({order})")
 
 
 def parse_pairs(pairs: str | Path) -> tuple[str, int | Path | None]:
@@ -488,6 +501,7 @@ def write_database(
     options = pycolmap.ImageReaderOptions()
     options.camera_model = camera_model
     if camera_params is not None:
+        check_camera_params(camera_model, camera_params)  # COLMAP's own failure would not name them
         options.camera_params = camera_params
     pycolmap.Database.open(database_path).close()  # import_images needs the file to exist
     pycolmap.import_images(database_path, image_dir, camera_mode, list(keypoints), options)

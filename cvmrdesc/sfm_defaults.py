@@ -31,11 +31,11 @@ DEFAULT_CONF = {
         "camera_model": "SIMPLE_RADIAL",
         "camera_mode": "per_image",
         # COLMAP's ImageReader.camera_params: the model's parameters, comma-separated in COLMAP's order and pixel
-        # convention, for every camera instead of guesses from EXIF or the image size
+        # convention, for every camera instead of the focal length from EXIF or COLMAP's guess from the image size
         "camera_params": None,
         # a known calibration: bundle adjustment keeps camera_params' focal lengths and distortion; with the
-        # Strecha scenes' true K it took the aligned rotation errors from 0.35-0.57 to 0.03-0.31 degrees
-        # (train's --known-intrinsics; docs/RESULTS.md, "Known intrinsics")
+        # Strecha scenes' true K it took this pipeline's aligned rotation errors from 0.28-0.56 to 0.05-0.13
+        # degrees (docs/RESULTS.md, "Known intrinsics in `cvmrdesc reconstruct`")
         "fixed_intrinsics": False,
         "mapper": "incremental",
         "seed": 0,

@@ -202,9 +202,10 @@ def test_pairs_file(tmp_path):
         ({"extract": {"refine_geometry": True, "hypotheses": True, "two_regions": True}}, "affine regions only"),
         ({"reconstruct": {"camera_model": "FISHY"}}, "camera_model"),
         ({"reconstruct": {"mapper": "magic"}}, "mapper"),
-        ({"reconstruct": {"camera_params": "500,320,240"}}, r"SIMPLE_RADIAL's 4 parameters \(f, cx, cy, k\), finite"),
-        ({"reconstruct": {"camera_params": "500,320,240,nan"}}, "finite"),
+        ({"reconstruct": {"camera_params": "500,320,240"}}, r"has 3 values; SIMPLE_RADIAL takes 4 \(f, cx, cy, k\)"),
+        ({"reconstruct": {"camera_params": "500,320,240,nan"}}, "must be finite"),
         ({"reconstruct": {"camera_params": "f=500,320,240,0"}}, "comma-separated numbers"),
+        ({"reconstruct": {"camera_params": "5_00,320,240,0"}}, "COLMAP does not read these as numbers"),
         ({"reconstruct": {"camera_params": 500}}, "must be a string"),
         ({"reconstruct": {"camera_model": "PINHOLE", "camera_params": "500,0,320,240"}}, "focal lengths"),
         ({"reconstruct": {"fixed_intrinsics": True}}, "fixed_intrinsics needs camera_params"),
@@ -413,6 +414,22 @@ def test_known_intrinsics_are_kept_or_refined(tmp_path, corner, capsys):
     (camera,) = model.cameras.values()
     assert summary.registered == 6 and abs(camera.focal_length_x - 500) < 5 and abs(camera.focal_length_y - 500) < 5
     np.testing.assert_array_equal(camera.params[2:], [320.5, 240.5])  # COLMAP keeps the principal point
+
+
+def test_camera_params_reach_every_camera_of_a_database(tmp_path, corner):
+    names = sorted(p.name for p in corner.iterdir())[:2]
+    keypoints = {name: np.zeros((0, 2), np.float32) for name in names}
+    params = "510.0,320.5,240.5,0.01"
+    sfm.write_database(tmp_path / "database.db", corner, keypoints, {}, camera_params=params)  # a camera per image
+    with pycolmap.Database.open(tmp_path / "database.db") as database:
+        cameras = database.read_all_cameras()
+    assert len(cameras) == 2 and all(camera.has_prior_focal_length for camera in cameras)
+    for camera in cameras:
+        np.testing.assert_array_equal(camera.params, [510, 320.5, 240.5, 0.01])
+    with pytest.raises(ValueError, match="has 3 values"):  # named, not COLMAP's bare failed check
+        sfm.write_database(tmp_path / "other.db", corner, keypoints, {}, camera_params="510,320.5,240.5")
+    with pytest.raises(ValueError, match="without skew"):
+        sfm.pinhole_params(np.array([[500.0, 1, 320], [0, 500, 240], [0, 0, 1]]))
 
 
 def test_cli(tmp_path, corner, capsys):
