@@ -2,17 +2,16 @@
 
     python -m benchmarks.bench_reconstruct SCENE_DIR... --out OUT_DIR [--markdown results.md]
 
-Each SCENE_DIR holds its images in ``images/``. Both pipelines map incrementally with one camera per
-image (SIMPLE_RADIAL); COLMAP's side is pycolmap's defaults otherwise: its SIFT (8,192 features),
-exhaustive matching with its verification. ``mrdesc-colmap-keypoints`` runs MRDesc on COLMAP's
-keypoints (its detector at its own threshold, on OpenCV's grey image, so the counts differ slightly from
-COLMAP's own run); ``colmap-sift-as-many`` is COLMAP's pipeline with ``cvmrdesc reconstruct``'s cap on
-features (at COLMAP's own threshold); ``colmap-sift-same-detector`` COLMAP's pipeline at
-``cvmrdesc reconstruct``'s cap and threshold, and ``colmap-dsp-sift-same-detector`` the same with COLMAP's
+Each SCENE_DIR holds its images in ``images/``. Both pipelines map incrementally with ``cvmrdesc
+reconstruct``'s default cameras (SIMPLE_RADIAL, one per image); COLMAP's side is pycolmap's defaults
+otherwise: its SIFT (8,192 features), exhaustive matching with its verification. ``mrdesc-colmap-keypoints``
+runs MRDesc on COLMAP's keypoints (its detector at its own threshold, on OpenCV's grey image, so the counts
+differ slightly from COLMAP's own run); ``colmap-sift-as-many`` is COLMAP's pipeline with ``cvmrdesc
+reconstruct``'s cap on features (at COLMAP's own threshold); ``colmap-sift-same-detector`` COLMAP's pipeline
+at ``cvmrdesc reconstruct``'s cap and threshold, and ``colmap-dsp-sift-same-detector`` the same with COLMAP's
 affine shapes and domain-size pooling; ``mrdesc-fast`` is ``cvmrdesc reconstruct --variant fast``,
-``mrdesc-two-regions`` ``cvmrdesc reconstruct --two-regions``. Prints
-keypoints per image, registered images, 3D points, track length, reprojection error and the seconds of
-each stage, with the CPU named.
+``mrdesc-two-regions`` ``cvmrdesc reconstruct --two-regions``. Prints keypoints per image, registered images,
+3D points, track length, reprojection error and the seconds of each stage, with the CPU named.
 """
 
 from __future__ import annotations
@@ -35,7 +34,7 @@ def colmap_sift(image_dir: Path, out: Path, extraction: pycolmap.FeatureExtracti
     out.mkdir(parents=True)
     database = out / "database.db"
     reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = "SIMPLE_RADIAL"
+    reader.camera_model = DEFAULT_CONF["reconstruct"]["camera_model"]  # as cvmrdesc reconstruct's
     if extraction is None:
         extraction = pycolmap.FeatureExtractionOptions()
     seconds = {}
@@ -43,7 +42,7 @@ def colmap_sift(image_dir: Path, out: Path, extraction: pycolmap.FeatureExtracti
     pycolmap.extract_features(
         database,
         image_dir,
-        camera_mode=pycolmap.CameraMode.PER_IMAGE,
+        camera_mode=sfm.CAMERA_MODES[DEFAULT_CONF["reconstruct"]["camera_mode"]],
         reader_options=reader,
         extraction_options=extraction,
         device=pycolmap.Device.cpu,

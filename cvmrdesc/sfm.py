@@ -490,8 +490,8 @@ def write_database(
     image_dir: Path,
     keypoints: dict[str, np.ndarray],
     matches: dict[tuple[str, str], np.ndarray],
-    camera_model: str = "SIMPLE_RADIAL",
-    camera_mode: pycolmap.CameraMode = pycolmap.CameraMode.PER_IMAGE,
+    camera_model: str = DEFAULT_CONF["reconstruct"]["camera_model"],
+    camera_mode: pycolmap.CameraMode = CAMERA_MODES[DEFAULT_CONF["reconstruct"]["camera_mode"]],
     camera_params: str | None = None,
 ) -> None:
     """A new COLMAP database with the images, their keypoints ((N, 2), OpenCV pixel convention) and
