@@ -38,7 +38,7 @@ def test_every_train_config_field_can_be_set_from_the_command_line():
     argv += ["--weight-decay", "0.25", "--epoch-batches", "7", "--pool", "9", "--in-batch-pairs", "11"]
     argv += ["--multiview-share", "0.75", "--holdout-every", "13", "--max-side", "320", "--val-pairs", "3"]
     argv += ["--val-test-pairs", "17", "--val-keypoints", "19", "--checkpoint-minutes", "0.5", "--log-every", "5"]
-    argv += ["--threads", "2", "--device", "cpu", "--seed", "23", "--max-steps", "29", "--init", "i.pt"]
+    argv += ["--threads", "2", "--device", "cpu", "--bf16", "--seed", "23", "--max-steps", "29", "--init", "i.pt"]
     argv += ["--loss", "triplet", "--unit-length", "--init-partial", "--sos-weight", "0.5"]
     argv += ["--teacher", "t.onnx", "--distill-weight", "2", "--shape-iterations", "1", "--other-cuts", "a-sq"]
     config = dataclass_from_arguments(TrainConfig, p.parse_args(argv))
@@ -49,7 +49,7 @@ def test_every_train_config_field_can_be_set_from_the_command_line():
     assert config.architecture == Architecture((8, 16, 32), (2, 3), (64, 32), (3, 3), unit_length=True)
     assert config.scenes == ["a", "b"] and config.max_steps == 29 and config.lr == 0.5 and config.sos_weight == 0.5
     assert config.teacher == "t.onnx" and config.distill_weight == 2.0 and config.shape_iterations == 1
-    assert config.other_cuts == ["a-sq"]
+    assert config.other_cuts == ["a-sq"] and config.bf16 is True
 
 
 @dataclasses.dataclass

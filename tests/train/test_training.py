@@ -12,6 +12,7 @@ from skimage import data
 from cvmrdesc.patches import PatchSampler, to_gray_float
 from cvmrdesc.runtime import DescriptorSession
 from tests.helpers import REPO
+from train import training
 from train.checkpoint import file_sha256
 from train.data.ps import PSScene, read_ps, to_uint8, track_pairs, write_ps
 from train.data.sfm import labelled_test_pairs
@@ -241,7 +242,9 @@ def test_a_crash_after_validation_leaves_last_pt_in_step_with_best_pt_and_the_lo
     assert last["state"]["step"] == 3 and last["state"]["best_step"] == best["step"]
 
 
-@pytest.mark.parametrize("change", [{"lr": 5e-4}, {"sampling": "mined"}, {"epoch_batches": 7}, {"drop_scene": True}])
+@pytest.mark.parametrize(
+    "change", [{"lr": 5e-4}, {"sampling": "mined"}, {"epoch_batches": 7}, {"bf16": True}, {"drop_scene": True}]
+)
 def test_resume_refuses_a_last_pt_of_other_settings_naming_them(tmp_path, scenes, change):
     train(config(tmp_path / "run", scenes, max_steps=1, in_batch_pairs=16))
     if change.pop("drop_scene", False):
@@ -436,6 +439,35 @@ def test_the_teacher_describes_exactly_the_patches_the_network_sees(scenes):
     np.testing.assert_array_equal(given, seen[:, 0].numpy())  # the same patches, in the same order
     term = distillation_loss(net.net(seen), teacher.describe(given, "cpu"))
     torch.testing.assert_close(distilled, plain + 3.0 * term)
+
+
+def test_bf16_runs_the_forward_in_bfloat16_and_gives_float32_gradients_close_to_float32s(scenes):
+    store = PatchStore(scenes[0], 0.5)
+    batch = HardestInBatchSampler(store, 32).batch(np.random.default_rng(0))
+    torch.manual_seed(0)
+    net = MRDescNet(Architecture(unit_length=True))
+    seen = []
+    net.bank[0].register_forward_hook(lambda module, inputs, output: seen.append(output.dtype))
+    losses, gradients = {}, {}
+    for bf16 in (False, True):
+        net.zero_grad()
+        loss = batch_loss(net, store, batch, np.random.default_rng(1), "hardest", "cpu", "triplet", bf16=bf16)[0]
+        loss.backward()
+        losses[bf16] = loss
+        gradients[bf16] = torch.cat([p.grad.flatten() for p in net.parameters()])
+    assert seen == [torch.float32, torch.bfloat16]  # the convolutions ran in bfloat16 only when asked
+    assert losses[True].dtype == gradients[True].dtype == torch.float32
+    assert losses[True] != losses[False]  # not the float32 computation again
+    torch.testing.assert_close(losses[True], losses[False], rtol=2e-2, atol=0)
+    cosine = torch.nn.functional.cosine_similarity(gradients[True], gradients[False], dim=0)
+    assert cosine > 0.95, cosine
+
+
+@pytest.mark.parametrize("flags, warned", [(frozenset({"avx2"}), True), (frozenset({"avx512_bf16"}), False)])
+def test_bf16_without_bfloat16_instructions_is_warned_about(tmp_path, scenes, monkeypatch, caplog, flags, warned):
+    monkeypatch.setattr(training, "cpu_flags", lambda: flags)
+    training.set_up_process(config(tmp_path / "run", scenes, bf16=True, device="cpu"))
+    assert ("--bf16 on a CPU without AVX-512 BF16" in caplog.text) == warned
 
 
 def teacher_distance(student_weights: dict, teacher: Path, patches: np.ndarray) -> float:
