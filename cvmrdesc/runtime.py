@@ -425,9 +425,9 @@ class OpenVINOSession(DescriptorSession):
     for a static batch of ``batch_size`` (the network's view reshape needs a fixed batch; shorter
     batches are padded). With ``streams`` > 1 OpenVINO runs that many inferences at once, one for each
     thread that calls :meth:`run` (each thread gets its own infer request). With ``precision="auto"``
-    OpenVINO picks its own arithmetic: bfloat16 on CPUs with AMX or AVX-512 BF16 (inference measured
-    1.75x onnxruntime fp32 on a 2-core Sapphire Rapids, relative error 1.2e-2, about int8's), float32
-    elsewhere; ``precision="fp32"`` asks for float32 throughout.
+    OpenVINO picks its own arithmetic: bfloat16 on CPUs with AMX (inference measured 1.75x onnxruntime fp32
+    on a 2-core Sapphire Rapids, relative error 1.2e-2, about int8's), float32 elsewhere, AVX-512 BF16
+    without AMX included (an AMD EPYC, 2026-12-24); ``precision="fp32"`` asks for float32 throughout.
     :attr:`precision` says what runs (``bf16``, ``fp32``, ``fp16`` or ``int8``).
 
     Raises:

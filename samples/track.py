@@ -22,8 +22,8 @@ from heap import keep_heap_grown
 
 from cvmrdesc.files import ImageReadError, atomic_file, check_output, read_image, write_image
 
-# a tracker lives on its frame rate: on the synthetic default the fast network ran at 0.43x to 0.52x SIFT's with
-# 0.52 px of mean corner error, the standard one (0.5.2) at 0.30x to 0.35x with 0.47 px (SIFT, in one pass: 0.60 px;
+# a tracker lives on its frame rate: on the synthetic default the fast network ran at 0.43x to 0.53x SIFT's with
+# 0.52 px of mean corner error, the standard one (0.5.2) at 0.30x to 0.40x with 0.47 px (SIFT, in one pass: 0.60 px;
 # benchmarks/bench_track.py, docs/RESULTS.md, Speed)
 DEFAULT_DESCRIPTOR = "mrdesc-fast"
 
