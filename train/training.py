@@ -44,7 +44,7 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from cvmrdesc.cpu import cpu_flags
+from cvmrdesc.cpu import has_bf16
 from cvmrdesc.files import OutputExistsError, atomic_file, check_output
 from cvmrdesc.patches import SHAPE_ITERATIONS
 from cvmrdesc.runtime import check_shape_iterations
@@ -86,7 +86,6 @@ LOSSES = tuple(MARGINS)
 # differ, closer to wide-baseline test conditions.
 VALIDATION_WARP = {"max_angle": np.pi / 6, "log_scale": 0.7, "anisotropy": 0.3, "perspective": 0.5, "max_tilt": 2.5}
 CHECKPOINT_KEYS = ("model", "optimizer", "state", "rng")
-BF16_FLAGS = frozenset({"avx512_bf16", "amx_bf16"})  # the CPU instructions that make --bf16 pay
 
 
 def _option(help: str, **metadata) -> dict:
@@ -562,7 +561,7 @@ def set_up_process(config: TrainConfig) -> tuple[str, int, int]:
     torch.set_num_threads(config.threads)
     cv2.setNumThreads(1)
     torch.manual_seed(config.seed)
-    if config.bf16 and device == "cpu" and not cpu_flags() & BF16_FLAGS:
+    if config.bf16 and device == "cpu" and not has_bf16():
         LOG.warning("--bf16 on a CPU without AVX-512 BF16 or AMX: without those instructions it may run slower")
     return device, rank, world
 

@@ -23,6 +23,20 @@ def test_int8_saturates_on_x86_without_vnni(monkeypatch, machine, flags, saturat
     assert cpu.int8_saturates() is saturates
 
 
+@pytest.mark.parametrize(
+    ("flags", "bf16"),
+    [
+        ({"avx2", "avx512f", "avx512_vnni"}, False),
+        ({"avx512f", "avx512_bf16"}, True),
+        ({"amx_bf16"}, True),
+        (set(), False),
+    ],
+)
+def test_bf16_needs_avx512_bf16_or_amx(monkeypatch, flags, bf16):
+    monkeypatch.setattr(cpu, "cpu_flags", lambda: frozenset(flags))
+    assert cpu.has_bf16() is bf16
+
+
 def test_cpu_flags_are_read_from_proc_cpuinfo():
     flags = cpu.cpu_flags()
     assert isinstance(flags, frozenset)

@@ -9,6 +9,7 @@ import pytest
 import torch
 from skimage import data
 
+from cvmrdesc import cpu
 from cvmrdesc.patches import PatchSampler, to_gray_float
 from cvmrdesc.runtime import DescriptorSession
 from tests.helpers import REPO
@@ -465,7 +466,7 @@ def test_bf16_runs_the_forward_in_bfloat16_and_gives_float32_gradients_close_to_
 
 @pytest.mark.parametrize("flags, warned", [(frozenset({"avx2"}), True), (frozenset({"avx512_bf16"}), False)])
 def test_bf16_without_bfloat16_instructions_is_warned_about(tmp_path, scenes, monkeypatch, caplog, flags, warned):
-    monkeypatch.setattr(training, "cpu_flags", lambda: flags)
+    monkeypatch.setattr(cpu, "cpu_flags", lambda: flags)
     training.set_up_process(config(tmp_path / "run", scenes, bf16=True, device="cpu"))
     assert ("--bf16 on a CPU without AVX-512 BF16" in caplog.text) == warned
 
