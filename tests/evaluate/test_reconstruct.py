@@ -224,8 +224,8 @@ def test_seeds_map_one_description_each(tmp_path, capsys, monkeypatch):
     scene = tmp_path / "corner"
     render_corner_scene(scene, num_views=4)
     described = []
-    real = module.detect_and_describe
-    monkeypatch.setattr(module, "detect_and_describe", lambda *a: described.append(a[2]) or real(*a))
+    real = module.describe_scene
+    monkeypatch.setattr(module, "describe_scene", lambda *a: described.append(a[2]) or real(*a))
     command = ["evaluate", "reconstruct", str(scene), "--descriptors", "sift", "--keypoints", "800"]
     train_command([*command, "--seeds", "3", "0", "--out", str(tmp_path / "out")])
     printed = capsys.readouterr().out

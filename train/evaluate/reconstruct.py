@@ -276,7 +276,7 @@ def shared_intrinsics(
     return ground_truth[names[0]].K
 
 
-def detect_and_describe(
+def describe_scene(
     images: dict[str, np.ndarray], names: list[str], describe: Describe, num_keypoints: int
 ) -> tuple[dict, dict, float, float]:
     """OpenCV SIFT keypoints and ``describe``'s descriptors of every image by name, and the seconds spent
@@ -319,7 +319,7 @@ def reconstruct(
     """
     image_dir, names, images, ground_truth = read_scene(scene_dir)
     intrinsics = shared_intrinsics(scene_dir, images, ground_truth) if known_intrinsics else None
-    keypoints, descriptors, detect_s, describe_s = detect_and_describe(images, names, describe, num_keypoints)
+    keypoints, descriptors, detect_s, describe_s = describe_scene(images, names, describe, num_keypoints)
     pairs, reports = list(combinations(names, 2)), []
     with tempfile.TemporaryDirectory() if work_dir is None else contextlib.nullcontext(work_dir) as root:
         for seed in seeds:
