@@ -1,7 +1,7 @@
 """The training losses on in-batch distances: contrastive (Hadsell et al.; margin 2 as in Mitra et al.),
-HardNet's triplet margin loss (Mishchuk et al.; margin 1 on unit-length descriptors) and SOSNet's
-second-order similarity regularisation beside it (Tian et al.), and a distillation term towards a
-teacher's descriptors."""
+HardNet's triplet margin loss (Mishchuk et al.; margin 1 on unit-length descriptors), HyNet's triplet loss
+on its hybrid similarity (Tian et al. 2020; margin 1.2) and SOSNet's second-order similarity
+regularisation beside them (Tian et al. 2019), and a distillation term towards a teacher's descriptors."""
 
 from __future__ import annotations
 
@@ -9,7 +9,10 @@ import torch
 
 MARGIN = 2.0
 TRIPLET_MARGIN = 1.0
-MARGINS = {"contrastive": MARGIN, "triplet": TRIPLET_MARGIN}  # by ``TrainConfig.loss``
+HYBRID_MARGIN = 1.2  # HyNet's
+HYBRID_ALPHA = 2.0  # HyNet's weight of the inner product in its hybrid similarity
+MARGINS = {"contrastive": MARGIN, "triplet": TRIPLET_MARGIN, "hybrid": HYBRID_MARGIN}  # by ``TrainConfig.loss``
+TRIPLET_ALPHAS = {"triplet": 0.0, "hybrid": HYBRID_ALPHA}  # the triplet losses by name, each one's ``alpha``
 DEFAULT_LOSS = "contrastive"  # the paper's, and the only loss of checkpoints from before the choice
 SOS_NEIGHBOURS = 8  # SOSNet's k
 
@@ -26,22 +29,30 @@ def contrastive_loss(positive: torch.Tensor, negative: torch.Tensor, margin: flo
 
 
 def triplet_margin_loss(
-    positive: torch.Tensor, negatives: torch.Tensor, margin: float = TRIPLET_MARGIN
+    positive: torch.Tensor, negatives: torch.Tensor, margin: float = TRIPLET_MARGIN, alpha: float = 0.0
 ) -> torch.Tensor:
-    """Mean over matching pairs of ``max(0, margin + d_i - n_i)``, ``n_i`` the nearest of pair i's three
-    non-matching partners from :func:`hardest_negatives`. HardNet's loss takes the nearest of the two
-    anchor-positive kinds; the anchor-anchor kind is kept here, as in the contrastive recipe.
+    """Mean over matching pairs of ``max(0, margin + t(d_i) - t(n_i))``, ``t(d) = d + alpha d^2 / 2`` and
+    ``n_i`` the nearest of pair i's three non-matching partners from :func:`hardest_negatives`. HardNet's
+    loss takes the nearest of the two anchor-positive kinds; the anchor-anchor kind is kept here, as in the
+    contrastive recipe.
+
+    ``alpha`` 0 is HardNet's loss. For unit rows ``d^2 / 2 = 1 - s``, ``s`` their inner product, so
+    ``alpha`` > 0 is HyNet's hybrid of the L2 distance and the inner product (its 2 with margin 1.2): the
+    gradient ``1 + alpha d`` weighs the distant (negative) side more than the near one.
 
     Args:
         positive: (P,) distances of matching pairs.
         negatives: (3P,) :func:`hardest_negatives`' distances; a pair whose three are +inf (no allowed
             partner) is left out of the mean.
+        margin: in units of ``t``.
+        alpha: >= 0.
     """
     if negatives.shape != (3 * len(positive),):
         raise ValueError(f"negatives must be (3P,) = ({3 * len(positive)},), got {tuple(negatives.shape)}")
     nearest = negatives.view(3, -1).min(dim=0).values
     paired = torch.isfinite(nearest)
-    return (margin + positive[paired] - nearest[paired]).clamp(min=0).mean()
+    d, n = positive[paired], nearest[paired]
+    return (margin + d + alpha * d.pow(2) / 2 - n - alpha * n.pow(2) / 2).clamp(min=0).mean()
 
 
 def distillation_loss(student: torch.Tensor, teacher: torch.Tensor) -> torch.Tensor:

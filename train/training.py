@@ -57,6 +57,7 @@ from train.geometry import random_homography
 from train.losses import (
     DEFAULT_LOSS,
     MARGINS,
+    TRIPLET_ALPHAS,
     contrastive_loss,
     distillation_loss,
     hardest_negatives,
@@ -106,7 +107,11 @@ class TrainConfig:
     select: str = field(default="fpr95", **_option("the validation figure that picks best.pt", choices=SELECTIONS))
     loss: str = field(
         default=DEFAULT_LOSS,
-        **_option("contrastive (margin 2) or triplet (HardNet's, margin 1; needs --unit-length)", choices=LOSSES),
+        **_option(
+            "contrastive (margin 2), triplet (HardNet's, margin 1) or hybrid (HyNet's triplet on its hybrid "
+            "similarity, margin 1.2); the triplet losses need --unit-length",
+            choices=LOSSES,
+        ),
     )
     sos_weight: float = field(
         default=0.0, **_option("weight of SOSNet's second-order regularisation beside the triplet loss (0 = off)")
@@ -306,10 +311,10 @@ def batch_loss(
         a, b = batch.matching[:, 0], batch.matching[:, 1]
         allowed = torch.from_numpy(store.may_pair(a[:, None], a[None]) & store.may_pair(a[:, None], b[None])).to(device)
         negative = hardest_negatives(da, db, allowed)
-    if loss == "triplet":
+    if loss in TRIPLET_ALPHAS:
         if sampling != "hardest":
-            raise ValueError("the triplet loss needs the hardest in-batch partners (sampling 'hardest')")
-        value = triplet_margin_loss(positive, negative)
+            raise ValueError(f"the {loss} loss needs the hardest in-batch partners (sampling 'hardest')")
+        value = triplet_margin_loss(positive, negative, MARGINS[loss], TRIPLET_ALPHAS[loss])
         if sos_weight:
             value = value + sos_weight * second_order_regulariser(da, db, allowed)
     else:
@@ -346,18 +351,19 @@ def check_options(config: TrainConfig) -> None:
         raise ValueError(f"--multiview-share must be within [0, 1], got {config.multiview_share}")
     if config.loss not in LOSSES:
         raise ValueError(f"unknown loss {config.loss!r}: one of {LOSSES}")
-    if (config.loss == "triplet") != config.architecture.unit_length:  # margin 2 is out of reach of unit vectors
-        needed = "--unit-length" if config.loss == "triplet" else "--no-unit-length"
+    triplet = config.loss in TRIPLET_ALPHAS
+    if triplet != config.architecture.unit_length:  # margin 2 is out of reach of unit vectors
+        needed = "--unit-length" if triplet else "--no-unit-length"
         raise ValueError(f"--loss {config.loss} needs {needed}")
-    if config.loss == "triplet" and config.sampling != "hardest":
-        raise ValueError("--loss triplet needs --sampling hardest (its negatives are the hardest in the batch)")
+    if triplet and config.sampling != "hardest":
+        raise ValueError(f"--loss {config.loss} needs --sampling hardest (its negatives are the hardest in the batch)")
     check_shape_iterations(config.shape_iterations, "--shape-iterations")
     if config.init_partial and not config.init:
         raise ValueError("--init-partial needs --init")
     if not (math.isfinite(config.sos_weight) and config.sos_weight >= 0):
         raise ValueError(f"--sos-weight must be finite and >= 0, got {config.sos_weight}")
-    if config.sos_weight and config.loss != "triplet":
-        raise ValueError("--sos-weight needs --loss triplet (SOSNet's term regularises its unit-length descriptors)")
+    if config.sos_weight and not triplet:
+        raise ValueError("--sos-weight needs a triplet loss (SOSNet's term regularises its unit-length descriptors)")
     if not (math.isfinite(config.distill_weight) and config.distill_weight > 0):
         raise ValueError(f"--distill-weight must be finite and > 0, got {config.distill_weight}")
     if config.distill_weight != TrainConfig.distill_weight and not config.teacher:

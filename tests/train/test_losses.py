@@ -2,6 +2,8 @@ import pytest
 import torch
 
 from train.losses import (
+    HYBRID_ALPHA,
+    HYBRID_MARGIN,
     contrastive_loss,
     distillation_loss,
     hardest_negatives,
@@ -46,6 +48,19 @@ def test_triplet_margin_loss_takes_each_pairs_nearest_partner_and_leaves_out_pai
     assert torch.isclose(triplet_margin_loss(positive, negatives), torch.tensor(0.6 / 2))
     with pytest.raises(ValueError, match=r"\(3P,\) = \(9,\)"):
         triplet_margin_loss(positive, negatives[:6])
+
+
+def test_hybrid_triplet_loss_by_hand_and_its_heavier_push_on_the_far_side():
+    positive = torch.tensor([0.2, 0.5, 0.1], requires_grad=True)
+    inf = torch.inf
+    negatives = torch.tensor([1.5, 2.0, inf, 1.7, 0.9, inf, 3.0, 1.1, inf], requires_grad=True)
+    # t(d) = d + d^2 at alpha 2: pair 0 gives 1.2 + 0.24 - 3.75 < 0, pair 1 gives 1.2 + 0.75 - 1.71 = 0.24
+    loss = triplet_margin_loss(positive, negatives, HYBRID_MARGIN, HYBRID_ALPHA)
+    assert torch.isclose(loss, torch.tensor(0.24 / 2))
+    loss.backward()
+    # HardNet's loss moves d and n alike (1/2 each here); the hybrid by 1 + 2d: 2 / 2 and 2.8 / 2
+    assert positive.grad[1].item() == pytest.approx(1.0) and negatives.grad[4].item() == pytest.approx(-1.4)
+    assert positive.grad[[0, 2]].abs().sum() == 0 and negatives.grad[[0, 1, 2, 3, 5, 6, 7, 8]].abs().sum() == 0
 
 
 def test_second_order_term_by_hand_and_zero_for_a_rigid_copy():

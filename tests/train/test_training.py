@@ -278,11 +278,12 @@ def test_weights_of_another_architecture_are_refused_naming_the_file(tmp_path, s
     "change, message",
     [
         ({"loss": "triplet"}, "--loss triplet needs --unit-length"),
+        ({"loss": "hybrid"}, "--loss hybrid needs --unit-length"),
         ({"architecture": Architecture(unit_length=True)}, "--loss contrastive needs --no-unit-length"),
         ({"loss": "triplet", "architecture": Architecture(unit_length=True), "sampling": "mined"}, "--sampling"),
         ({"init_partial": True}, "--init-partial needs --init"),
         ({"loss": "hinge"}, "unknown loss"),
-        ({"sos_weight": 1.0}, "--sos-weight needs --loss triplet"),
+        ({"sos_weight": 1.0}, "--sos-weight needs a triplet loss"),
         ({"loss": "triplet", "architecture": Architecture(unit_length=True), "sos_weight": -1.0}, "finite and >= 0"),
     ],
 )
@@ -292,8 +293,9 @@ def test_loss_and_init_options_that_do_not_fit_are_refused_before_training(tmp_p
     assert not (tmp_path / "run").exists()
 
 
-def test_triplet_loss_trains_unit_length_descriptors(tmp_path, scenes):
-    run = config(tmp_path / "run", scenes, loss="triplet", architecture=Architecture(unit_length=True))
+@pytest.mark.parametrize("loss", ["triplet", "hybrid"])
+def test_triplet_losses_train_unit_length_descriptors(tmp_path, scenes, loss):
+    run = config(tmp_path / "run", scenes, loss=loss, architecture=Architecture(unit_length=True))
     run.in_batch_pairs, run.max_steps = 32, 3
     state = train(run)
     assert state["step"] == 3 and 0 < state["history"][-1]["val_fpr95"] < 1
