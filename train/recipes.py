@@ -9,7 +9,8 @@ and its stages as written here, with the placeholders ``{data}`` and ``{work}`` 
 
 The chains are those docs/MODEL.md describes (0.2.0 from scratch, 0.3.0 and 0.4.0 fine-tunes of their
 predecessors, 0.5.0 from scratch again, 0.5.1 its export run at one affine shape iteration, 0.5.2 0.5.1
-fine-tuned on both cuts of its keypoints, the fast network distilled from 0.5.0, and the geometry refiner).
+fine-tuned on both cuts of its keypoints, 0.5.3 0.5.2 fine-tuned with HyNet's loss, the fast network distilled
+from 0.5.0, and the geometry refiner).
 A rerun matches them in recipe and data, not bit for bit: 0.2.0's validation predates the tilt in
 ``train.training.VALIDATION_WARP`` and its run was stopped and resumed a few times; 0.5.0's run trained
 its first 30.5 minutes under a 600-minute cosine budget, then resumed under this 120-minute one. 0.4.0
@@ -214,11 +215,12 @@ SCENES_052 = (
     recut(VALIDATION + "-aa3", VALIDATION_052, AFFINE_IT1),
 )
 TRAINING_SCENES_052 = ["photos-tilt-aa3-it1", *(name + "-aa3-it1" for name in MULTIVIEW_050)]
-BOTH_CUTS = (
-    "--loss triplet --unit-length --in-batch-pairs 1024 --lr 2e-4 --select matching-score --val-pairs 48"
+BOTH_CUTS_BATCHES = (  # everything of the both-cuts runs but their loss
+    "--unit-length --in-batch-pairs 1024 --lr 2e-4 --select matching-score --val-pairs 48"
     f" --threads 2 --epoch-batches 100 {ONE_ITERATION} --other-cuts "
     + " ".join(_scene(name.replace("-aa3-it1", "-sq")) for name in TRAINING_SCENES_052)
 )
+BOTH_CUTS = "--loss triplet " + BOTH_CUTS_BATCHES
 TRAIN_052 = (
     import_onnx(EXPORT_051, "mrdesc-0.5.1", "castle-P30-aa3"),
     training(
@@ -232,6 +234,21 @@ TRAIN_052 = (
         TRAINING_SCENES_052,
         VALIDATION_052,
         f"--init {{work}}/runs/both-cuts/best.pt --minutes 35 {BOTH_CUTS}",
+    ),
+)
+
+EXPORT_052 = export("mrdesc-0.5.2", "both-cuts-more", "castle-P30-aa3-it1")
+
+# 0.5.3: 0.5.2 fine-tuned 35 minutes on both cuts with HyNet's hybrid-similarity triplet loss, in bfloat16
+# (docs/MODEL.md, "0.5.3"). The shipped run started from the packaged 0.5.2 file through import-onnx, so the
+# chain starts from its own 0.5.2 export.
+TRAIN_053 = (
+    import_onnx(EXPORT_052, "mrdesc-0.5.2", "castle-P30-aa3-it1"),
+    training(
+        "hybrid",
+        TRAINING_SCENES_052,
+        VALIDATION_052,
+        f"--init {{work}}/runs/mrdesc-0.5.2.pt --minutes 35 --bf16 --loss hybrid {BOTH_CUTS_BATCHES}",
     ),
 )
 
@@ -339,9 +356,24 @@ RECIPES = {
                 EXPORT_051,
                 *SCENES_052,
                 *TRAIN_052,
-                export("mrdesc-0.5.2", "both-cuts-more", "castle-P30-aa3-it1"),
+                EXPORT_052,
             ),
             "0.5.1 fine-tuned 45 + 35 minutes on one-iteration patches, each from the affine or the square cut",
+        ),
+        Recipe(
+            "mrdesc-0.5.3",
+            "0.5.3",
+            (
+                *SCENES_050,
+                TRAIN_050,
+                EXPORT_051,
+                *SCENES_052,
+                *TRAIN_052,
+                EXPORT_052,
+                *TRAIN_053,
+                export("mrdesc-0.5.3", "hybrid", "castle-P30-aa3-it1"),
+            ),
+            "0.5.2 fine-tuned 35 minutes on both cuts with HyNet's hybrid-similarity triplet loss, in bfloat16",
         ),
         # a third of 0.5.0's multiply-adds (a bank of 8, 16 and 32 channels, a 1x1 head of 64 and 32); the
         # shipped fast models distilled the packaged 0.5.0 model, a rebuild distils its own
