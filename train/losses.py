@@ -51,8 +51,11 @@ def triplet_margin_loss(
         raise ValueError(f"negatives must be (3P,) = ({3 * len(positive)},), got {tuple(negatives.shape)}")
     nearest = negatives.view(3, -1).min(dim=0).values
     paired = torch.isfinite(nearest)
-    d, n = positive[paired], nearest[paired]
-    return (margin + d + alpha * d.pow(2) / 2 - n - alpha * n.pow(2) / 2).clamp(min=0).mean()
+
+    def t(distance: torch.Tensor) -> torch.Tensor:
+        return distance + alpha * distance.pow(2) / 2
+
+    return (margin + t(positive[paired]) - t(nearest[paired])).clamp(min=0).mean()
 
 
 def distillation_loss(student: torch.Tensor, teacher: torch.Tensor) -> torch.Tensor:

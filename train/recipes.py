@@ -237,13 +237,15 @@ TRAIN_052 = (
     ),
 )
 
-EXPORT_052 = export("mrdesc-0.5.2", "both-cuts-more", "castle-P30-aa3-it1")
+CALIBRATION_IT1 = "castle-P30-aa3-it1"  # int8 and imports of the one-iteration releases: the cut they read
+EXPORT_052 = export("mrdesc-0.5.2", "both-cuts-more", CALIBRATION_IT1)
+CHAIN_052 = (*SCENES_050, TRAIN_050, EXPORT_051, *SCENES_052, *TRAIN_052, EXPORT_052)
 
 # 0.5.3: 0.5.2 fine-tuned 35 minutes on both cuts with HyNet's hybrid-similarity triplet loss, in bfloat16
 # (docs/MODEL.md, "0.5.3"). The shipped run started from the packaged 0.5.2 file through import-onnx, so the
 # chain starts from its own 0.5.2 export.
 TRAIN_053 = (
-    import_onnx(EXPORT_052, "mrdesc-0.5.2", "castle-P30-aa3-it1"),
+    import_onnx(EXPORT_052, "mrdesc-0.5.2", CALIBRATION_IT1),
     training(
         "hybrid",
         TRAINING_SCENES_052,
@@ -350,29 +352,13 @@ RECIPES = {
         Recipe(
             "mrdesc-0.5.2",
             "0.5.2",
-            (
-                *SCENES_050,
-                TRAIN_050,
-                EXPORT_051,
-                *SCENES_052,
-                *TRAIN_052,
-                EXPORT_052,
-            ),
+            CHAIN_052,
             "0.5.1 fine-tuned 45 + 35 minutes on one-iteration patches, each from the affine or the square cut",
         ),
         Recipe(
             "mrdesc-0.5.3",
             "0.5.3",
-            (
-                *SCENES_050,
-                TRAIN_050,
-                EXPORT_051,
-                *SCENES_052,
-                *TRAIN_052,
-                EXPORT_052,
-                *TRAIN_053,
-                export("mrdesc-0.5.3", "hybrid", "castle-P30-aa3-it1"),
-            ),
+            (*CHAIN_052, *TRAIN_053, export("mrdesc-0.5.3", "hybrid", CALIBRATION_IT1)),
             "0.5.2 fine-tuned 35 minutes on both cuts with HyNet's hybrid-similarity triplet loss, in bfloat16",
         ),
         # a third of 0.5.0's multiply-adds (a bank of 8, 16 and 32 channels, a 1x1 head of 64 and 32); the
