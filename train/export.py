@@ -38,7 +38,7 @@ from cvmrdesc.patches import PATCH_SIZE, SHAPE_ITERATIONS, PatchSampler, keypoin
 from cvmrdesc.runtime import META_PREFIX, MODEL_SUFFIXES, check_shape_iterations, unfused_int8
 from train.checkpoint import CheckpointError, file_sha256, load_weights
 from train.data.ps import read_ps
-from train.losses import DEFAULT_LOSS, MARGINS
+from train.losses import DEFAULT_LOSS, HYBRID_ALPHA, MARGINS
 from train.model import DESCRIPTOR_SIZE, MRDescNet, from_architecture
 from train.recipes import RECIPES, Recipe
 from train.sampling import SAMPLINGS
@@ -246,6 +246,7 @@ def model_metadata(
         "sampling": SAMPLINGS.get(sampling, sampling),
         "loss": loss,
         "margin": MARGINS[loss],
+        "hybrid_alpha": config.get("hybrid_alpha", HYBRID_ALPHA) if loss == "hybrid" else None,
     }
 
 

@@ -56,6 +56,7 @@ from train.describe import TorchDescriber, describe_patches
 from train.geometry import random_homography
 from train.losses import (
     DEFAULT_LOSS,
+    HYBRID_ALPHA,
     MARGINS,
     TRIPLET_ALPHAS,
     contrastive_loss,
@@ -115,6 +116,10 @@ class TrainConfig:
     )
     sos_weight: float = field(
         default=0.0, **_option("weight of SOSNet's second-order regularisation beside the triplet loss (0 = off)")
+    )
+    hybrid_alpha: float = field(
+        default=HYBRID_ALPHA,
+        **_option("--loss hybrid's weight of the squared distance, t(d) = d + alpha d^2 / 2 (HyNet's 2)"),
     )
     minutes: float = field(default=90.0, **_option("training-time budget (validation not counted)"))
     architecture: Architecture = field(default_factory=Architecture)
@@ -293,11 +298,13 @@ def batch_loss(
     teacher: Teacher | None = None,
     distill_weight: float = 1.0,
     bf16: bool = False,
+    hybrid_alpha: float = HYBRID_ALPHA,
 ) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
     """The ``loss`` of one batch (plus ``sos_weight`` times the second-order term, with the triplet loss,
     and ``distill_weight`` times the squared distance to the ``teacher``'s descriptors of the same patches, perturbed
     ones included); also the (P,) matching and (Q,) non-matching distances (for the sampler). ``bf16`` runs the
-    model's forward under bfloat16 autocast; its descriptors are float32 again before any distance."""
+    model's forward under bfloat16 autocast; its descriptors are float32 again before any distance. ``hybrid_alpha`` is
+    the hybrid loss's ``alpha``."""
     a_side = np.concatenate([batch.matching[:, 0], batch.non_matching[:, 0]])
     b_side = np.concatenate([batch.matching[:, 1], batch.non_matching[:, 1]])
     anchors, where = np.unique(a_side, return_inverse=True)
@@ -314,7 +321,8 @@ def batch_loss(
     if loss in TRIPLET_ALPHAS:
         if sampling != "hardest":
             raise ValueError(f"the {loss} loss needs the hardest in-batch partners (sampling 'hardest')")
-        value = triplet_margin_loss(positive, negative, MARGINS[loss], TRIPLET_ALPHAS[loss])
+        alpha = hybrid_alpha if loss == "hybrid" else TRIPLET_ALPHAS[loss]
+        value = triplet_margin_loss(positive, negative, MARGINS[loss], alpha)
         if sos_weight:
             value = value + sos_weight * second_order_regulariser(da, db, allowed)
     else:
@@ -364,6 +372,10 @@ def check_options(config: TrainConfig) -> None:
         raise ValueError(f"--sos-weight must be finite and >= 0, got {config.sos_weight}")
     if config.sos_weight and not triplet:
         raise ValueError("--sos-weight needs a triplet loss (SOSNet's term regularises its unit-length descriptors)")
+    if not (math.isfinite(config.hybrid_alpha) and config.hybrid_alpha >= 0):
+        raise ValueError(f"--hybrid-alpha must be finite and >= 0, got {config.hybrid_alpha}")
+    if config.hybrid_alpha != TrainConfig.hybrid_alpha and config.loss != "hybrid":
+        raise ValueError("--hybrid-alpha needs --loss hybrid (the weight of its squared distance)")
     if not (math.isfinite(config.distill_weight) and config.distill_weight > 0):
         raise ValueError(f"--distill-weight must be finite and > 0, got {config.distill_weight}")
     if config.distill_weight != TrainConfig.distill_weight and not config.teacher:
@@ -754,6 +766,7 @@ def step(run: Run, batch: Batch) -> float:
         run.teacher,
         config.distill_weight,
         config.bf16,
+        hybrid_alpha=config.hybrid_alpha,
     )
     run.optimizer.zero_grad(set_to_none=True)
     loss.backward()

@@ -39,7 +39,7 @@ def test_every_train_config_field_can_be_set_from_the_command_line():
     argv += ["--multiview-share", "0.75", "--holdout-every", "13", "--max-side", "320", "--val-pairs", "3"]
     argv += ["--val-test-pairs", "17", "--val-keypoints", "19", "--checkpoint-minutes", "0.5", "--log-every", "5"]
     argv += ["--threads", "2", "--device", "cpu", "--bf16", "--seed", "23", "--max-steps", "29", "--init", "i.pt"]
-    argv += ["--loss", "triplet", "--unit-length", "--init-partial", "--sos-weight", "0.5"]
+    argv += ["--loss", "triplet", "--unit-length", "--init-partial", "--sos-weight", "0.5", "--hybrid-alpha", "3"]
     argv += ["--teacher", "t.onnx", "--distill-weight", "2", "--shape-iterations", "1", "--other-cuts", "a-sq"]
     config = dataclass_from_arguments(TrainConfig, p.parse_args(argv))
     defaults = TrainConfig(out="x", scenes=["y"])
@@ -48,6 +48,7 @@ def test_every_train_config_field_can_be_set_from_the_command_line():
     assert changed == {f.name for f in dataclasses.fields(TrainConfig)}
     assert config.architecture == Architecture((8, 16, 32), (2, 3), (64, 32), (3, 3), unit_length=True)
     assert config.scenes == ["a", "b"] and config.max_steps == 29 and config.lr == 0.5 and config.sos_weight == 0.5
+    assert config.hybrid_alpha == 3.0
     assert config.teacher == "t.onnx" and config.distill_weight == 2.0 and config.shape_iterations == 1
     assert config.other_cuts == ["a-sq"] and config.bf16 is True
 

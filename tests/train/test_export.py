@@ -232,9 +232,13 @@ def test_a_triplet_trained_network_exports_unit_length_descriptors_and_records_i
     export(model, path, model_metadata(ckpt, model))
     info = DescriptorSession(path).info
     assert info.metadata["loss"] == "triplet" and info.metadata["margin"] == 1.0
+    assert info.metadata["hybrid_alpha"] is None
     assert info.metadata["architecture"]["unit_length"] is True
     patches = real_patches(9.0, 8)
     np.testing.assert_allclose(np.linalg.norm(DescriptorSession(path).run(patches), axis=1), 1.0, atol=1e-5)
     assert parity(model, path, patches) < 1e-4
     older = model_metadata({"config": {"architecture": Architecture().to_dict()}}, MRDescNet())
     assert older["loss"] == "contrastive" and older["margin"] == 2.0  # checkpoints from before the option
+    hybrid = {"architecture": spec.to_dict(), "loss": "hybrid"}
+    assert model_metadata({"config": hybrid}, model)["hybrid_alpha"] == 2.0  # from before --hybrid-alpha: HyNet's
+    assert model_metadata({"config": {**hybrid, "hybrid_alpha": 4.0}}, model)["hybrid_alpha"] == 4.0

@@ -18,7 +18,7 @@ from train.checkpoint import file_sha256
 from train.data.ps import PSScene, read_ps, to_uint8, track_pairs, write_ps
 from train.data.sfm import labelled_test_pairs
 from train.export import export, model_metadata
-from train.losses import distillation_loss
+from train.losses import HYBRID_MARGIN, distillation_loss, triplet_margin_loss
 from train.model import Architecture, MRDescNet, from_architecture
 from train.sampling import HardestInBatchSampler, PatchStore
 from train.teacher import Teacher
@@ -285,6 +285,14 @@ def test_weights_of_another_architecture_are_refused_naming_the_file(tmp_path, s
         ({"loss": "hinge"}, "unknown loss"),
         ({"sos_weight": 1.0}, "--sos-weight needs a triplet loss"),
         ({"loss": "triplet", "architecture": Architecture(unit_length=True), "sos_weight": -1.0}, "finite and >= 0"),
+        (
+            {"loss": "triplet", "architecture": Architecture(unit_length=True), "hybrid_alpha": 4.0},
+            "needs --loss hybrid",
+        ),
+        (
+            {"loss": "hybrid", "architecture": Architecture(unit_length=True), "hybrid_alpha": -1.0},
+            "--hybrid-alpha must",
+        ),
     ],
 )
 def test_loss_and_init_options_that_do_not_fit_are_refused_before_training(tmp_path, scenes, change, message):
@@ -442,6 +450,26 @@ def test_the_teacher_describes_exactly_the_patches_the_network_sees(scenes):
     np.testing.assert_array_equal(given, seen[:, 0].numpy())  # the same patches, in the same order
     term = distillation_loss(net.net(seen), teacher.describe(given, "cpu"))
     torch.testing.assert_close(distilled, plain + 3.0 * term)
+
+
+def test_hybrid_alpha_is_the_alpha_of_the_hybrid_loss_on_the_batch(scenes):
+    store = PatchStore(scenes[0], 0.5)
+    batch = HardestInBatchSampler(store, 16).batch(np.random.default_rng(0))
+    torch.manual_seed(0)
+    net = MRDescNet(Architecture(unit_length=True))
+
+    def loss(**alpha) -> tuple:
+        return batch_loss(net, store, batch, np.random.default_rng(1), "hardest", "cpu", "hybrid", **alpha)
+
+    value, positive, negatives = loss(hybrid_alpha=4.0)
+    by_hand = triplet_margin_loss(torch.from_numpy(positive), torch.from_numpy(negatives), HYBRID_MARGIN, 4.0)
+    torch.testing.assert_close(value, by_hand)
+    default, positive_2, _ = loss()  # HyNet's 2: the same batch and distances, another loss
+    np.testing.assert_array_equal(positive_2, positive)
+    torch.testing.assert_close(
+        default, triplet_margin_loss(torch.from_numpy(positive), torch.from_numpy(negatives), HYBRID_MARGIN, 2.0)
+    )
+    assert abs(float(value - default)) > 1e-2
 
 
 def test_bf16_runs_the_forward_in_bfloat16_and_gives_float32_gradients_close_to_float32s(scenes):
