@@ -9,7 +9,8 @@ and its stages as written here, with the placeholders ``{data}`` and ``{work}`` 
 
 The chains are those docs/MODEL.md describes (0.2.0 from scratch, 0.3.0 and 0.4.0 fine-tunes of their
 predecessors, 0.5.0 from scratch again, 0.5.1 its export run at one affine shape iteration, 0.5.2 0.5.1
-fine-tuned on both cuts of its keypoints, 0.5.3 0.5.2 fine-tuned with HyNet's loss, the fast network distilled
+fine-tuned on both cuts of its keypoints, 0.5.3 0.5.2 fine-tuned with HyNet's loss, 0.5.4 0.5.3's run continued
+at another alpha of that loss, the fast network distilled
 from 0.5.0, and the geometry refiner).
 A rerun matches them in recipe and data, not bit for bit: 0.2.0's validation predates the tilt in
 ``train.training.VALIDATION_WARP`` and its run was stopped and resumed a few times; 0.5.0's run trained
@@ -254,6 +255,15 @@ TRAIN_053 = (
     ),
 )
 
+# 0.5.4: 0.5.3's run continued 35 minutes from its best step with the hybrid loss's alpha at 4, HyNet's 2
+# doubled (docs/MODEL.md, "0.5.4")
+TRAIN_054 = training(
+    "hybrid-alpha4",
+    TRAINING_SCENES_052,
+    VALIDATION_052,
+    f"--init {{work}}/runs/hybrid/best.pt --minutes 35 --bf16 --loss hybrid --hybrid-alpha 4 {BOTH_CUTS_BATCHES}",
+)
+
 FAST_NETWORK = "--bank-channels 8 16 32 --head-channels 64 32 --head-kernels 1 1"
 
 
@@ -360,6 +370,12 @@ RECIPES = {
             "0.5.3",
             (*CHAIN_052, *TRAIN_053, export("mrdesc-0.5.3", "hybrid", CALIBRATION_IT1)),
             "0.5.2 fine-tuned 35 minutes on both cuts with HyNet's hybrid-similarity triplet loss, in bfloat16",
+        ),
+        Recipe(
+            "mrdesc-0.5.4",
+            "0.5.4",
+            (*CHAIN_052, *TRAIN_053, TRAIN_054, export("mrdesc-0.5.4", "hybrid-alpha4", CALIBRATION_IT1)),
+            "0.5.3's run continued 35 minutes with the hybrid loss at alpha 4, in bfloat16",
         ),
         # a third of 0.5.0's multiply-adds (a bank of 8, 16 and 32 channels, a 1x1 head of 64 and 32); the
         # shipped fast models distilled the packaged 0.5.0 model, a rebuild distils its own
