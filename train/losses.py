@@ -12,7 +12,7 @@ TRIPLET_MARGIN = 1.0
 HYBRID_MARGIN = 1.2  # HyNet's
 HYBRID_ALPHA = 2.0  # HyNet's weight of the inner product in its hybrid similarity
 MARGINS = {"contrastive": MARGIN, "triplet": TRIPLET_MARGIN, "hybrid": HYBRID_MARGIN}  # by ``TrainConfig.loss``
-TRIPLET_ALPHAS = {"triplet": 0.0, "hybrid": HYBRID_ALPHA}  # the triplet losses by name, each one's ``alpha``
+TRIPLET_LOSSES = ("triplet", "hybrid")  # by ``TrainConfig.loss``: alpha 0 (HardNet's) and the hybrid's own
 DEFAULT_LOSS = "contrastive"  # the paper's, and the only loss of checkpoints from before the choice
 SOS_NEIGHBOURS = 8  # SOSNet's k
 

@@ -10,8 +10,7 @@ and its stages as written here, with the placeholders ``{data}`` and ``{work}`` 
 The chains are those docs/MODEL.md describes (0.2.0 from scratch, 0.3.0 and 0.4.0 fine-tunes of their
 predecessors, 0.5.0 from scratch again, 0.5.1 its export run at one affine shape iteration, 0.5.2 0.5.1
 fine-tuned on both cuts of its keypoints, 0.5.3 0.5.2 fine-tuned with HyNet's loss, 0.5.4 0.5.3's run continued
-at another alpha of that loss, the fast network distilled
-from 0.5.0, and the geometry refiner).
+at another alpha of that loss, the fast network distilled from 0.5.0, and the geometry refiner).
 A rerun matches them in recipe and data, not bit for bit: 0.2.0's validation predates the tilt in
 ``train.training.VALIDATION_WARP`` and its run was stopped and resumed a few times; 0.5.0's run trained
 its first 30.5 minutes under a 600-minute cosine budget, then resumed under this 120-minute one. 0.4.0

@@ -58,7 +58,7 @@ from train.losses import (
     DEFAULT_LOSS,
     HYBRID_ALPHA,
     MARGINS,
-    TRIPLET_ALPHAS,
+    TRIPLET_LOSSES,
     contrastive_loss,
     distillation_loss,
     hardest_negatives,
@@ -318,10 +318,10 @@ def batch_loss(
         a, b = batch.matching[:, 0], batch.matching[:, 1]
         allowed = torch.from_numpy(store.may_pair(a[:, None], a[None]) & store.may_pair(a[:, None], b[None])).to(device)
         negative = hardest_negatives(da, db, allowed)
-    if loss in TRIPLET_ALPHAS:
+    if loss in TRIPLET_LOSSES:
         if sampling != "hardest":
             raise ValueError(f"the {loss} loss needs the hardest in-batch partners (sampling 'hardest')")
-        alpha = hybrid_alpha if loss == "hybrid" else TRIPLET_ALPHAS[loss]
+        alpha = hybrid_alpha if loss == "hybrid" else 0.0
         value = triplet_margin_loss(positive, negative, MARGINS[loss], alpha)
         if sos_weight:
             value = value + sos_weight * second_order_regulariser(da, db, allowed)
@@ -359,7 +359,7 @@ def check_options(config: TrainConfig) -> None:
         raise ValueError(f"--multiview-share must be within [0, 1], got {config.multiview_share}")
     if config.loss not in LOSSES:
         raise ValueError(f"unknown loss {config.loss!r}: one of {LOSSES}")
-    triplet = config.loss in TRIPLET_ALPHAS
+    triplet = config.loss in TRIPLET_LOSSES
     if triplet != config.architecture.unit_length:  # margin 2 is out of reach of unit vectors
         needed = "--unit-length" if triplet else "--no-unit-length"
         raise ValueError(f"--loss {config.loss} needs {needed}")
