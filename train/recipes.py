@@ -10,7 +10,8 @@ and its stages as written here, with the placeholders ``{data}`` and ``{work}`` 
 The chains are those docs/MODEL.md describes (0.2.0 from scratch, 0.3.0 and 0.4.0 fine-tunes of their
 predecessors, 0.5.0 from scratch again, 0.5.1 its export run at one affine shape iteration, 0.5.2 0.5.1
 fine-tuned on both cuts of its keypoints, 0.5.3 0.5.2 fine-tuned with HyNet's loss, 0.5.4 0.5.3's run continued
-at another alpha of that loss, the fast network distilled from 0.5.0, and the geometry refiner).
+at another alpha of that loss, 0.5.5 0.5.4's data and loss from scratch in one run, the fast network distilled from
+0.5.0, and the geometry refiner).
 A rerun matches them in recipe and data, not bit for bit: 0.2.0's validation predates the tilt in
 ``train.training.VALIDATION_WARP`` and its run was stopped and resumed a few times; 0.5.0's run trained
 its first 30.5 minutes under a 600-minute cosine budget, then resumed under this 120-minute one. 0.4.0
@@ -215,10 +216,10 @@ SCENES_052 = (
     recut(VALIDATION + "-aa3", VALIDATION_052, AFFINE_IT1),
 )
 TRAINING_SCENES_052 = ["photos-tilt-aa3-it1", *(name + "-aa3-it1" for name in MULTIVIEW_050)]
+OTHER_CUTS_052 = " ".join(_scene(name.replace("-aa3-it1", "-sq")) for name in TRAINING_SCENES_052)
 BOTH_CUTS_BATCHES = (  # everything of the both-cuts runs but their loss
     "--unit-length --in-batch-pairs 1024 --lr 2e-4 --select matching-score --val-pairs 48"
-    f" --threads 2 --epoch-batches 100 {ONE_ITERATION} --other-cuts "
-    + " ".join(_scene(name.replace("-aa3-it1", "-sq")) for name in TRAINING_SCENES_052)
+    f" --threads 2 --epoch-batches 100 {ONE_ITERATION} --other-cuts {OTHER_CUTS_052}"
 )
 BOTH_CUTS = "--loss triplet " + BOTH_CUTS_BATCHES
 TRAIN_052 = (
@@ -261,6 +262,16 @@ TRAIN_054 = training(
     TRAINING_SCENES_052,
     VALIDATION_052,
     f"--init {{work}}/runs/hybrid/best.pt --minutes 35 --bf16 --loss hybrid --hybrid-alpha 4 {BOTH_CUTS_BATCHES}",
+)
+
+# 0.5.5: 0.5.4's data and loss from scratch, 240 minutes at 0.5.0's lr and epoch length (docs/MODEL.md, "0.5.5")
+TRAIN_055 = training(
+    "hybrid-scratch",
+    TRAINING_SCENES_052,
+    VALIDATION_052,
+    "--minutes 240 --bf16 --loss hybrid --hybrid-alpha 4 --unit-length --in-batch-pairs 1024 --lr 1e-3"
+    f" --select matching-score --val-pairs 48 --threads 2 --epoch-batches 200 {ONE_ITERATION}"
+    f" --other-cuts {OTHER_CUTS_052}",
 )
 
 FAST_NETWORK = "--bank-channels 8 16 32 --head-channels 64 32 --head-kernels 1 1"
@@ -375,6 +386,12 @@ RECIPES = {
             "0.5.4",
             (*CHAIN_052, *TRAIN_053, TRAIN_054, export("mrdesc-0.5.4", "hybrid-alpha4", CALIBRATION_IT1)),
             "0.5.3's run continued 35 minutes with the hybrid loss at alpha 4, in bfloat16",
+        ),
+        Recipe(
+            "mrdesc-0.5.5",
+            "0.5.5",
+            (*SCENES_050, *SCENES_052, TRAIN_055, export("mrdesc-0.5.5", "hybrid-scratch", CALIBRATION_IT1)),
+            "0.5.4's data and hybrid loss (alpha 4) from scratch, 240 minutes in bfloat16",
         ),
         # a third of 0.5.0's multiply-adds (a bank of 8, 16 and 32 channels, a 1x1 head of 64 and 32); the
         # shipped fast models distilled the packaged 0.5.0 model, a rebuild distils its own
