@@ -2,5 +2,5 @@
 
 from cvmrdesc.extractor import MRDescExtractor
 
-__version__ = "0.5.5"
+__version__ = "0.5.6"
 __all__ = ["MRDescExtractor", "__version__"]

@@ -96,7 +96,7 @@ class MRDescExtractor:
             matches) or ``"fast"`` (a quarter of the multiply-adds, distilled from 0.5.0; docs/MODEL.md).
         shape_iterations: Baumberg iterations of the affine shape estimate (1 to 10; no effect with
             ``max_anisotropy`` 1); the model's (its metadata) when None: 1 for both shipped networks, chosen on
-            validation (0.5.0's and the fast network's training patches had 3, 0.5.2's to 0.5.5's 1; docs/MODEL.md,
+            validation (0.5.0's and the fast network's training patches had 3, 0.5.2's to 0.5.6's 1; docs/MODEL.md,
             "0.5.1" and "Shape iterations").
         refine_geometry: correct each keypoint's angle and size with the learned geometry refiner
             (:class:`cvmrdesc.refiner.GeometryRefiner`) before describing it; compute() then returns the
@@ -108,8 +108,8 @@ class MRDescExtractor:
             shipped models' unit-length descriptors make unit-length rows), matched with ``cv2.NORM_L2`` as
             usual (the distance is the root of the halved sum of the two squared distances). Each patch is cut
             and described twice, the affine shapes (and the refiner) once: 1.9-2.0x compute()'s time
-            (measured). On sceaux-castle's validation pairs the FPR95 of 0.5.5 falls from 3.20% to 2.85%
-            (docs/MODEL.md, "0.5.5" and "Two regions a keypoint"). Needs affine regions (``max_anisotropy`` > 1); a row
+            (measured). On sceaux-castle's validation pairs the FPR95 of 0.5.6 falls from 3.17% to 2.89%
+            (docs/MODEL.md, "0.5.6" and "Two regions a keypoint"). Needs affine regions (``max_anisotropy`` > 1); a row
             is zero where the square region shows none of the image.
 
     Raises:
@@ -274,9 +274,9 @@ class MRDescExtractor:
 
         For two-view matching where the most correct matches matter more than time: match the pairs with
         :func:`cvmrdesc.matching.mutual_nearest`, which takes the least of the distances between two
-        keypoints' hypotheses. On the validation photos (0.5.5, refiner 1.1; docs/MODEL.md, "0.5.5" and "Tilt
-        hypotheses") the defaults gave a matching score of 0.5783, against 0.5712 without tilts, 0.5661 for
-        :meth:`compute` with the refiner and 0.5580 without, for 2 + ``tilts`` descriptions a keypoint and
+        keypoints' hypotheses. On the validation photos (0.5.6, refiner 1.1; docs/MODEL.md, "0.5.6" and "Tilt
+        hypotheses") the defaults gave a matching score of 0.5786, against 0.5712 without tilts, 0.5665 for
+        :meth:`compute` with the refiner and 0.5582 without, for 2 + ``tilts`` descriptions a keypoint and
         (2 + ``tilts``) squared distances a pair, and 4 KiB of descriptors a keypoint at the defaults.
         ``cv2.BFMatcher`` cannot match them so.
 

@@ -6,6 +6,7 @@
 - ``refiner``: train the keypoint geometry refiner on warped photos and export it (:mod:`train.refiner`);
 - ``export``: ONNX models (fp32, fp16, int8) of a checkpoint, parity-checked;
 - ``import-onnx``: the reverse, a checkpoint to fine-tune from an exported model (its batch norms rebuilt);
+- ``soup``: the uniform average of checkpoints of one network (:mod:`train.soup`);
 - ``evaluate homography|photos|pairs|reconstruct``: matching score (sequences, warped held-out photos), FPR95,
   COLMAP reconstruction;
 - ``bench``: benchmarks/bench_compute.py's throughput and memory figures (from the repository root);
@@ -24,7 +25,7 @@ import sys
 from pathlib import Path
 
 from cvmrdesc.patches import SHAPE_ITERATIONS
-from train import cli, export, onnx_import, recipes, refiner, training
+from train import cli, export, onnx_import, recipes, refiner, soup, training
 from train.checkpoint import file_sha256, load_weights
 from train.data import recut, sfm, single_image
 from train.evaluate import homography, pairs, photos, reconstruct
@@ -67,6 +68,8 @@ def stage_complete(stage: recipes.Stage, data: str | Path, work: str | Path) -> 
             return _refiner_made_as(args, outputs[0])
         if stage.command[0] == "import-onnx":
             return _imported_as(args, outputs[0])
+        if stage.command[0] == "soup":
+            return _souped_as(args, outputs[0])
         return _built_as(stage.command[:2], args, outputs[0])
     except (OSError, ValueError, KeyError, TypeError):  # unreadable or foreign records
         return False
@@ -133,6 +136,13 @@ def _imported_as(args, checkpoint: Path) -> bool:
     if recorded["calibration"] is None or args.calibration is None:  # None: the scikit-image photo
         return recorded["calibration"] is None and args.calibration is None
     return _same_path(recorded["calibration"], args.calibration)
+
+
+def _souped_as(args, checkpoint: Path) -> bool:
+    """The soup records the SHA-256 of each checkpoint ``args`` average, as they are now, in their order."""
+    recorded = [source["sha256"] for source in load_weights(checkpoint, keys=("soup",))["soup"]]
+    paths = [Path(path) for path in args.checkpoints]
+    return all(path.is_file() for path in paths) and recorded == [file_sha256(path) for path in paths]
 
 
 def _refiner_made_as(args, model: Path) -> bool:
@@ -206,6 +216,7 @@ def parser() -> argparse.ArgumentParser:
         ],
     )
     _command(commands, "import-onnx", onnx_import, "a trainable checkpoint of an exported model", [cli.overwrite()])
+    _command(commands, "soup", soup, "the uniform average of checkpoints of one network", [cli.overwrite()])
     evaluate = commands.add_parser("evaluate", help="evaluate descriptors (homography, photos, pairs, reconstruct)")
     tasks = evaluate.add_subparsers(title="tasks", required=True, metavar="TASK")
     describing = [cli.describers(), cli.support(), cli.max_anisotropy(), cli.shape_iterations(), cli.overwrite()]

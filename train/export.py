@@ -235,6 +235,7 @@ def model_metadata(
         "training_scenes": [Path(s).name for s in config.get("scenes", [])],
         "training_other_cuts": [Path(s).name for s in config.get("other_cuts", [])] or None,
         "training_steps": ckpt.get("step"),
+        "averaged_steps": [source["step"] for source in ckpt["soup"]] if "soup" in ckpt else None,  # train.soup
         "training_epochs": ckpt.get("epoch"),
         "training_minutes": ckpt.get("minutes"),
         "validation_scene": Path(config["val_scene"]).name if config.get("val_scene") else None,

@@ -10,8 +10,8 @@ and its stages as written here, with the placeholders ``{data}`` and ``{work}`` 
 The chains are those docs/MODEL.md describes (0.2.0 from scratch, 0.3.0 and 0.4.0 fine-tunes of their
 predecessors, 0.5.0 from scratch again, 0.5.1 its export run at one affine shape iteration, 0.5.2 0.5.1
 fine-tuned on both cuts of its keypoints, 0.5.3 0.5.2 fine-tuned with HyNet's loss, 0.5.4 0.5.3's run continued
-at another alpha of that loss, 0.5.5 0.5.4's data and loss from scratch in one run, the fast network distilled from
-0.5.0, and the geometry refiner).
+at another alpha of that loss, 0.5.5 0.5.4's data and loss from scratch in one run, 0.5.6 the mean of that run's
+best and last weights, the fast network distilled from 0.5.0, and the geometry refiner).
 A rerun matches them in recipe and data, not bit for bit: 0.2.0's validation predates the tilt in
 ``train.training.VALIDATION_WARP`` and its run was stopped and resumed a few times; 0.5.0's run trained
 its first 30.5 minutes under a 600-minute cosine budget, then resumed under this 120-minute one. 0.4.0
@@ -83,7 +83,7 @@ class Recipe:
 
     @property
     def last_training(self) -> Stage:
-        """The training stage whose ``best.pt`` the recipe exports."""
+        """The training stage whose checkpoint (its ``best.pt``, or a soup of its steps) the recipe exports."""
         return [stage for stage in self.stages if stage.command[0] == "train"][-1]
 
     def commands(self) -> list[str]:
@@ -129,11 +129,13 @@ def training(run: str, scenes: list[str], validation: str, options: str) -> Stag
     return Stage(command, ("{work}/runs/" + run + "/result.json",))
 
 
-def export(name: str, run: str, calibration: str, stem: str = "mrdesc", options: str = "") -> Stage:
-    """The fp32, fp16 and int8 models of run ``run``'s ``best.pt`` in ``WORK/models/NAME``, named as the
+def export(
+    name: str, run: str, calibration: str, stem: str = "mrdesc", options: str = "", checkpoint: str = "best.pt"
+) -> Stage:
+    """The fp32, fp16 and int8 models of run ``run``'s ``checkpoint`` in ``WORK/models/NAME``, named as the
     package ships them (``STEM.onnx``, ``STEM-fp16.onnx``, ``STEM-int8.onnx``), with the export's ``options``."""
     out = "{work}/models/" + name + "/" + stem
-    command = ("export", "--checkpoint", "{work}/runs/" + run + "/best.pt", "--out", out + ".onnx")
+    command = ("export", "--checkpoint", "{work}/runs/" + run + "/" + checkpoint, "--out", out + ".onnx")
     command += ("--calibration", _scene(calibration), "--recipe", name, *shlex.split(options))
     return Stage(command, tuple(out + suffix + ".onnx" for suffix in MODEL_SUFFIXES.values()))
 
@@ -274,6 +276,17 @@ TRAIN_055 = training(
     f" --other-cuts {OTHER_CUTS_052}",
 )
 
+
+
+def soup(run: str, checkpoints: tuple[str, ...], out: str) -> Stage:
+    """The uniform average (:mod:`train.soup`) of run ``run``'s ``checkpoints``, as ``WORK/runs/RUN/OUT``."""
+    folder = "{work}/runs/" + run + "/"
+    return Stage(("soup", *(folder + name for name in checkpoints), "--out", folder + out), (folder + out,))
+
+
+# 0.5.6: the mean of 0.5.5's run's best and last steps (docs/MODEL.md, "0.5.6")
+SOUP_056 = soup("hybrid-scratch", ("best.pt", "last.pt"), "soup.pt")
+
 FAST_NETWORK = "--bank-channels 8 16 32 --head-channels 64 32 --head-kernels 1 1"
 
 
@@ -392,6 +405,18 @@ RECIPES = {
             "0.5.5",
             (*SCENES_050, *SCENES_052, TRAIN_055, export("mrdesc-0.5.5", "hybrid-scratch", CALIBRATION_IT1)),
             "0.5.4's data and hybrid loss (alpha 4) from scratch, 240 minutes in bfloat16",
+        ),
+        Recipe(
+            "mrdesc-0.5.6",
+            "0.5.6",
+            (
+                *SCENES_050,
+                *SCENES_052,
+                TRAIN_055,
+                SOUP_056,
+                export("mrdesc-0.5.6", "hybrid-scratch", CALIBRATION_IT1, checkpoint="soup.pt"),
+            ),
+            "the mean of 0.5.5's run's best (step 3,600) and last (step 4,990) weights",
         ),
         # a third of 0.5.0's multiply-adds (a bank of 8, 16 and 32 channels, a 1x1 head of 64 and 32); the
         # shipped fast models distilled the packaged 0.5.0 model, a rebuild distils its own

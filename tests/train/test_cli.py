@@ -19,7 +19,7 @@ from train.model import Architecture, MRDescNet
 from train.recipes import MULTIVIEW, RECIPES, VALIDATION, Stage
 from train.training import TrainConfig, check_options
 
-COMMANDS = ("scene", "recut", "train", "export", "evaluate", "bench", "recipe")
+COMMANDS = ("scene", "recut", "train", "export", "evaluate", "bench", "recipe", "soup")
 
 
 def test_help_lists_every_command(capsys):
