@@ -257,7 +257,7 @@ def _scene_name(path: str) -> str:
 
 def check_recipe(ckpt: dict, recipe: Recipe) -> None:
     """The checkpoint was trained as ``recipe``'s last training stage trains: the same training scenes (by
-    name), validation scene and sampling.
+    name), validation scene and sampling; and it is a soup (:mod:`train.soup`) exactly when the recipe makes one.
 
     Raises:
         ValueError: naming the recipe and each entry that differs.
@@ -275,6 +275,9 @@ def check_recipe(ckpt: dict, recipe: Recipe) -> None:
         "sampling": config.get("sampling", config.get("recipe")),  # "recipe" in checkpoints from before
     }
     differ = [f"{key} {got[key]!r}, the recipe's {want[key]!r}" for key in want if got[key] != want[key]]
+    souped = any(other.command[0] == "soup" for other in recipe.stages)  # the recipe exports a train.soup mean
+    if souped != ("soup" in ckpt):
+        differ.append("a soup of checkpoints" if "soup" in ckpt else "a training run's own checkpoint, not a soup")
     if differ:
         raise ValueError(
             f"--recipe {recipe.name}: the checkpoint was not trained by the recipe's last training stage "

@@ -277,7 +277,6 @@ TRAIN_055 = training(
 )
 
 
-
 def soup(run: str, checkpoints: tuple[str, ...], out: str) -> Stage:
     """The uniform average (:mod:`train.soup`) of run ``run``'s ``checkpoints``, as ``WORK/runs/RUN/OUT``."""
     folder = "{work}/runs/" + run + "/"

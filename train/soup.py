@@ -3,8 +3,9 @@
 A model soup (Wortsman et al., 2022) without training: each floating-point tensor of the state dicts,
 batch-norm statistics included, is the mean of the inputs'; integer buffers (the batch norms' step
 counters) are the first input's. The inputs must be the same network (architecture, tensor names and
-shapes) cut at the same patch geometry; the first input's training config and geometry go into the soup,
-so ``export`` and ``train --init`` read it as they read that checkpoint (docs/MODEL.md, "Model soups").
+shapes) trained on the same patch geometry (support, anisotropy cap, shape iterations); the first input's
+training config and geometry go into the soup, so ``export`` and ``train --init`` read it as they read that
+checkpoint (docs/MODEL.md, "Model soups").
 """
 
 from __future__ import annotations
@@ -15,10 +16,9 @@ from pathlib import Path
 import torch
 
 from cvmrdesc.files import atomic_file, check_output
+from cvmrdesc.patches import SHAPE_ITERATIONS
 from train.checkpoint import CheckpointError, file_sha256, load_weights
 from train.export import checkpoint_architecture
-
-GEOMETRY = ("support", "max_anisotropy")  # the patch cut a checkpoint was trained on
 
 
 def _step(ckpt: dict) -> int | None:
@@ -26,15 +26,33 @@ def _step(ckpt: dict) -> int | None:
     return ckpt.get("step", ckpt.get("state", {}).get("step"))
 
 
-def _check_same_network(first: dict, other: dict, path: Path, first_path: Path) -> None:
-    if checkpoint_architecture(other["config"]) != checkpoint_architecture(first["config"]):
-        raise CheckpointError(f"{path}: another architecture than {first_path}'s")
-    shapes = {name: tuple(t.shape) for name, t in first["model"].items()}
-    if {name: tuple(t.shape) for name, t in other["model"].items()} != shapes:
-        raise CheckpointError(f"{path}: other tensors (names or shapes) than {first_path}'s")
-    differ = [key for key in GEOMETRY if other.get(key) != first.get(key)]
-    if differ:
-        raise CheckpointError(f"{path}: another patch geometry than {first_path}'s ({', '.join(differ)})")
+def _geometry(ckpt: dict) -> dict:
+    """The patch cut a checkpoint was trained on, read as the export reads it (the config: older checkpoints)."""
+    config = ckpt["config"]
+    return {
+        "support": ckpt.get("support", config.get("support")),
+        "max_anisotropy": ckpt.get("max_anisotropy", config.get("max_anisotropy", 1.0)),
+        "shape_iterations": config.get("shape_iterations", SHAPE_ITERATIONS),
+    }
+
+
+def _network(ckpt: dict) -> tuple[dict, dict, dict]:
+    """What two checkpoints must share to be averaged: architecture, tensor names and shapes, patch geometry."""
+    shapes = {name: tuple(tensor.shape) for name, tensor in ckpt["model"].items()}
+    return checkpoint_architecture(ckpt["config"]), shapes, _geometry(ckpt)
+
+
+def _load(path: Path) -> tuple[dict, str, tuple[dict, dict, dict]]:
+    """A checkpoint, its SHA-256 (unchanged while it was read: a running training may replace a last.pt) and
+    what it must share with the others."""
+    sha256 = file_sha256(path) if path.is_file() else None
+    ckpt = load_weights(path, keys=("model", "config"))
+    if file_sha256(path) != sha256:
+        raise CheckpointError(f"{path}: changed while it was read (a training still writing it?)")
+    try:
+        return ckpt, sha256, _network(ckpt)
+    except (CheckpointError, AttributeError, TypeError, KeyError) as error:
+        raise CheckpointError(f"{path}: not a checkpoint of this kind ({error})") from None
 
 
 def soup(paths: list[Path]) -> dict:
@@ -46,9 +64,17 @@ def soup(paths: list[Path]) -> dict:
     """
     if len(paths) < 2:
         raise CheckpointError("a soup needs two checkpoints or more")
-    ckpts = [load_weights(path, keys=("model", "config")) for path in paths]
-    for path, ckpt in zip(paths[1:], ckpts[1:]):
-        _check_same_network(ckpts[0], ckpt, path, paths[0])
+    loaded = [_load(path) for path in paths]
+    names = (
+        "architecture",
+        "set of tensors (names, shapes)",
+        "patch geometry (support, anisotropy cap, shape iterations)",
+    )
+    for path, (_, _, network) in zip(paths[1:], loaded[1:]):
+        differ = [name for name, mine, first in zip(names, network, loaded[0][2]) if mine != first]
+        if differ:
+            raise CheckpointError(f"{path}: another {' and '.join(differ)} than {paths[0]}'s")
+    ckpts = [ckpt for ckpt, _, _ in loaded]
     model = {}
     for name, tensor in ckpts[0]["model"].items():
         if tensor.is_floating_point():
@@ -56,14 +82,14 @@ def soup(paths: list[Path]) -> dict:
         else:
             model[name] = tensor.clone()
     sources = [
-        {"file": path.name, "sha256": file_sha256(path), "step": _step(ckpt)} for path, ckpt in zip(paths, ckpts)
+        {"file": path.name, "sha256": sha256, "step": _step(ckpt)} for path, (ckpt, sha256, _) in zip(paths, loaded)
     ]
     steps = [source["step"] for source in sources if source["step"] is not None]
     first = ckpts[0]
     return {
         "model": model,
         "config": first["config"],
-        **{key: first[key] for key in (*GEOMETRY, "teacher_sha256") if key in first},
+        **{key: first[key] for key in ("support", "max_anisotropy", "teacher_sha256") if key in first},
         "step": max(steps) if steps else None,  # the training the soup has seen; no validation of its own
         "soup": sources,
     }

@@ -60,12 +60,23 @@ def test_soup_refuses_one_input_other_networks_and_other_patches(tmp_path):
     wide = load_weights(last)
     wide["model"] = dict(wide["model"], **{"fc.weight": torch.zeros(64, 4096)})
     torch.save(wide, tmp_path / "wide.pt")
-    with pytest.raises(CheckpointError, match="wide.pt: other tensors"):
+    with pytest.raises(CheckpointError, match=r"wide.pt: another set of tensors"):
         soup([best, tmp_path / "wide.pt"])
-    square = load_weights(last) | {"max_anisotropy": 3.0}
-    torch.save(square, tmp_path / "aa3.pt")
-    with pytest.raises(CheckpointError, match="aa3.pt: another patch geometry"):
-        soup([best, tmp_path / "aa3.pt"])
+    plain = load_weights(last)
+    plain["config"] = plain["config"] | {"architecture": {**plain["config"]["architecture"], "unit_length": True}}
+    torch.save(plain, tmp_path / "plain.pt")  # the same tensors, another network's output
+    with pytest.raises(CheckpointError, match=r"plain.pt: another architecture than .*best.pt's"):
+        soup([best, tmp_path / "plain.pt"])
+    torch.save(load_weights(last) | {"max_anisotropy": 3.0}, tmp_path / "aa3.pt")
+    iterated = load_weights(last)
+    iterated["config"] = iterated["config"] | {"shape_iterations": iterated["config"]["shape_iterations"] + 1}
+    torch.save(iterated, tmp_path / "it.pt")
+    for name in ("aa3.pt", "it.pt"):
+        with pytest.raises(CheckpointError, match=rf"{name}: another patch geometry"):
+            soup([best, tmp_path / name])
+    torch.save(load_weights(last) | {"config": "scenes/a"}, tmp_path / "flat.pt")
+    with pytest.raises(CheckpointError, match="flat.pt: not a checkpoint of this kind"):
+        soup([best, tmp_path / "flat.pt"])
 
 
 def test_crafted_input_is_refused_and_not_run(tmp_path, capsys):
@@ -96,3 +107,22 @@ def test_a_recipes_soup_stage_is_complete_until_an_input_changes(tmp_path):
     assert not stage_complete(stage, data, work)
     shipped = RECIPES["mrdesc-0.5.6"].stages
     assert shipped[-2].command[0] == "soup" and shipped[-1].option("--checkpoint") == [shipped[-2].outputs[0]]
+
+
+def test_export_with_a_recipe_refuses_a_soup_where_it_makes_none_and_the_reverse():
+    from train.export import check_recipe
+    from train.recipes import RECIPES
+
+    souped, unsouped = RECIPES["mrdesc-0.5.6"], RECIPES["mrdesc-0.5.5"]
+    config = {
+        "scenes": souped.last_training.option("--scenes"),
+        "val_scene": souped.last_training.option("--val-scene")[0],
+        "sampling": "hardest",
+    }
+    trained, mean = {"config": config}, {"config": config, "soup": [{"file": "best.pt"}, {"file": "last.pt"}]}
+    check_recipe(trained, unsouped)
+    check_recipe(mean, souped)
+    with pytest.raises(ValueError, match="mrdesc-0.5.6.*own checkpoint, not a soup"):
+        check_recipe(trained, souped)
+    with pytest.raises(ValueError, match="mrdesc-0.5.5.*a soup of checkpoints"):
+        check_recipe(mean, unsouped)
