@@ -115,7 +115,7 @@ def _exported_as(args, models: list[Path]) -> bool:
     if not Path(args.checkpoint).is_file():
         return False
     digest = file_sha256(args.checkpoint)
-    trained_at = load_weights(args.checkpoint, keys=("config",))["config"].get("shape_iterations", SHAPE_ITERATIONS)
+    trained_at = export.training_geometry(load_weights(args.checkpoint, keys=("config",)))["shape_iterations"]
     iterations = args.shape_iterations or trained_at
     for path in models:
         metadata = export.read_metadata(path)

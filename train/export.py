@@ -65,6 +65,18 @@ def checkpoint_architecture(config: dict) -> dict:
     raise CheckpointError("the checkpoint's config records no architecture")
 
 
+def training_geometry(ckpt: dict) -> dict:
+    """The patch cut a checkpoint was trained on: ``support`` (None where unrecorded), ``max_anisotropy`` and
+    ``shape_iterations``, read at the top level where a trained checkpoint keeps them, else in its config
+    (imports by older code), else at the defaults of checkpoints from before them."""
+    config = ckpt["config"]
+    return {
+        "support": ckpt.get("support", config.get("support")),
+        "max_anisotropy": ckpt.get("max_anisotropy", config.get("max_anisotropy", 1.0)),
+        "shape_iterations": config.get("shape_iterations", SHAPE_ITERATIONS),
+    }
+
+
 def load_checkpoint(path: str | Path) -> tuple[MRDescNet, dict]:
     """Model (eval mode) and the checkpoint's dictionary (config, step, validation score).
 
@@ -215,18 +227,17 @@ def model_metadata(
     Raises:
         TypeError, ValueError: ``shape_iterations`` is no count from 1 to 10.
     """
-    config = ckpt["config"]
-    training_support = ckpt.get("support", config.get("support"))  # config: imports by older code
+    config, trained = ckpt["config"], training_geometry(ckpt)
     sampling = config.get("sampling", config.get("recipe", ""))  # "recipe" in checkpoints from before
     loss = config.get("loss", DEFAULT_LOSS)
     return {
         "version": recipe.version if recipe else f"{cvmrdesc.__version__}+dev",
         "patch_size": PATCH_SIZE,
-        "support": support or training_support,
-        "training_support": training_support,
-        "max_anisotropy": ckpt.get("max_anisotropy", config.get("max_anisotropy", 1.0)),
+        "support": support or trained["support"],
+        "training_support": trained["support"],
+        "max_anisotropy": trained["max_anisotropy"],
         "shape_iterations": check_shape_iterations(
-            config.get("shape_iterations", SHAPE_ITERATIONS) if shape_iterations is None else shape_iterations
+            trained["shape_iterations"] if shape_iterations is None else shape_iterations
         ),
         "descriptor_size": DESCRIPTOR_SIZE,
         "architecture": model.architecture(),

@@ -16,9 +16,8 @@ from pathlib import Path
 import torch
 
 from cvmrdesc.files import atomic_file, check_output
-from cvmrdesc.patches import SHAPE_ITERATIONS
 from train.checkpoint import CheckpointError, file_sha256, load_weights
-from train.export import checkpoint_architecture
+from train.export import checkpoint_architecture, training_geometry
 
 
 def _step(ckpt: dict) -> int | None:
@@ -26,23 +25,16 @@ def _step(ckpt: dict) -> int | None:
     return ckpt.get("step", ckpt.get("state", {}).get("step"))
 
 
-def _geometry(ckpt: dict) -> dict:
-    """The patch cut a checkpoint was trained on, read as the export reads it (the config: older checkpoints)."""
-    config = ckpt["config"]
+def _network(ckpt: dict) -> dict[str, dict]:
+    """What two checkpoints must share to be averaged, by the name an error gives it."""
     return {
-        "support": ckpt.get("support", config.get("support")),
-        "max_anisotropy": ckpt.get("max_anisotropy", config.get("max_anisotropy", 1.0)),
-        "shape_iterations": config.get("shape_iterations", SHAPE_ITERATIONS),
+        "architecture": checkpoint_architecture(ckpt["config"]),
+        "set of tensors (names, shapes)": {name: tuple(tensor.shape) for name, tensor in ckpt["model"].items()},
+        "patch geometry (support, anisotropy cap, shape iterations)": training_geometry(ckpt),
     }
 
 
-def _network(ckpt: dict) -> tuple[dict, dict, dict]:
-    """What two checkpoints must share to be averaged: architecture, tensor names and shapes, patch geometry."""
-    shapes = {name: tuple(tensor.shape) for name, tensor in ckpt["model"].items()}
-    return checkpoint_architecture(ckpt["config"]), shapes, _geometry(ckpt)
-
-
-def _load(path: Path) -> tuple[dict, str, tuple[dict, dict, dict]]:
+def _load(path: Path) -> tuple[dict, str, dict[str, dict]]:
     """A checkpoint, its SHA-256 (unchanged while it was read: a running training may replace a last.pt) and
     what it must share with the others."""
     sha256 = file_sha256(path) if path.is_file() else None
@@ -65,13 +57,9 @@ def soup(paths: list[Path]) -> dict:
     if len(paths) < 2:
         raise CheckpointError("a soup needs two checkpoints or more")
     loaded = [_load(path) for path in paths]
-    names = (
-        "architecture",
-        "set of tensors (names, shapes)",
-        "patch geometry (support, anisotropy cap, shape iterations)",
-    )
+    first_network = loaded[0][2]
     for path, (_, _, network) in zip(paths[1:], loaded[1:]):
-        differ = [name for name, mine, first in zip(names, network, loaded[0][2]) if mine != first]
+        differ = [name for name, shared in first_network.items() if network[name] != shared]
         if differ:
             raise CheckpointError(f"{path}: another {' and '.join(differ)} than {paths[0]}'s")
     ckpts = [ckpt for ckpt, _, _ in loaded]

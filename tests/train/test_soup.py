@@ -92,20 +92,20 @@ def test_crafted_input_is_refused_and_not_run(tmp_path, capsys):
 
 
 def test_a_recipes_soup_stage_is_complete_until_an_input_changes(tmp_path):
+    from train import recipes
     from train.__main__ import stage_complete
-    from train.recipes import RECIPES, soup
 
     run = tmp_path / "work" / "runs" / "r"
     run.mkdir(parents=True)
     two_checkpoints(run)
-    stage = soup("r", ("best.pt", "last.pt"), "soup.pt")
+    stage = recipes.soup("r", ("best.pt", "last.pt"), "soup.pt")
     data, work = tmp_path / "data", tmp_path / "work"
     assert not stage_complete(stage, data, work)
     train_command(stage.argv(data, work))
     assert stage_complete(stage, data, work)
     torch.save(load_weights(run / "best.pt") | {"step": 4}, run / "last.pt")  # the run resumed and ended again
     assert not stage_complete(stage, data, work)
-    shipped = RECIPES["mrdesc-0.5.6"].stages
+    shipped = recipes.RECIPES["mrdesc-0.5.6"].stages
     assert shipped[-2].command[0] == "soup" and shipped[-1].option("--checkpoint") == [shipped[-2].outputs[0]]
 
 
